@@ -1,0 +1,24 @@
+"""Exceptions raised by safempc.
+
+The input-validation errors are shared with the ``models`` and ``solvers`` packages and
+re-exported here, so ``except safempc.exceptions.DimensionError`` catches them wherever
+they were raised. All derive from :class:`SafeMPCError` and a built-in exception.
+"""
+
+from __future__ import annotations
+
+from models.exceptions import (
+    DimensionError,
+    NonFiniteError,
+    NotFittedError,
+    ParameterError,
+    SafeMPCError,
+)
+
+__all__ = [
+    "SafeMPCError",
+    "DimensionError",
+    "NonFiniteError",
+    "ParameterError",
+    "NotFittedError",
+]
