@@ -182,10 +182,23 @@ class Polytope:
             points = points[order]
         return points
 
+    def bounding_box(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The smallest box ``(lower, upper)`` containing the polytope, shapes (n,) each;
+        infinite entries where the polytope is unbounded in that direction."""
+        lower = np.empty(self.dim)
+        upper = np.empty(self.dim)
+        for i, direction in enumerate(np.eye(self.dim)):
+            for sign, out in ((1.0, upper), (-1.0, lower)):
+                result = linprog(-sign * direction, A_ub=self.H, b_ub=self.h,
+                                 bounds=[(None, None)] * self.dim, method="highs")
+                out[i] = sign * np.inf if result.status == 3 else sign * -result.fun
+        return lower, upper
+
     def sample(self, n_samples: int, rng: np.random.Generator) -> NDArray[np.float64]:
         """Uniform samples by rejection from the bounding box, shape (n_samples, n)."""
-        vertices = self.vertices()
-        low, high = vertices.min(axis=0), vertices.max(axis=0)
+        if not self.bounded:
+            raise ParameterError("cannot sample an unbounded polytope uniformly")
+        low, high = self.bounding_box()
         out: list[NDArray[np.float64]] = []
         count = 0
         while count < n_samples:

@@ -2,3 +2,9 @@
 
 A leaf package: it never imports ``safempc`` or ``models``.
 """
+
+from solvers.ipopt import IpoptOptions, IpoptSolver
+from solvers.problem import NLPProblem, NLPSolver, SolveResult, SolverInputError
+
+__all__ = ["IpoptOptions", "IpoptSolver", "NLPProblem", "NLPSolver", "SolveResult",
+           "SolverInputError"]
