@@ -22,3 +22,10 @@ __all__ = [
     "ParameterError",
     "NotFittedError",
 ]
+
+
+class PlanningError(SafeMPCError, RuntimeError):
+    """In strict mode: no feasible, verified plan was found at this step."""
+
+
+__all__ += ["PlanningError"]

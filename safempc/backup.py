@@ -1,0 +1,181 @@
+"""The backup controller: a saturated discrete-time infinite-horizon LQR.
+
+The backup ``pi_safe`` of Assumption 8 (5.9, 5.10) is applied whenever the MPC has no
+plan left. It is an LQR of the true plant linearised and ZOH-discretised at the origin,
+with its output clipped to the input bounds. The gain follows the package's sign
+convention for affine laws ``u = K (x - p) + k``: ``u = K x``, i.e. ``K = -K_dlqr``.
+"""
+
+from __future__ import annotations
+
+import control
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from models._validation import as_array, as_matrix, as_vector, check_symmetric_psd
+from models.exceptions import DimensionError, ParameterError
+from models.plant import Plant
+
+__all__ = ["LQRBackup"]
+
+Array = NDArray[np.float64]
+
+
+class LQRBackup:
+    """Saturated linear state feedback ``u = clip(K x, input_lower, input_upper)``.
+
+    ``K`` is the infinite-horizon LQR gain of ``x+ = A x + B u`` for the cost
+    ``sum x^T Q x + u^T R u``.
+
+    Parameters
+    ----------
+    A : array_like, shape (n_x, n_x)
+    B : array_like, shape (n_x, n_u)
+    Q : array_like, shape (n_x, n_x)
+        Symmetric positive semi-definite state weight.
+    R : array_like, shape (n_u, n_u)
+        Symmetric positive definite input weight.
+    input_lower, input_upper : array_like, shape (n_u,)
+        Saturation bounds, ``input_lower < input_upper``; infinite entries allowed.
+
+    Attributes
+    ----------
+    gain : ndarray, shape (n_u, n_x)
+        ``K`` with ``u = K x`` (the negative of :func:`control.dlqr`'s gain).
+    cost_to_go : ndarray, shape (n_x, n_x)
+        ``P``, the stabilising solution of the discrete algebraic Riccati equation.
+    closed_loop_eigenvalues : ndarray, shape (n_x,)
+        Eigenvalues of ``A + B K`` (complex in general), all inside the unit circle.
+
+    Raises
+    ------
+    DimensionError, NonFiniteError
+        Wrong shapes or non-finite entries.
+    ParameterError
+        ``Q`` not PSD, ``R`` not PD, bounds not ordered, or ``(A, B)`` not stabilisable
+        for these weights.
+    """
+
+    def __init__(self, A: ArrayLike, B: ArrayLike, Q: ArrayLike, R: ArrayLike,
+                 input_lower: ArrayLike, input_upper: ArrayLike):
+        A_ = as_matrix(A, "A")
+        if A_.shape[0] != A_.shape[1]:
+            raise DimensionError(f"A must be square, got shape {A_.shape}")
+        n_x = A_.shape[0]
+        B_ = as_matrix(B, "B", n_x)
+        n_u = B_.shape[1]
+        Q_ = check_symmetric_psd(as_matrix(Q, "Q", n_x, n_x), "Q")
+        R_ = check_symmetric_psd(as_matrix(R, "R", n_u, n_u), "R", definite=True)
+        lower = as_vector(input_lower, "input_lower", n_u, finite=False)
+        upper = as_vector(input_upper, "input_upper", n_u, finite=False)
+        if np.any(np.isnan(lower)) or np.any(np.isnan(upper)):
+            raise ParameterError("input_lower and input_upper must not be NaN")
+        if np.any(lower >= upper):
+            raise ParameterError("input_lower must be < input_upper in every component")
+        try:
+            K_dlqr, P, eigenvalues = control.dlqr(A_, B_, Q_, R_)
+        except Exception as error:  # python-control raises several types here
+            raise ParameterError(f"no stabilising LQR solution for (A, B, Q, R): "
+                                 f"{error}") from None
+        eigenvalues = np.asarray(eigenvalues)
+        if not np.all(np.isfinite(P)) or np.max(np.abs(eigenvalues)) >= 1.0:
+            raise ParameterError("no stabilising LQR solution for (A, B, Q, R): the closed "
+                                 "loop is not stable")
+        self._A, self._B = _frozen(A_), _frozen(B_)
+        self._gain = _frozen(-np.asarray(K_dlqr, dtype=np.float64))
+        self._cost_to_go = _frozen(np.asarray(P, dtype=np.float64))
+        self._eigenvalues = eigenvalues
+        self._eigenvalues.setflags(write=False)
+        self._lower, self._upper = _frozen(lower), _frozen(upper)
+        self._Q, self._R = _frozen(Q_), _frozen(R_)
+
+    @classmethod
+    def for_plant(cls, plant: Plant, Q: ArrayLike | None = None,
+                  R: ArrayLike | None = None) -> "LQRBackup":
+        """The backup of a plant: LQR of its TRUE linearisation at the origin.
+
+        Parameters
+        ----------
+        plant : models.plant.Plant
+        Q : array_like, shape (n_x, n_x), optional
+            Default: ``plant.default_lqr_weights[0]``.
+        R : array_like, shape (n_u, n_u), optional
+            Default: ``plant.default_lqr_weights[1]``.
+        """
+        Q_default, R_default = plant.default_lqr_weights
+        A, B = plant.linearize()
+        return cls(A, B, Q_default if Q is None else Q, R_default if R is None else R,
+                   plant.input_lower, plant.input_upper)
+
+    @property
+    def n_x(self) -> int:
+        """State dimension."""
+        return int(self._A.shape[0])
+
+    @property
+    def n_u(self) -> int:
+        """Input dimension."""
+        return int(self._B.shape[1])
+
+    @property
+    def Q(self) -> Array:
+        """The state weight, shape (n_x, n_x)."""
+        return self._Q
+
+    @property
+    def R(self) -> Array:
+        """The input weight, shape (n_u, n_u)."""
+        return self._R
+
+    @property
+    def gain(self) -> Array:
+        """``K``, shape (n_u, n_x), with ``u = K x`` before saturation."""
+        return self._gain
+
+    @property
+    def cost_to_go(self) -> Array:
+        """``P``, shape (n_x, n_x): the unsaturated cost from ``x`` is ``x^T P x``."""
+        return self._cost_to_go
+
+    @property
+    def closed_loop_eigenvalues(self) -> NDArray[np.complex128]:
+        """Eigenvalues of ``A + B K``, shape (n_x,)."""
+        return self._eigenvalues
+
+    @property
+    def input_lower(self) -> Array:
+        """Lower saturation bound, shape (n_u,)."""
+        return self._lower
+
+    @property
+    def input_upper(self) -> Array:
+        """Upper saturation bound, shape (n_u,)."""
+        return self._upper
+
+    def __call__(self, x: ArrayLike) -> Array:
+        """The saturated input ``clip(K x)``.
+
+        Parameters
+        ----------
+        x : array_like, shape (n_x,) or (N, n_x)
+
+        Returns
+        -------
+        ndarray, shape (n_u,) or (N, n_u)
+        """
+        xa = np.asarray(x, dtype=np.float64)
+        if xa.ndim == 1:
+            xs = as_vector(xa, "x", self.n_x)[None, :]
+        else:
+            xs = as_array(xa, "x", shape=(None, self.n_x))
+        u = np.clip(xs @ self._gain.T, self._lower, self._upper)
+        return u[0] if xa.ndim == 1 else u
+
+    def __repr__(self) -> str:
+        return f"LQRBackup(n_x={self.n_x}, n_u={self.n_u})"
+
+
+def _frozen(array: Array) -> Array:
+    out = np.array(array, dtype=np.float64)
+    out.setflags(write=False)
+    return out

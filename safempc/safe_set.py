@@ -1,0 +1,207 @@
+"""Sampling-based verification of the terminal safe set (Assumption 8, eq. 5.9-5.10).
+
+The safety argument needs a polytope ``X_safe`` in ``X`` from which the backup controller
+never leaves the state constraints. :func:`verify_safe_set` checks it on the TRUE,
+noise-free plant: from a dense sample of ``X_safe`` (its vertices, points on its boundary
+and uniform points inside) the closed loop under the saturated backup is simulated for a
+long horizon; it must stay in ``X`` at every step and end near the origin. This is
+evidence, not a proof: a failure is conclusive, a pass holds for the states checked.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from models.exceptions import DimensionError, ParameterError
+from models.plant import Plant
+from safempc.backup import LQRBackup
+from safempc.polytope import Polytope
+
+__all__ = ["SafeSetReport", "verify_safe_set", "largest_verified_scale"]
+
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True, eq=False)
+class SafeSetReport:
+    """The outcome of :func:`verify_safe_set`.
+
+    Attributes
+    ----------
+    passed : bool
+        No checked state left ``X`` and every one converged.
+    n_checked : int
+        Number of initial states simulated (vertices included).
+    n_left_constraints : int
+        Initial states whose trajectory left ``X`` at some step (step 0 included).
+    n_not_converged : int
+        Initial states with ``||x_T|| > convergence_tol`` (including those that left).
+    failed_states : ndarray, shape (n_failed, n_x)
+        The initial states that failed either way.
+    worst_state : ndarray, shape (n_x,)
+        The initial state with the largest final norm.
+    max_final_norm : float
+        Largest ``||x_T||`` over the samples (inf if a trajectory diverged numerically).
+    min_constraint_margin : float or None
+        Smallest margin ``h - H x`` to ``X`` over all samples and steps; None if X = R^n.
+        A trajectory is stopped at its first violation, so a negative value is the depth
+        of the first crossing, not of the worst excursion.
+    horizon : int
+        Number of closed-loop steps simulated.
+    convergence_tol : float
+        The tolerance on ``||x_T||``.
+    """
+
+    passed: bool
+    n_checked: int
+    n_left_constraints: int
+    n_not_converged: int
+    failed_states: Array
+    worst_state: Array
+    max_final_norm: float
+    min_constraint_margin: float | None
+    horizon: int
+    convergence_tol: float
+
+
+def verify_safe_set(plant: Plant, backup: LQRBackup, safe_set: Polytope,
+                    state_constraints: Polytope | None = None, n_samples: int = 4000,
+                    horizon: int = 300, rng: np.random.Generator | None = None,
+                    convergence_tol: float = 1e-3) -> SafeSetReport:
+    """Check (5.10) for ``safe_set`` and the saturated ``backup`` on the true plant.
+
+    Parameters
+    ----------
+    plant : models.plant.Plant
+        The true plant; simulated without noise.
+    backup : LQRBackup
+        The backup controller, saturated to its input bounds.
+    safe_set : Polytope
+        The candidate ``X_safe``, bounded, dimension n_x.
+    state_constraints : Polytope, optional
+        ``X``; None means ``X = R^n`` (only convergence is checked).
+    n_samples : int, default 4000
+        Samples besides the vertices: half on the boundary (rays from the Chebyshev
+        centre in uniformly random directions), half uniform inside.
+    horizon : int, default 300
+        Closed-loop steps.
+    rng : numpy.random.Generator, optional
+        Source of the samples; default ``numpy.random.default_rng(0)``.
+    convergence_tol : float, default 1e-3
+        Bound on the Euclidean norm of the final state.
+
+    Returns
+    -------
+    SafeSetReport
+    """
+    n_x = plant.n_x
+    if not isinstance(safe_set, Polytope):
+        raise ParameterError(f"safe_set must be a Polytope, got {type(safe_set).__name__}")
+    if safe_set.dim != n_x or backup.n_x != n_x or backup.n_u != plant.n_u:
+        raise DimensionError(f"safe_set (dim {safe_set.dim}) and backup ({backup.n_x} "
+                             f"states, {backup.n_u} inputs) must match the plant ({n_x}, "
+                             f"{plant.n_u})")
+    if not safe_set.bounded:
+        raise ParameterError("safe_set must be bounded")
+    if state_constraints is not None and (not isinstance(state_constraints, Polytope)
+                                          or state_constraints.dim != n_x):
+        raise DimensionError(f"state_constraints must be a Polytope of dimension {n_x}")
+    for name, value in (("n_samples", n_samples), ("horizon", horizon)):
+        if isinstance(value, bool) or int(value) != value or value < 1:
+            raise ParameterError(f"{name} must be an integer >= 1, got {value!r}")
+    if not convergence_tol > 0:
+        raise ParameterError(f"convergence_tol must be positive, got {convergence_tol}")
+    rng = np.random.default_rng(0) if rng is None else rng
+
+    starts = _sample_states(safe_set, int(n_samples), rng)
+    x = starts.copy()
+    left = np.zeros(x.shape[0], dtype=bool)
+    min_margin = np.inf
+    with np.errstate(over="ignore", invalid="ignore"):
+        for step in range(int(horizon) + 1):
+            if state_constraints is not None:
+                margins = state_constraints.margins(np.where(left[:, None], 0.0, x))
+                lowest = margins.min(axis=1)
+                lowest[~np.isfinite(lowest)] = -np.inf
+                left |= lowest < 0.0
+                min_margin = min(min_margin, float(lowest.min()))
+            if step == horizon:
+                break
+            active = ~left & np.all(np.isfinite(x), axis=1)
+            if np.any(active):
+                x[active] = plant.step(x[active], backup(x[active]))
+        final_norm = np.linalg.norm(x, axis=1)
+    final_norm[~np.isfinite(final_norm)] = np.inf
+    not_converged = left | (final_norm > convergence_tol)
+    final_for_worst = np.where(left, np.inf, final_norm)
+    return SafeSetReport(
+        passed=not bool(np.any(not_converged)),
+        n_checked=int(starts.shape[0]),
+        n_left_constraints=int(left.sum()),
+        n_not_converged=int(not_converged.sum()),
+        failed_states=starts[not_converged],
+        worst_state=starts[int(np.argmax(final_for_worst))],
+        max_final_norm=float(final_for_worst.max()),
+        min_constraint_margin=None if state_constraints is None else min_margin,
+        horizon=int(horizon),
+        convergence_tol=float(convergence_tol),
+    )
+
+
+def largest_verified_scale(plant: Plant, backup: LQRBackup, safe_set: Polytope,
+                           state_constraints: Polytope | None = None, *,
+                           upper: float = 1.0, iterations: int = 12,
+                           **verify_options: object) -> float:
+    """The largest factor ``s <= upper`` for which ``safe_set.scaled(s)`` passes.
+
+    Bisection on the scale about the origin, assuming (as for star-shaped regions of
+    attraction) that passing is monotone in the factor. Returns ``upper`` if that
+    already passes and 0.0 if no factor above ``upper / 2**iterations`` does.
+
+    Parameters
+    ----------
+    plant, backup, safe_set, state_constraints
+        As in :func:`verify_safe_set`.
+    upper : float, default 1.0
+        The largest factor tried.
+    iterations : int, default 12
+        Bisection steps.
+    **verify_options
+        Passed on to :func:`verify_safe_set`.
+    """
+    if not upper > 0:
+        raise ParameterError(f"upper must be positive, got {upper}")
+
+    def passes(scale: float) -> bool:
+        return verify_safe_set(plant, backup, safe_set.scaled(scale), state_constraints,
+                               **verify_options).passed  # type: ignore[arg-type]
+
+    if passes(upper):
+        return float(upper)
+    low, high = 0.0, float(upper)
+    for _ in range(int(iterations)):
+        middle = 0.5 * (low + high)
+        if passes(middle):
+            low = middle
+        else:
+            high = middle
+    return low
+
+
+def _sample_states(safe_set: Polytope, n_samples: int, rng: np.random.Generator) -> Array:
+    """Vertices, boundary points on random rays, and uniform interior points."""
+    vertices = safe_set.vertices()
+    n_boundary = n_samples // 2
+    centre = safe_set.interior_point
+    directions = rng.standard_normal((n_boundary, safe_set.dim))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    rates = directions @ safe_set.H.T                    # (n_boundary, n_rows)
+    slack = safe_set.h - safe_set.H @ centre             # > 0: centre is interior
+    with np.errstate(divide="ignore"):
+        reach = np.where(rates > 0.0, slack / rates, np.inf).min(axis=1)
+    boundary = centre + reach[:, None] * directions
+    interior = safe_set.sample(n_samples - n_boundary, rng)
+    return np.vstack([vertices, boundary, interior])
