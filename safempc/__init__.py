@@ -1,20 +1,42 @@
 """safempc: safe learning-based model predictive control.
 
-Users write ``import safempc as sm``; the common path needs nothing else.
+Users write ``import safempc as sm``; the common path needs nothing else: the plants and
+priors, the GP residual model, the backup, the configuration, the controller, the
+closed-loop simulator, and the geometry underneath.
 """
 
 from __future__ import annotations
 
 from importlib.metadata import PackageNotFoundError, version
 
+from models.cartpole import CartPole, CartPoleParameters
+from models.dynamics import LinearModel, NonlinearModel, PriorModel
+from models.gp import GPHyperparameters, GPResidualModel, residual_data
+from models.pendulum import InvertedPendulum, PendulumParameters
+from models.residual import LipschitzConstants, ResidualModel
+from safempc.backup import LQRBackup
+from safempc.cautious import CautiousMPC, CautiousPredictor
+from safempc.config import PerformanceTrajectory, SafeMPCConfig, TrackingCost
+from safempc.controller import SafeMPC
+from safempc.eigen_bounds import EIGENVALUE_BOUNDS, lambda_max_upper_bound
+from safempc.ellipsoid import Ellipsoid, box_to_ellipsoid_shape
 from safempc.exceptions import (
     DimensionError,
     NonFiniteError,
     NotFittedError,
     ParameterError,
+    PlanningError,
     SafeMPCError,
 )
+from safempc.objectives import TrajectorySymbols
+from safempc.plan import InputSource, Plan, StepInfo
+from safempc.plotting import plot_tube
 from safempc.polytope import Polytope
+from safempc.predictor import EllipsoidalPredictor
+from safempc.safe_set import SafeSetReport, largest_verified_scale, verify_safe_set
+from safempc.simulation import SimulationRecord, simulate
+from safempc.tightening import TubeConstraints
+from solvers import IpoptOptions
 
 try:
     __version__ = version("safempc")
@@ -23,10 +45,22 @@ except PackageNotFoundError:  # pragma: no cover - running from a source tree
 
 __all__ = [
     "__version__",
-    "SafeMPCError",
-    "DimensionError",
-    "NonFiniteError",
-    "ParameterError",
-    "NotFittedError",
-    "Polytope",
+    # plants, priors, residual model
+    "InvertedPendulum", "PendulumParameters", "CartPole", "CartPoleParameters",
+    "PriorModel", "LinearModel", "NonlinearModel",
+    "GPResidualModel", "GPHyperparameters", "residual_data",
+    "ResidualModel", "LipschitzConstants",
+    # controllers
+    "SafeMPCConfig", "TrackingCost", "PerformanceTrajectory", "SafeMPC", "CautiousMPC",
+    "CautiousPredictor", "LQRBackup", "IpoptOptions", "TrajectorySymbols",
+    "Plan", "StepInfo", "InputSource",
+    # simulation and safe sets
+    "simulate", "SimulationRecord", "verify_safe_set", "SafeSetReport",
+    "largest_verified_scale",
+    # geometry
+    "Polytope", "Ellipsoid", "EllipsoidalPredictor", "TubeConstraints",
+    "box_to_ellipsoid_shape", "lambda_max_upper_bound", "EIGENVALUE_BOUNDS", "plot_tube",
+    # errors
+    "SafeMPCError", "DimensionError", "NonFiniteError", "ParameterError",
+    "NotFittedError", "PlanningError",
 ]

@@ -1,0 +1,152 @@
+"""Benchmark of the GP residual model's CasADi export against GPyTorch's prediction.
+
+Run from the repository root: ``python benchmarks/bench_gp.py``. For input widths 3
+(pendulum: 2 states + 1 input, 2 outputs) and 5 (cart-pole: 4 states + 1 input, 4 outputs)
+at 150 training points, Matern-5/2 + linear kernel, it prints microseconds per evaluation
+(median and [min, max] over repeats; each repeat averages many calls):
+
+- ``casadi mean+var``: the mean-variance function called from Python on one input;
+- ``casadi fused``: the fused ``(mean, std, mean_jacobian)`` function from Python;
+- ``casadi fused, in C``: per input, one MX function that calls the fused function at
+  STAGES inputs with a shared ``theta`` (as an NLP does; no Python call overhead per input);
+- ``casadi jac(mean,std)``: the AD Jacobian of (mean, std) w.r.t. z from Python;
+- ``gpytorch predictive``: GPyTorch's latent posterior mean and variance of every output at
+  one input (eval mode, caches warm, exact variance), the reference for the ratios;
+
+and the time of one data update (``add`` one point and read ``parameter_vector``): at
+capacity (greedy reselection of 150 of 151, then refactorisation) and below it (rank-one
+extension), plus a full ``fit`` with fixed hyperparameters for comparison.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Callable
+
+import casadi as ca
+import gpytorch
+import numpy as np
+import torch
+
+from models.gp import GPHyperparameters, GPResidualModel
+from models.kernels import gpytorch_model
+
+REPEATS = 15
+STAGES = 20
+
+
+def _time(call: Callable[[], object], number: int) -> tuple[float, float, float]:
+    """Median, min and max over REPEATS of the mean time per call, in microseconds."""
+    call()
+    samples = []
+    for _ in range(REPEATS):
+        start = time.perf_counter()
+        for _ in range(number):
+            call()
+        samples.append((time.perf_counter() - start) / number * 1e6)
+    return float(np.median(samples)), float(np.min(samples)), float(np.max(samples))
+
+
+def _model(width: int, n_out: int, points: int = 150) -> tuple[GPResidualModel, np.ndarray]:
+    rng = np.random.default_rng(0)
+    Z = rng.uniform(-1.0, 1.0, (points + 1, width))
+    Y = np.column_stack([np.sin((j + 1) * Z[:, j % width]) * Z[:, -1] for j in range(n_out)])
+    hyp = GPHyperparameters(np.full((n_out, width), 0.7), np.ones(n_out),
+                            np.full(n_out, 1e-3), np.full(n_out, 0.1))
+    gp = GPResidualModel("matern52", True, max_points=points, hyperparameters=hyp)
+    return gp.fit(Z[:points], Y[:points]), np.hstack([Z[points:], Y[points:]])[0]
+
+
+def _gpytorch_call(gp: GPResidualModel, query: np.ndarray) -> Callable[[], object]:
+    hyp = gp.hyperparameters_
+    models = []
+    for j in range(gp.n_outputs):
+        y = (gp.Y_[:, j] - hyp.target_mean[j]) / hyp.target_scale[j]
+        model, _ = gpytorch_model(gp.Z_, y, gp.kernel, gp.linear, gp.noise_lower_bound,
+                                  hyp.output(j))
+        model.eval()
+        models.append(model)
+    x = torch.as_tensor(query[None, :], dtype=torch.float64)
+
+    def call() -> object:
+        with torch.no_grad(), gpytorch.settings.fast_pred_var(False):
+            return [(f.mean, f.variance) for f in (model(x) for model in models)]
+    return call
+
+
+def _report(name: str, stats: tuple[float, float, float], reference: float) -> None:
+    median, low, high = stats
+    print(f"  {name:<24s} {median:10.1f} us  [{low:8.1f}, {high:8.1f}]"
+          f"   x{median / reference:6.3f} of gpytorch")
+
+
+def _bench(width: int, n_out: int) -> None:
+    gp, extra = _model(width, n_out)
+    query = np.random.default_rng(1).uniform(-1.0, 1.0, width)
+    theta = ca.DM(gp.parameter_vector())
+    z_dm = ca.DM(query)
+    fused, mean_variance = gp.casadi_function(), gp.casadi_mean_variance()
+    z = ca.MX.sym("z", width)
+    mean, std, _ = fused(z, theta)
+    ad_jacobian = ca.Function("std_mean_jacobian", [z], [ca.jacobian(ca.vertcat(mean, std), z)])
+    stages = ca.MX.sym("stages", width, STAGES)
+    shared = ca.MX.sym("theta", gp.n_parameters)
+    calls = [fused(stages[:, i], shared) for i in range(STAGES)]
+    horizon = ca.Function("horizon", [stages, shared],
+                          [ca.horzcat(*(ca.vertcat(c[0], c[1], ca.vec(c[2])) for c in calls))])
+    many = ca.DM(np.random.default_rng(2).uniform(-1.0, 1.0, (width, STAGES)))
+    print(f"width {width}, {n_out} outputs, {gp.Z_.shape[0]} points, "
+          f"n_parameters {gp.n_parameters}")
+    reference = _time(_gpytorch_call(gp, query), 100)
+    _report("gpytorch predictive", reference, reference[0])
+    _report("casadi mean+var", _time(lambda: mean_variance(z_dm, theta), 300), reference[0])
+    _report("casadi fused", _time(lambda: fused(z_dm, theta), 300), reference[0])
+    in_c = tuple(t / STAGES for t in _time(lambda: horizon(many, theta), 20))
+    _report("casadi fused, in C", in_c, reference[0])
+    _report("casadi jac(mean,std)", _time(lambda: ad_jacobian(z_dm), 300), reference[0])
+    _updates(gp, extra, width)
+
+
+def _time_once(setup: Callable[[], object], call: Callable[[], object],
+               repeats: int = 30) -> tuple[float, float, float]:
+    """Median, min and max of one ``call`` after an untimed ``setup``, in microseconds."""
+    samples = []
+    for _ in range(repeats):
+        setup()
+        start = time.perf_counter()
+        call()
+        samples.append((time.perf_counter() - start) * 1e6)
+    return float(np.median(samples)), float(np.min(samples)), float(np.max(samples))
+
+
+def _updates(gp: GPResidualModel, extra: np.ndarray, width: int) -> None:
+    z_new, y_new = extra[:width], extra[width:]
+    base_Z, base_Y = gp.Z_.copy(), gp.Y_.copy()
+
+    def add() -> None:
+        gp.add(z_new, y_new)
+        gp.parameter_vector()
+
+    cases = (("update at 150 (select)", lambda: gp.fit(base_Z, base_Y)),
+             ("update 149->150 (rank-1)", lambda: gp.fit(base_Z[:-1], base_Y[:-1])),
+             ("update 49->50 (rank-1)", lambda: gp.fit(base_Z[:49], base_Y[:49])))
+    for name, setup in cases:
+        median, low, high = _time_once(setup, add)
+        print(f"  {name:<24s} {median / 1e3:10.3f} ms  [{low / 1e3:8.3f}, {high / 1e3:8.3f}]")
+    fit = _time_once(lambda: None, lambda: gp.fit(base_Z, base_Y), 10)
+    print(f"  {'full fit, fixed hyp':<24s} {fit[0] / 1e3:10.3f} ms  "
+          f"[{fit[1] / 1e3:8.3f}, {fit[2] / 1e3:8.3f}]")
+
+
+def main() -> None:
+    # One thread: a one-input query does not profit from more, and idle torch worker
+    # threads spinning after each call slow NumPy's BLAS down badly on 2 cores.
+    torch.set_num_threads(1)
+    print(f"torch threads {torch.get_num_threads()}, casadi {ca.__version__}, "
+          f"gpytorch {gpytorch.__version__}")
+    for width, n_out in ((3, 2), (5, 4)):
+        _bench(width, n_out)
+
+
+if __name__ == "__main__":
+    main()

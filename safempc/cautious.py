@@ -1,0 +1,127 @@
+"""The cautious-MPC baseline (Hewing-style): mean prediction, linearised covariance.
+
+The method this package implements was compared against a cautious MPC that predicts the
+mean of the learned model and propagates its uncertainty by linearisation,
+
+    m_{t+1} = h(m_t, u_t) + mu(m_t, u_t),
+    S_{t+1} = G_t S_t G_t^T + diag(sigma(m_t, u_t)^2) (+ noise covariance),
+    G_t = (A_h + A_mu) + (B_h + B_mu) K_t,
+
+and tightens the constraints with ``beta`` standard deviations of the predicted
+uncertainty, ``H m_t + beta sqrt(H S_t H^T) <= h``, with **no** terminal safe set. Written as
+ellipsoids, the tightened constraints are exactly the tube constraints on
+``E(m_t, beta^2 S_t)``, so the baseline reuses the SafeMPC problem with this predictor and
+without the terminal constraint. It gives no safety guarantee: the linearised covariance is
+not an outer bound, and nothing ensures a return path.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import casadi as ca
+import numpy as np
+from numpy.typing import ArrayLike
+
+from models._validation import as_matrix, check_positive, check_symmetric_psd
+from models.dynamics import PriorModel
+from models.exceptions import DimensionError
+from models.residual import ResidualModel
+from safempc.controller import SafeMPC
+
+__all__ = ["CautiousPredictor", "CautiousMPC"]
+
+
+class CautiousPredictor:
+    """Mean and linearised-covariance rollout with the predictor interface of
+    :class:`safempc.predictor.EllipsoidalPredictor`; the shapes it returns are
+    ``beta^2 S_t``.
+
+    Parameters
+    ----------
+    prior : PriorModel
+    model : ResidualModel
+    beta : float
+    noise_covariance : array_like, shape (n_x, n_x), optional
+        Covariance of additive process noise, added at every step.
+    """
+
+    def __init__(self, prior: PriorModel, model: ResidualModel, beta: float,
+                 noise_covariance: ArrayLike | None = None) -> None:
+        if model.n_inputs != prior.n_x + prior.n_u or model.n_outputs != prior.n_x:
+            raise DimensionError("model and prior dimensions do not match")
+        self.prior = prior
+        self.model = model
+        self.beta = check_positive(beta, "beta")
+        self._residual = model.casadi_function()
+        n_x = prior.n_x
+        self._noise = ca.DM.zeros(n_x, n_x) if noise_covariance is None else ca.DM(
+            check_symmetric_psd(as_matrix(noise_covariance, "noise_covariance", n_x, n_x),
+                                "noise_covariance"))
+
+    @property
+    def n_x(self) -> int:
+        """State dimension."""
+        return self.prior.n_x
+
+    @property
+    def n_u(self) -> int:
+        """Input dimension."""
+        return self.prior.n_u
+
+    @property
+    def n_parameters(self) -> int:
+        """Length of the model's parameter vector."""
+        return self.model.n_parameters
+
+    def rollout(self, x0, k, K, theta):
+        """Means ``m_1 .. m_T`` and shapes ``beta^2 S_1 .. beta^2 S_T``.
+
+        Parameters
+        ----------
+        x0 : (n_x, 1); k : (n_u, T); K : list of T gains (n_u, n_x); theta : (n_p, 1)
+        """
+        n_x = self.n_x
+        mean, cov = x0, ca.DM.zeros(n_x, n_x)
+        centres, shapes = [], []
+        for t in range(k.shape[1]):
+            u = k[:, t]
+            mu, sigma, jac = self._residual(ca.vertcat(mean, u), theta)
+            A_h, B_h = self.prior.symbolic_jacobians(mean, u)
+            G = (A_h + jac[:, :n_x]) + ca.mtimes(B_h + jac[:, n_x:], K[t])
+            cov = ca.mtimes([G, cov, G.T]) + ca.diag(sigma ** 2) + self._noise
+            mean = self.prior.symbolic(mean, u) + mu
+            centres.append(mean)
+            shapes.append(self.beta ** 2 * cov)
+        return centres, shapes
+
+    @lru_cache(maxsize=None)
+    def rollout_function(self, horizon: int) -> ca.Function:
+        """``(x0, k (n_u, T), K (n_u, n_x T), theta) -> (centres (n_x, T), shapes
+        (n_x, n_x T))`` for numeric evaluation."""
+        n_x, n_u = self.n_x, self.n_u
+        x0 = ca.MX.sym("x0", n_x)
+        k = ca.MX.sym("k", n_u, horizon)
+        K = ca.MX.sym("K", n_u, n_x * horizon)
+        theta = ca.MX.sym("theta", self.n_parameters)
+        gains = [K[:, t * n_x:(t + 1) * n_x] for t in range(horizon)]
+        centres, shapes = self.rollout(x0, k, gains, theta)
+        return ca.Function("cautious_rollout", [x0, k, K, theta],
+                           [ca.horzcat(*centres), ca.horzcat(*shapes)],
+                           ["x0", "k", "K", "theta"], ["centres", "shapes"])
+
+
+class CautiousMPC(SafeMPC):
+    """The cautious-MPC baseline with the :class:`SafeMPC` interface and fallback.
+
+    Takes the same configuration; its ``safe_set`` is ignored (no terminal constraint)
+    and its Lipschitz constants are not used. On failure it applies the shifted previous
+    plan and then the backup, like SafeMPC, but without SafeMPC's guarantee.
+    """
+
+    uses_terminal_set = False
+
+    def _make_predictor(self):
+        config = self.config
+        return CautiousPredictor(self.prior, self.model, config.beta,
+                                 noise_covariance=config.noise_shape)

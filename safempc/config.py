@@ -1,0 +1,250 @@
+"""Frozen, validated configuration of the SafeMPC problem (5.11)-(5.12).
+
+A configuration describes the problem; :class:`safempc.SafeMPC` compiles it once.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable, Union
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from models._validation import as_array, as_matrix, as_vector, check_positive
+from models.exceptions import DimensionError, ParameterError
+from models.residual import LipschitzConstants
+from safempc.polytope import Polytope
+from solvers import IpoptOptions
+
+__all__ = ["PerformanceTrajectory", "TrackingCost", "SafeMPCConfig", "Objective"]
+
+#: An objective: a name ("exploration", "exploration_performance", "tracking") or a
+#: callable receiving :class:`safempc.objectives.TrajectorySymbols` and returning a CasADi
+#: scalar to MINIMISE.
+Objective = Union[str, Callable[..., object]]
+
+OBJECTIVES = ("exploration", "exploration_performance", "tracking")
+
+
+@dataclass(frozen=True)
+class PerformanceTrajectory:
+    """A performance trajectory planned beside the safety trajectory (5.12).
+
+    Parameters
+    ----------
+    horizon : int
+        Its length H >= 1.
+    shared_inputs : int, default 1
+        The number r >= 1 of first inputs it shares with the safety trajectory
+        (r <= min(H, T)). Safety needs only r >= 1: the first input is always shared.
+    deviation_weight : array_like, shape (n_x, n_x), optional
+        ``Q_perf`` of the penalty ``(m_t - p_t)^T Q_perf (m_t - p_t)`` on the distance of
+        its states from the safety centres (used by "exploration_performance"); default
+        the identity.
+    feedback : bool, default False
+        Propagate it under the safety trajectory's feedback law ``u = K_t (m_t - p_t) +
+        u_perf_t`` for the steps that overlap the safety trajectory, instead of pure
+        feed-forward inputs.
+    """
+
+    horizon: int
+    shared_inputs: int = 1
+    deviation_weight: NDArray[np.float64] | None = None
+    feedback: bool = False
+
+    def __post_init__(self) -> None:
+        if int(self.horizon) < 1:
+            raise ParameterError(f"horizon must be >= 1, got {self.horizon}")
+        if not 1 <= int(self.shared_inputs) <= int(self.horizon):
+            raise ParameterError(f"shared_inputs must be in [1, horizon], got "
+                                 f"{self.shared_inputs}")
+        object.__setattr__(self, "horizon", int(self.horizon))
+        object.__setattr__(self, "shared_inputs", int(self.shared_inputs))
+        if self.deviation_weight is not None:
+            object.__setattr__(self, "deviation_weight",
+                               as_matrix(self.deviation_weight, "deviation_weight"))
+
+
+@dataclass(frozen=True)
+class TrackingCost:
+    """Quadratic tracking cost ``sum_t (p_t - x*)^T Q (p_t - x*) + k_t^T R k_t`` plus the
+    terminal ``(p_T - x*)^T P (p_T - x*)``, on the safety centres (or on the performance
+    trajectory when one is planned).
+
+    Parameters
+    ----------
+    state_weight : array_like, shape (n_x, n_x)
+    input_weight : array_like, shape (n_u, n_u)
+    terminal_weight : array_like, shape (n_x, n_x), optional
+        Default: ``state_weight``.
+    target : array_like, shape (n_x,), optional
+        Default: the origin. It is an NLP parameter and can be changed per step with
+        :meth:`safempc.SafeMPC.set_target`.
+    """
+
+    state_weight: NDArray[np.float64]
+    input_weight: NDArray[np.float64]
+    terminal_weight: NDArray[np.float64] | None = None
+    target: NDArray[np.float64] | None = None
+
+    def __post_init__(self) -> None:
+        Q = as_matrix(self.state_weight, "state_weight")
+        n_x = Q.shape[0]
+        R = as_matrix(self.input_weight, "input_weight")
+        P = Q if self.terminal_weight is None else as_matrix(self.terminal_weight,
+                                                            "terminal_weight", n_x, n_x)
+        target = np.zeros(n_x) if self.target is None else as_vector(self.target, "target",
+                                                                     n_x)
+        for name, M in (("state_weight", Q), ("input_weight", R), ("terminal_weight", P)):
+            if M.shape[0] != M.shape[1]:
+                raise DimensionError(f"{name} must be square, got {M.shape}")
+        object.__setattr__(self, "state_weight", Q)
+        object.__setattr__(self, "input_weight", R)
+        object.__setattr__(self, "terminal_weight", P)
+        object.__setattr__(self, "target", target)
+
+
+@dataclass(frozen=True)
+class SafeMPCConfig:
+    """The SafeMPC problem.
+
+    Parameters
+    ----------
+    horizon : int
+        Safety horizon T >= 1.
+    safe_set : Polytope
+        Terminal safe set X_safe (5.9), where the backup controller is known to be safe.
+    input_constraints : Polytope
+        Input set U; build a box with ``Polytope.from_box``.
+    lipschitz : LipschitzConstants
+        Lipschitz constants of the residual model's std and mean gradient (per output).
+    beta : float, default 2.0
+        Confidence scaling of the residual model.
+    state_constraints : Polytope, optional
+        State set X; ``None`` for X = R^n.
+    feedback_gains : array_like, shape (n_u, n_x) or (T, n_u, n_x), optional
+        Fixed gains K_t of the affine laws ``u_t = K_t (x - p_t) + k_t``; default: the LQR
+        gain of the prior model with the backup's weights, the same at every step. They
+        are NLP parameters, not decision variables.
+    objective : str or callable, default "exploration"
+        "exploration" maximises the summed std along the safety trajectory (5.14);
+        "exploration_performance" the summed std along the performance trajectory minus
+        its deviation penalty; "tracking" minimises :attr:`tracking`. A callable receives
+        :class:`safempc.objectives.TrajectorySymbols` and returns a CasADi scalar to
+        minimise.
+    tracking : TrackingCost, optional
+        Required by "tracking"; available to a callable objective.
+    performance : PerformanceTrajectory, optional
+        Plan a performance trajectory too (5.12).
+    eigenvalue_bound : str, optional
+        Upper bound of the largest eigenvalue in the reach radius (see
+        :mod:`safempc.eigen_bounds`); default: that module's default.
+    noise_shape : array_like, shape (n_x, n_x), optional
+        Ellipsoid bounding additive process noise at the confidence the user wants.
+    solver : IpoptOptions, optional
+    margin_tolerance : float, default 1e-6
+        A returned plan counts as feasible only if every constraint margin, re-evaluated
+        numerically, is >= -margin_tolerance.
+    strict : bool, default False
+        Raise :class:`safempc.exceptions.PlanningError` instead of falling back.
+    """
+
+    horizon: int
+    safe_set: Polytope
+    input_constraints: Polytope
+    lipschitz: LipschitzConstants
+    beta: float = 2.0
+    state_constraints: Polytope | None = None
+    feedback_gains: NDArray[np.float64] | None = None
+    objective: Objective = "exploration"
+    tracking: TrackingCost | None = None
+    performance: PerformanceTrajectory | None = None
+    eigenvalue_bound: str | None = None
+    noise_shape: NDArray[np.float64] | None = None
+    solver: IpoptOptions = field(default_factory=IpoptOptions)
+    margin_tolerance: float = 1e-6
+    strict: bool = False
+
+    def __post_init__(self) -> None:
+        if int(self.horizon) < 1:
+            raise ParameterError(f"horizon must be >= 1, got {self.horizon}")
+        object.__setattr__(self, "horizon", int(self.horizon))
+        check_positive(self.beta, "beta")
+        check_positive(self.margin_tolerance, "margin_tolerance")
+        for name in ("safe_set", "input_constraints"):
+            if not isinstance(getattr(self, name), Polytope):
+                raise ParameterError(f"{name} must be a Polytope")
+        if self.state_constraints is not None and not isinstance(self.state_constraints,
+                                                                 Polytope):
+            raise ParameterError("state_constraints must be a Polytope or None")
+        if not isinstance(self.lipschitz, LipschitzConstants):
+            raise ParameterError("lipschitz must be a LipschitzConstants")
+        n_x = self.safe_set.dim
+        if self.state_constraints is not None and self.state_constraints.dim != n_x:
+            raise DimensionError(f"state_constraints has dimension "
+                                 f"{self.state_constraints.dim}, safe_set {n_x}")
+        if self.lipschitz.n_outputs != n_x:
+            raise DimensionError(f"lipschitz has {self.lipschitz.n_outputs} outputs, the "
+                                 f"state has {n_x}")
+        if self.feedback_gains is not None:
+            gains = as_array(self.feedback_gains, "feedback_gains")
+            if gains.ndim == 2:
+                gains = np.repeat(gains[None], self.horizon, axis=0)
+            if gains.shape != (self.horizon, self.input_constraints.dim, n_x):
+                raise DimensionError(
+                    f"feedback_gains must have shape (n_u, n_x) = "
+                    f"({self.input_constraints.dim}, {n_x}) or (T, n_u, n_x), got "
+                    f"{np.shape(self.feedback_gains)}")
+            object.__setattr__(self, "feedback_gains", gains)
+        if isinstance(self.objective, str):
+            if self.objective not in OBJECTIVES:
+                raise ParameterError(f"objective must be one of {OBJECTIVES} or a callable, "
+                                     f"got {self.objective!r}")
+            if self.objective == "tracking" and self.tracking is None:
+                raise ParameterError("objective 'tracking' needs a TrackingCost in tracking")
+            if self.objective == "exploration_performance" and self.performance is None:
+                raise ParameterError("objective 'exploration_performance' needs a "
+                                     "PerformanceTrajectory in performance")
+        elif not callable(self.objective):
+            raise ParameterError("objective must be a name or a callable")
+        if self.performance is not None and self.performance.shared_inputs > self.horizon:
+            raise ParameterError(f"performance.shared_inputs ({self.performance.shared_inputs})"
+                                 f" must not exceed the safety horizon ({self.horizon})")
+        if self.noise_shape is not None:
+            object.__setattr__(self, "noise_shape",
+                               as_matrix(self.noise_shape, "noise_shape", n_x, n_x))
+
+    @classmethod
+    def for_plant(cls, plant: Any, horizon: int, lipschitz: LipschitzConstants,
+                  **settings: Any) -> "SafeMPCConfig":
+        """A configuration with the plant's safe set, input box and state constraints.
+
+        Parameters
+        ----------
+        plant : models.plant.Plant
+            Provides ``safe_set`` and ``state_constraints`` as ``(H, h)`` arrays and
+            ``input_lower`` / ``input_upper``.
+        horizon : int
+        lipschitz : LipschitzConstants
+        **settings
+            Any other field of :class:`SafeMPCConfig`.
+        """
+        state = plant.state_constraints
+        defaults: dict[str, Any] = {
+            "safe_set": Polytope(*plant.safe_set),
+            "input_constraints": Polytope.from_box(plant.input_lower, plant.input_upper),
+            "state_constraints": None if state is None else Polytope(*state, bounded=False),
+        }
+        defaults.update(settings)
+        return cls(horizon=horizon, lipschitz=lipschitz, **defaults)
+
+    @property
+    def n_x(self) -> int:
+        """State dimension."""
+        return self.safe_set.dim
+
+    @property
+    def n_u(self) -> int:
+        """Input dimension."""
+        return self.input_constraints.dim

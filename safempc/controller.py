@@ -1,0 +1,255 @@
+"""The SafeMPC controller: solve (5.11)/(5.12) every step, fall back as Algorithm 3 says."""
+
+from __future__ import annotations
+
+from typing import Callable, Protocol
+
+import control
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from models._validation import as_vector
+from models.dynamics import PriorModel
+from models.exceptions import DimensionError, ParameterError
+from models.residual import ResidualModel
+from safempc.config import SafeMPCConfig
+from safempc.exceptions import PlanningError
+from safempc.nlp import SafeMPCProblem
+from safempc.plan import InputSource, Plan, StepInfo
+from safempc.predictor import EllipsoidalPredictor
+from solvers import IpoptSolver, NLPProblem, NLPSolver, SolveResult
+
+__all__ = ["SafeMPC", "BackupController", "SolverFactory"]
+
+
+class BackupController(Protocol):
+    """The backup policy ``pi_safe``: ``backup(x) -> u`` (saturated), with LQR weights."""
+
+    def __call__(self, x: NDArray[np.float64]) -> NDArray[np.float64]: ...
+
+
+#: Builds a solver for an NLP; the default is ``IpoptSolver(problem, config.solver)``.
+SolverFactory = Callable[[NLPProblem], NLPSolver]
+
+
+class SafeMPC:
+    """Safe learning-based MPC with an ellipsoidal confidence tube and a backup controller.
+
+    The NLP is built once here; :meth:`step` only solves it for new numbers.
+
+    Parameters
+    ----------
+    config : SafeMPCConfig
+    prior : PriorModel
+        The known model ``h``.
+    model : ResidualModel
+        The learned residual ``g``; :meth:`update_model` needs it to have
+        ``add(z, y)`` (as :class:`models.gp.GPResidualModel` has).
+    backup : callable
+        ``backup(x) -> u``, the controller under which ``safe_set`` is safe (5.10).
+        Its ``Q`` and ``R`` weights give the default feedback gains.
+    solver : callable, optional
+        ``solver(problem) -> NLPSolver``; default Ipopt with ``config.solver``.
+
+    Attributes
+    ----------
+    plan : Plan or None
+        The last feasible plan.
+    info : StepInfo or None
+        The record of the last step.
+    n_builds : int
+        How many times the NLP was built (1 for the controller's lifetime).
+    """
+
+    def __init__(self, config: SafeMPCConfig, prior: PriorModel, model: ResidualModel,
+                 backup: BackupController, solver: SolverFactory | None = None) -> None:
+        if not isinstance(config, SafeMPCConfig):
+            raise ParameterError("config must be a SafeMPCConfig")
+        n_x, n_u = config.n_x, config.n_u
+        if prior.n_x != n_x or prior.n_u != n_u:
+            raise DimensionError(f"prior has (n_x, n_u) = ({prior.n_x}, {prior.n_u}), the "
+                                 f"config ({n_x}, {n_u})")
+        if model.n_inputs != n_x + n_u or model.n_outputs != n_x:
+            raise DimensionError(f"model maps {model.n_inputs} -> {model.n_outputs}, needs "
+                                 f"{n_x + n_u} -> {n_x}")
+        self.config = config
+        self.prior = prior
+        self.model = model
+        self.backup = backup
+        self.gains = (config.feedback_gains if config.feedback_gains is not None
+                      else np.repeat(default_gain(prior, backup)[None], config.horizon, 0))
+        self.predictor = self._make_predictor()
+        self.problem = SafeMPCProblem(config, prior, model, self.predictor,
+                                      terminal_set=self.uses_terminal_set)
+        factory = solver or (lambda nlp: IpoptSolver(nlp, config.solver))
+        self.solver = factory(self.problem.nlp)
+        self.n_builds = 1
+        self._rollout = self.predictor.rollout_function(config.horizon)
+        low, high = config.input_constraints.bounding_box()
+        self._input_low, self._input_high = low, high
+        self._target = (config.tracking.target.copy() if config.tracking is not None
+                        else np.zeros(n_x))
+        self._theta = np.asarray(model.parameter_vector(), dtype=float)
+        self.reset()
+
+    #: Whether the tube must end in the safe set (False for the cautious baseline).
+    uses_terminal_set = True
+
+    # ---- public API ----------------------------------------------------------------
+    def reset(self) -> None:
+        """Forget the plan and the warm start."""
+        self.plan: Plan | None = None
+        self.info: StepInfo | None = None
+        self._plan_age = 0
+        self._warm: SolveResult | None = None
+
+    def set_target(self, target: ArrayLike) -> None:
+        """Change the tracking target, shape (n_x,) (a parameter: no rebuild)."""
+        self._target = as_vector(target, "target", self.config.n_x)
+
+    def refresh_model_parameters(self) -> None:
+        """Re-read the model's parameter vector after changing the model in place (e.g. a
+        refit of its hyperparameters)."""
+        theta = np.asarray(self.model.parameter_vector(), dtype=float)
+        if theta.shape != (self.model.n_parameters,):
+            raise DimensionError("the model's parameter vector changed length; a model with "
+                                 "a different structure needs a new controller")
+        self._theta = theta
+
+    def update_model(self, x: ArrayLike, u: ArrayLike, x_next: ArrayLike) -> None:
+        """Add the transition ``(x, u) -> x_next`` to the residual model.
+
+        Only the NLP's numeric parameters change.
+
+        Parameters
+        ----------
+        x : array_like, shape (n_x,)
+        u : array_like, shape (n_u,)
+        x_next : array_like, shape (n_x,)
+        """
+        n_x, n_u = self.config.n_x, self.config.n_u
+        xv = as_vector(x, "x", n_x)
+        uv = as_vector(u, "u", n_u)
+        nv = as_vector(x_next, "x_next", n_x)
+        add = getattr(self.model, "add", None)
+        if add is None:
+            raise ParameterError("the residual model has no add(z, y) method")
+        add(np.concatenate([xv, uv])[None], (nv - self.prior(xv, uv))[None])
+        self.refresh_model_parameters()
+
+    def step(self, x: ArrayLike) -> NDArray[np.float64]:
+        """The input to apply in state ``x`` (Algorithm 3).
+
+        Parameters
+        ----------
+        x : array_like, shape (n_x,)
+            The measured state.
+
+        Returns
+        -------
+        ndarray, shape (n_u,)
+            A new plan's first input if one is found and verified; else the next step of
+            the last feasible plan; once that is used up (or before any plan), the backup.
+            :attr:`info` records which.
+        """
+        state = as_vector(x, "x", self.config.n_x)
+        result = self._solve(state)
+        plan, reason = self._verify(state, result)
+        if plan is not None:
+            self.plan, self._plan_age, self._warm = plan, 0, result
+            self.info = self._info(result, True, InputSource.PLAN, 0, plan.min_margin,
+                                   result.status)
+            return plan.k[0].copy()
+        if self.config.strict:
+            raise PlanningError(f"no feasible plan at x = {state}: {reason}")
+        return self._fallback(state, result, reason)
+
+    # ---- internals ----------------------------------------------------------------
+    def _make_predictor(self) -> EllipsoidalPredictor:
+        config = self.config
+        options = {} if config.eigenvalue_bound is None else {
+            "eigenvalue_bound": config.eigenvalue_bound}
+        return EllipsoidalPredictor(self.prior, self.model, config.lipschitz, config.beta,
+                                    noise_shape=config.noise_shape, **options)
+
+    def _solve(self, state: NDArray[np.float64]) -> SolveResult:
+        problem = self.problem
+        params = problem.parameters(state, self._theta, self.gains, self._target)
+        warm = self._warm
+        if warm is not None and self.plan is not None:
+            tail = np.asarray(self.backup(self.plan.centres[-1]), float).reshape(-1)
+            x0 = problem.shift(warm.x, tail)
+            lam_x = problem.shift(warm.lam_x, np.zeros(self.config.n_u))
+            lam_g = warm.lam_g
+        else:
+            x0, lam_x, lam_g = self._initial_guess(state), None, None
+        return self.solver.solve(x0, params, problem.lbx, problem.ubx, problem.lbg,
+                                 problem.ubg, lam_x, lam_g)
+
+    def _initial_guess(self, state: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The backup's inputs along the prior's nominal trajectory."""
+        T = self.config.horizon
+        H = self.problem.perf_horizon
+        x, inputs = state, []
+        for _ in range(max(T, H)):
+            u = np.clip(np.asarray(self.backup(x), float).reshape(-1), self._input_low,
+                        self._input_high)
+            inputs.append(u)
+            x = self.prior(x, u)
+        inputs = np.asarray(inputs)
+        return self.problem.join(inputs[:T], inputs[:H] if H else None)
+
+    def _verify(self, state: NDArray[np.float64], result: SolveResult
+                ) -> tuple[Plan | None, str]:
+        """A plan from the result, if the solver succeeded and every margin holds."""
+        if not result.success:
+            return None, result.status
+        solution = self.problem.split(result.x)
+        k = solution.k
+        K_stack = np.hstack(list(self.gains))
+        centres, shapes = self._rollout(state, k.T, K_stack, self._theta)
+        centres = np.asarray(centres).T                              # (T, n_x)
+        n_x = self.config.n_x
+        shapes = np.asarray(shapes).reshape(n_x, self.config.horizon, n_x).transpose(1, 0, 2)
+        margins = self.problem.tube.margins(list(centres), list(shapes), k.T, list(self.gains))
+        min_margin = float(margins["min"])
+        if not np.isfinite(min_margin) or min_margin < -self.config.margin_tolerance:
+            return None, f"constraint margin {min_margin:.3g} after {result.status}"
+        return Plan(x0=state.copy(), centres=centres, shapes=shapes, k=k, gains=self.gains,
+                    min_margin=min_margin, perf_inputs=solution.perf_inputs), result.status
+
+    def _fallback(self, state: NDArray[np.float64], result: SolveResult, reason: str
+                  ) -> NDArray[np.float64]:
+        self._plan_age += 1
+        plan = self.plan
+        if plan is not None and self._plan_age < plan.horizon:
+            u = plan.input(self._plan_age, state)
+            clipped_u = np.clip(u, self._input_low, self._input_high)
+            self.info = self._info(result, False, InputSource.SHIFTED, self._plan_age,
+                                   np.nan, reason, clipped=not np.array_equal(u, clipped_u))
+            return clipped_u
+        self.plan, self._warm = None, None
+        u = np.asarray(self.backup(state), float).reshape(-1)
+        self.info = self._info(result, False, InputSource.BACKUP, -1, np.nan, reason)
+        return u
+
+    def _info(self, result: SolveResult, feasible: bool, source: InputSource, plan_step: int,
+              min_margin: float, status: str, clipped: bool = False) -> StepInfo:
+        return StepInfo(feasible=feasible, solver_success=result.success, status=status,
+                        iterations=result.iterations, solve_time=result.solve_time,
+                        source=source, plan_step=plan_step, min_margin=min_margin,
+                        clipped=clipped, objective=result.f)
+
+
+def default_gain(prior: PriorModel, backup: BackupController) -> NDArray[np.float64]:
+    """The LQR gain ``K`` (``u = K x``) of the prior linearised at the origin, with the
+    backup's weights ``Q`` and ``R``, shape (n_u, n_x)."""
+    Q = getattr(backup, "Q", None)
+    R = getattr(backup, "R", None)
+    if Q is None or R is None:
+        raise ParameterError("the backup has no Q and R weights; pass feedback_gains in the "
+                             "config")
+    A, B = prior.jacobians(np.zeros(prior.n_x), np.zeros(prior.n_u))
+    K, _, _ = control.dlqr(A, B, Q, R)
+    return -np.asarray(K, dtype=float)
+

@@ -1,0 +1,171 @@
+"""The main job: a closed-loop SafeMPC run on the inverted pendulum, with a summary and a plot.
+
+Run it as ``python -m safempc`` (``--help`` lists the options). It starts the true
+pendulum (with process noise) at rest inside the safe set, learns the model error with a
+GP from 25 transitions of the backup controller, then lets SafeMPC explore for
+``--steps`` steps with the exploration objective, updating the GP after every step.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from models.gp import GPResidualModel, residual_data
+from models.pendulum import InvertedPendulum
+from safempc.backup import LQRBackup
+from safempc.config import SafeMPCConfig
+from safempc.controller import SafeMPC
+from safempc.simulation import SimulationRecord, simulate
+
+__all__ = ["DemoResult", "run_demo", "main"]
+
+
+@dataclass(frozen=True)
+class DemoResult:
+    """The outcome of :func:`run_demo`."""
+
+    record: SimulationRecord
+    controller: SafeMPC
+    information_gain: tuple[float, float]
+    wall_time: float
+
+
+def run_demo(horizon: int = 3, n_steps: int = 100, seed: int = 0, n_initial: int = 25,
+             beta: float = 2.0, n_hyper: int = 200) -> DemoResult:
+    """Run the demo and return its record.
+
+    Parameters
+    ----------
+    horizon : int, default 3
+        Safety horizon T.
+    n_steps : int, default 100
+    seed : int, default 0
+    n_initial : int, default 25
+        Transitions gathered under the backup before SafeMPC starts.
+    beta : float, default 2.0
+    n_hyper : int, default 200
+        Random transitions for the one-off hyperparameter fit.
+
+    The tube bounds the noise-free dynamics: the plant's process noise enters through the
+    GP's observation noise but is not added to the tube (pass ``noise_shape`` in the
+    configuration to bound it too).
+    """
+    start = time.perf_counter()
+    rng = np.random.default_rng(seed)
+    plant = InvertedPendulum()
+    prior = plant.prior()
+    backup = LQRBackup.for_plant(plant)
+
+    # Hyperparameters: fitted once on separate random transitions of the region the tubes
+    # can reach, then kept fixed (as in the method's experiments).
+    region = np.array([0.6, 2.5, float(plant.input_upper[0])])
+    Z_fit = rng.uniform(-region, region, size=(n_hyper, plant.n_x + plant.n_u))
+    X_fit, U_fit = Z_fit[:, :plant.n_x], Z_fit[:, plant.n_x:]
+    hyper = GPResidualModel(max_points=n_hyper).fit(
+        *residual_data(X_fit, U_fit, plant.step(X_fit, U_fit, rng), prior)).hyperparameters_
+
+    # Initial data: the backup from small random states near the origin.
+    states = rng.uniform([-0.1, -0.3], [0.1, 0.3], size=(n_initial, plant.n_x))
+    inputs = backup(states)
+    Z, Y = residual_data(states, inputs, plant.step(states, inputs, rng), prior)
+    gp = GPResidualModel(hyperparameters=hyper).fit(Z, Y)
+    gain_before = gp.information_gain()
+
+    # Lipschitz constants: a sampled estimate on that region, with a safety factor.
+    lipschitz = gp.estimate_lipschitz(-region, region, n_samples=500, safety_factor=2.0,
+                                      rng=rng)
+    config = SafeMPCConfig.for_plant(plant, horizon=horizon, lipschitz=lipschitz, beta=beta,
+                                     objective="exploration")
+    controller = SafeMPC(config, prior, gp, backup)
+    record = simulate(plant, controller, np.zeros(plant.n_x), n_steps, learn=True, rng=rng,
+                      metadata={"horizon": horizon, "seed": seed, "beta": beta})
+    return DemoResult(record=record, controller=controller,
+                      information_gain=(gain_before, gp.information_gain()),
+                      wall_time=time.perf_counter() - start)
+
+
+def summary(result: DemoResult) -> str:
+    """A few lines describing a demo run."""
+    record = result.record
+    times = record.solve_times * 1e3
+    counts = record.source_counts()
+    lines = [
+        f"SafeMPC on the inverted pendulum: T = {record.metadata['horizon']}, "
+        f"{record.n_steps} steps, seed {record.metadata['seed']}",
+        f"  new feasible plan      {np.mean(record.feasible):6.1%} of steps",
+        f"  inputs applied         " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())),
+        f"  solve time [ms]        median {np.median(times):.1f}, "
+        f"p90 {np.percentile(times, 90):.1f}, max {np.max(times):.1f}",
+        f"  Ipopt iterations       median {np.median(record.iterations):.0f}",
+        f"  constraint violations  {record.n_violations}",
+        f"  largest |theta| [deg]  {np.degrees(np.max(np.abs(record.states[:, 0]))):.1f}",
+        f"  information gain       {result.information_gain[0]:.2f} -> "
+        f"{result.information_gain[1]:.2f}",
+        f"  wall time              {result.wall_time:.1f} s",
+    ]
+    return "\n".join(lines)
+
+
+def plot(result: DemoResult, path: str | Path) -> Path:
+    """Write the phase-plane plot of the run (trajectory, safe set, last tube) to ``path``."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from safempc.plotting import plot_tube
+
+    record, controller = result.record, result.controller
+    fig, (ax_phase, ax_time) = plt.subplots(1, 2, figsize=(11, 4.5))
+    safe = controller.config.safe_set
+    plan = controller.plan
+    if plan is not None:
+        plot_tube(ax_phase, plan.centres.T, plan.shapes, safe_set=safe, x0=plan.x0)
+    else:
+        _polygon(ax_phase, safe)
+    ax_phase.plot(record.states[:, 0], record.states[:, 1], ".-", lw=0.8, ms=3,
+                  color="tab:blue", label="closed loop")
+    ax_phase.set_xlabel(r"$\theta$ [rad]")
+    ax_phase.set_ylabel(r"$\dot\theta$ [rad/s]")
+    ax_phase.set_title("Phase plane: trajectory, safe set, last tube")
+    ax_phase.legend(loc="upper right", fontsize=8)
+    t = np.arange(record.n_steps)
+    ax_time.step(t, record.inputs[:, 0], where="post", label="u [N m]")
+    ax_time.plot(t, record.states[:-1, 0], label=r"$\theta$ [rad]")
+    ax_time.scatter(t[~record.feasible], np.zeros(np.count_nonzero(~record.feasible)),
+                    marker="x", color="tab:red", s=12, label="no new plan")
+    ax_time.set_xlabel("step")
+    ax_time.set_title("Inputs and angle")
+    ax_time.legend(fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def _polygon(ax, polytope) -> None:
+    vertices = polytope.vertices()
+    closed = np.vstack([vertices, vertices[:1]])
+    ax.plot(closed[:, 0], closed[:, 1], color="tab:red", label="safe set")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Command-line entry point of ``python -m safempc``."""
+    parser = argparse.ArgumentParser(prog="python -m safempc", description=__doc__.split(
+        "\n")[0])
+    parser.add_argument("--horizon", type=int, default=3, help="safety horizon T")
+    parser.add_argument("--steps", type=int, default=100, help="closed-loop steps")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--plot", default="safempc_demo.png", help="output PNG path")
+    args = parser.parse_args(argv)
+    result = run_demo(horizon=args.horizon, n_steps=args.steps, seed=args.seed)
+    print(summary(result))
+    print(f"  plot                   {plot(result, args.plot)}")
+    return 0

@@ -1,0 +1,104 @@
+"""A feasible SafeMPC plan and the per-step record of what the controller did."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import Enum
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ["Plan", "InputSource", "StepInfo"]
+
+
+@dataclass(frozen=True)
+class Plan:
+    """A verified sequence of affine feedback laws ``u_t = K_t (x - p_t) + k_t`` whose
+    confidence tube satisfies every constraint and ends in the safe set.
+
+    Attributes
+    ----------
+    x0 : ndarray, shape (n_x,)
+        The state the plan was made from (``p_0``).
+    centres : ndarray, shape (T, n_x)
+        Centres ``p_1 .. p_T``.
+    shapes : ndarray, shape (T, n_x, n_x)
+        Shapes ``Q_1 .. Q_T``.
+    k : ndarray, shape (T, n_u)
+        Feed-forward inputs ``k_0 .. k_{T-1}``.
+    gains : ndarray, shape (T, n_u, n_x)
+        Gains ``K_0 .. K_{T-1}``.
+    min_margin : float
+        The smallest constraint margin of the tube, re-evaluated numerically.
+    perf_inputs : ndarray, shape (H, n_u), or None
+        The performance trajectory's inputs, if one was planned.
+    """
+
+    x0: NDArray[np.float64]
+    centres: NDArray[np.float64]
+    shapes: NDArray[np.float64]
+    k: NDArray[np.float64]
+    gains: NDArray[np.float64]
+    min_margin: float
+    perf_inputs: NDArray[np.float64] | None = None
+
+    @property
+    def horizon(self) -> int:
+        """The safety horizon T."""
+        return int(self.k.shape[0])
+
+    def input(self, step: int, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The plan's input ``K_i (x - p_i) + k_i`` at step ``i`` (0 <= i < T) in state x."""
+        if not 0 <= step < self.horizon:
+            raise IndexError(f"plan step {step} outside 0..{self.horizon - 1}")
+        if step == 0:
+            return self.k[0] + self.gains[0] @ (x - self.x0)
+        return self.k[step] + self.gains[step] @ (x - self.centres[step - 1])
+
+
+class InputSource(str, Enum):
+    """Where the applied input came from (Algorithm 3)."""
+
+    PLAN = "plan"             #: the first input of a plan solved at this step
+    SHIFTED = "shifted"       #: step i >= 1 of the last feasible plan
+    BACKUP = "backup"         #: the backup controller
+
+
+@dataclass(frozen=True)
+class StepInfo:
+    """What happened in one call of ``step``.
+
+    Attributes
+    ----------
+    feasible : bool
+        A new plan was found: the solver succeeded and every margin re-checked >= -tol.
+    solver_success : bool
+        The solver's own success flag.
+    status : str
+        The solver's return status (or the reason the plan was rejected).
+    iterations : int
+    solve_time : float
+        Seconds spent in the solver.
+    source : InputSource
+        Which input was applied.
+    plan_step : int
+        With ``source == SHIFTED``: the step i of the last plan applied; else 0 or -1.
+    min_margin : float
+        Smallest re-evaluated constraint margin of the returned solution (NaN if none).
+    clipped : bool
+        The input was saturated to the input box (a shifted plan step outside its tube).
+    objective : float
+        The objective value of the returned solution (NaN if none).
+    """
+
+    feasible: bool
+    solver_success: bool
+    status: str
+    iterations: int
+    solve_time: float
+    source: InputSource
+    plan_step: int
+    min_margin: float
+    clipped: bool = False
+    objective: float = float("nan")
+    extra: dict = field(default_factory=dict, compare=False)

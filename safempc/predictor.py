@@ -1,0 +1,374 @@
+"""The ellipsoidal multi-step predictor: confidence tubes ``R_1, ..., R_T`` (DESIGN 2).
+
+From a point ``x_0`` under ``u_0``::
+
+    R_1 = E(h(x_0, u_0) + mu(x_0, u_0), n diag((beta sigma(x_0, u_0))^2))  [+ noise]
+
+From ``R = E(p, Q)`` under ``u = K (x - p) + k``, linearised at ``a = (p, k)``::
+
+    p+  = h(a) + mu(a)
+    G   = (A_h + A_mu) + (B_h + B_mu) K
+    l   = sqrt(lambda_max_bound(Q (I + K^T K)) + eps)
+    d_j = (L_dh_j + L_dmu_j) / 2 * l^2 + beta (sigma_j(a) + L_sigma_j l)
+    R+  = E(p+, G Q G^T) (+) E(0, n diag(d^2))   [(+) noise]
+
+with ``(+)`` the trace-optimal outer Minkowski sum. The pieces are module-level functions
+(:func:`remainder_half_widths`, and the imported :func:`lambda_max_upper_bound` and
+:func:`box_to_ellipsoid_shape`) looked up at graph-build time, so tests can replace them.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence, Union
+
+import casadi as ca
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from models._validation import as_array, as_matrix, as_vector, check_positive, \
+    check_symmetric_psd
+from models.dynamics import PriorModel
+from models.exceptions import DimensionError, NonFiniteError, ParameterError
+from models.residual import LipschitzConstants, ResidualModel
+from safempc.eigen_bounds import DEFAULT_EIGENVALUE_BOUND, check_bound_name, \
+    lambda_max_upper_bound
+from safempc.ellipsoid import box_to_ellipsoid_shape, minkowski_shape
+
+__all__ = ["EllipsoidalPredictor", "remainder_half_widths", "EPS_RADIUS"]
+
+Expr = Union[ca.SX, ca.MX, ca.DM]
+
+#: Added to the eigenvalue bound under the square root of the reach radius (safe side).
+EPS_RADIUS = 1e-12
+
+
+def remainder_half_widths(radius: Expr, sigma: Expr, curvature: Expr, std_lipschitz: Expr,
+                          beta: float) -> Expr:
+    """Half-widths ``d = curvature / 2 * l^2 + beta (sigma + L_sigma l)`` of the remainder box.
+
+    Parameters
+    ----------
+    radius : scalar
+        The reach radius ``l``.
+    sigma : shape (n_x, 1)
+        Standard deviation at the linearisation point.
+    curvature : shape (n_x, 1)
+        ``L_dh + L_dmu``, Lipschitz constants of the gradients of prior and mean.
+    std_lipschitz : shape (n_x, 1)
+        ``L_sigma``.
+    beta : float
+        Confidence scaling.
+
+    Returns
+    -------
+    shape (n_x, 1)
+    """
+    return 0.5 * curvature * radius ** 2 + beta * (sigma + std_lipschitz * radius)
+
+
+def _is_numeric(value: object) -> bool:
+    return not isinstance(value, (ca.SX, ca.MX))
+
+
+def _column(value: ArrayLike | Expr, name: str, rows: int) -> Expr:
+    """A casadi column (rows, 1); NumPy 1-D/2-D becomes DM. Raises DimensionError."""
+    if not isinstance(value, (ca.SX, ca.MX, ca.DM)):
+        arr = as_array(value, name)
+        if arr.ndim == 1:
+            arr = arr[:, None]
+        value = ca.DM(arr)
+    if value.shape != (rows, 1):
+        raise DimensionError(f"{name} must have shape ({rows}, 1), got {value.shape}")
+    if isinstance(value, ca.DM) and not np.all(np.isfinite(np.asarray(value))):
+        raise NonFiniteError(f"{name} must be finite")
+    return value
+
+
+def _matrix(value: ArrayLike | Expr, name: str, rows: int, cols: int) -> Expr:
+    if not isinstance(value, (ca.SX, ca.MX, ca.DM)):
+        value = ca.DM(as_matrix(value, name))
+    if value.shape != (rows, cols):
+        raise DimensionError(f"{name} must have shape ({rows}, {cols}), got {value.shape}")
+    if isinstance(value, ca.DM) and not np.all(np.isfinite(np.asarray(value))):
+        raise NonFiniteError(f"{name} must be finite")
+    return value
+
+
+class EllipsoidalPredictor:
+    """Propagates ellipsoidal confidence sets of a prior plus a learned residual.
+
+    Parameters
+    ----------
+    prior : PriorModel
+        The known model ``h``; its ``gradient_lipschitz`` enters the remainder.
+    model : ResidualModel
+        Learned residual with ``n_inputs = n_x + n_u`` and ``n_outputs = n_x``.
+    lipschitz : LipschitzConstants
+        Of the residual's std and mean gradient, ``n_outputs = n_x``.
+    beta : float
+        Confidence scaling, > 0.
+    eigenvalue_bound : str, default ``"schatten8"``
+        Upper bound of ``lambda_max`` (see :mod:`safempc.eigen_bounds`).
+    noise_shape : array_like, shape (n_x, n_x), optional
+        Shape of an ellipsoid ``E(0, W)`` bounding additive process noise, added to every
+        step by the outer Minkowski sum.
+
+    Raises
+    ------
+    DimensionError
+        Dimensions of prior, model, Lipschitz constants or noise shape disagree.
+    ParameterError
+        ``beta <= 0``, an unknown bound, an indefinite or non-symmetric noise shape.
+    """
+
+    def __init__(self, prior: PriorModel, model: ResidualModel, lipschitz: LipschitzConstants,
+                 beta: float, *, eigenvalue_bound: str = DEFAULT_EIGENVALUE_BOUND,
+                 noise_shape: ArrayLike | None = None) -> None:
+        if not isinstance(prior, PriorModel):
+            raise ParameterError(f"prior must be a PriorModel, got {type(prior).__name__}")
+        if not isinstance(lipschitz, LipschitzConstants):
+            raise ParameterError("lipschitz must be LipschitzConstants, got "
+                                 f"{type(lipschitz).__name__}")
+        n_x, n_u = prior.n_x, prior.n_u
+        if int(model.n_inputs) != n_x + n_u:
+            raise DimensionError(f"model.n_inputs must be n_x + n_u = {n_x + n_u}, "
+                                 f"got {model.n_inputs}")
+        if int(model.n_outputs) != n_x:
+            raise DimensionError(f"model.n_outputs must be n_x = {n_x}, got {model.n_outputs}")
+        if lipschitz.n_outputs != n_x:
+            raise DimensionError(f"lipschitz must have n_outputs = n_x = {n_x}, "
+                                 f"got {lipschitz.n_outputs}")
+        function = model.casadi_function()
+        n_p = int(model.n_parameters)
+        expected = [(n_x + n_u, 1), (n_p, 1)]
+        if function.n_in() != 2 or [function.size_in(i) for i in range(2)] != expected:
+            raise DimensionError(f"model.casadi_function() inputs must have shapes {expected}")
+        out_expected = [(n_x, 1), (n_x, 1), (n_x, n_x + n_u)]
+        if function.n_out() != 3 or [function.size_out(i) for i in range(3)] != out_expected:
+            raise DimensionError(f"model.casadi_function() outputs must have shapes "
+                                 f"{out_expected}")
+        self._beta = check_positive(beta, "beta")
+        check_bound_name(eigenvalue_bound)
+        self._eigenvalue_bound = eigenvalue_bound
+        self._noise: NDArray[np.float64] | None = None
+        if noise_shape is not None:
+            self._noise = check_symmetric_psd(as_matrix(noise_shape, "noise_shape", n_x, n_x),
+                                              "noise_shape")
+        self._prior = prior
+        self._model = model
+        self._residual = function
+        self._n_x, self._n_u, self._n_p = n_x, n_u, n_p
+        self._curvature = ca.DM(np.asarray(prior.gradient_lipschitz)
+                                + np.asarray(lipschitz.mean_gradient))
+        self._std_lipschitz = ca.DM(np.asarray(lipschitz.std))
+        x = ca.SX.sym("x", n_x)
+        u = ca.SX.sym("u", n_u)
+        h = prior.symbolic(x, u)
+        self._h = ca.Function("prior", [x, u], [h, ca.jacobian(h, x), ca.jacobian(h, u)])
+        self._rollouts: dict[int, ca.Function] = {}
+
+    # properties ----------------------------------------------------------------------------
+    @property
+    def n_x(self) -> int:
+        """State dimension."""
+        return self._n_x
+
+    @property
+    def n_u(self) -> int:
+        """Input dimension."""
+        return self._n_u
+
+    @property
+    def n_parameters(self) -> int:
+        """Length of the residual model's parameter vector ``theta``."""
+        return self._n_p
+
+    @property
+    def beta(self) -> float:
+        """Confidence scaling."""
+        return self._beta
+
+    @property
+    def eigenvalue_bound(self) -> str:
+        """Name of the ``lambda_max`` upper bound."""
+        return self._eigenvalue_bound
+
+    @property
+    def noise_shape(self) -> NDArray[np.float64] | None:
+        """Shape of the noise ellipsoid, or None."""
+        return None if self._noise is None else self._noise.copy()
+
+    # graph building --------------------------------------------------------------------------
+    def _add_noise(self, Q: Expr) -> Expr:
+        if self._noise is None:
+            return Q
+        return minkowski_shape(Q, ca.DM(self._noise))
+
+    def one_step_from_point(self, x: Expr, u: Expr, theta: Expr) -> tuple[Expr, Expr]:
+        """``R_1`` from the point ``x`` under the input ``u``.
+
+        Parameters
+        ----------
+        x : shape (n_x, 1)
+        u : shape (n_u, 1)
+        theta : shape (n_parameters, 1)
+
+        Returns
+        -------
+        p1 : shape (n_x, 1)
+        Q1 : shape (n_x, n_x)
+            CasADi expressions (DM for numeric input).
+        """
+        x = _column(x, "x", self.n_x)
+        u = _column(u, "u", self.n_u)
+        theta = _column(theta, "theta", self.n_parameters)
+        h, _, _ = self._h(x, u)
+        mean, std, _ = self._residual(ca.vertcat(x, u), theta)
+        return h + mean, self._add_noise(box_to_ellipsoid_shape(self._beta * std))
+
+    def one_step(self, p: Expr, Q: Expr, K: Expr, k: Expr, theta: Expr) -> tuple[Expr, Expr]:
+        """``R+`` from ``R = E(p, Q)`` under ``u = K (x - p) + k``.
+
+        Parameters
+        ----------
+        p : shape (n_x, 1)
+        Q : shape (n_x, n_x)
+            Symmetric PSD (checked when numeric).
+        K : shape (n_u, n_x)
+        k : shape (n_u, 1)
+        theta : shape (n_parameters, 1)
+
+        Returns
+        -------
+        p_next : shape (n_x, 1)
+        Q_next : shape (n_x, n_x)
+        """
+        p = _column(p, "p", self.n_x)
+        Q = _matrix(Q, "Q", self.n_x, self.n_x)
+        if _is_numeric(Q):
+            Q = ca.DM(check_symmetric_psd(np.asarray(Q), "Q"))
+        K = _matrix(K, "K", self.n_u, self.n_x)
+        k = _column(k, "k", self.n_u)
+        theta = _column(theta, "theta", self.n_parameters)
+        n_x = self.n_x
+        h, A_h, B_h = self._h(p, k)
+        mean, std, jac = self._residual(ca.vertcat(p, k), theta)
+        p_next = h + mean
+        G = (A_h + jac[:, :n_x]) + ca.mtimes(B_h + jac[:, n_x:], K)
+        linear = ca.mtimes(ca.mtimes(G, Q), ca.transpose(G))
+        linear = 0.5 * (linear + ca.transpose(linear))
+        bound = lambda_max_upper_bound(Q, K, self._eigenvalue_bound)
+        radius = ca.sqrt(bound + EPS_RADIUS)
+        d = remainder_half_widths(radius, std, self._curvature, self._std_lipschitz,
+                                  self._beta)
+        Q_next = minkowski_shape(linear, box_to_ellipsoid_shape(d))
+        return p_next, self._add_noise(Q_next)
+
+    def rollout(self, x0: Expr, k: Expr, K: Sequence[Expr],
+                theta: Expr) -> tuple[list[Expr], list[Expr]]:
+        """The tube ``R_1..R_T`` from the point ``x0``.
+
+        Parameters
+        ----------
+        x0 : shape (n_x, 1)
+        k : shape (n_u, T)
+            Feed-forward inputs; ``u_0 = k[:, 0]``.
+        K : sequence of T matrices, shape (n_u, n_x)
+            Feedback gains; ``K[0]`` is unused because ``R_0`` is a point.
+        theta : shape (n_parameters, 1)
+
+        Returns
+        -------
+        centres : list of T expressions, shape (n_x, 1)
+        shapes : list of T expressions, shape (n_x, n_x)
+        """
+        if not isinstance(k, (ca.SX, ca.MX, ca.DM)):
+            k = ca.DM(as_matrix(k, "k", self.n_u))
+        if k.shape[0] != self.n_u or k.shape[1] < 1:
+            raise DimensionError(f"k must have shape ({self.n_u}, T) with T >= 1, "
+                                 f"got {k.shape}")
+        horizon = k.shape[1]
+        if len(K) != horizon:
+            raise DimensionError(f"K must hold T = {horizon} gains, got {len(K)}")
+        p, Q = self.one_step_from_point(x0, k[:, 0], theta)
+        centres, shapes = [p], [Q]
+        for t in range(1, horizon):
+            p, Q = self.one_step(p, Q, K[t], k[:, t], theta)
+            centres.append(p)
+            shapes.append(Q)
+        return centres, shapes
+
+    def rollout_function(self, horizon: int) -> ca.Function:
+        """A cached CasADi function of the tube over ``horizon`` steps.
+
+        Signature ``(x0 (n_x, 1), k (n_u, T), K (n_u, n_x T), theta (n_p, 1)) ->
+        (centres (n_x, T), shapes (n_x, n_x T))``, gains and shapes stacked horizontally.
+        Evaluate it with DM/NumPy or call it on MX symbols; :meth:`predict` is the validated
+        numeric wrapper.
+        """
+        horizon = int(horizon)
+        if horizon < 1:
+            raise ParameterError(f"horizon must be >= 1, got {horizon}")
+        if horizon not in self._rollouts:
+            n_x, n_u = self.n_x, self.n_u
+            x0 = ca.MX.sym("x0", n_x)
+            k = ca.MX.sym("k", n_u, horizon)
+            K = ca.MX.sym("K", n_u, n_x * horizon)
+            theta = ca.MX.sym("theta", self.n_parameters)
+            gains = [K[:, t * n_x:(t + 1) * n_x] for t in range(horizon)]
+            centres, shapes = self.rollout(x0, k, gains, theta)
+            self._rollouts[horizon] = ca.Function(
+                f"tube_{horizon}", [x0, k, K, theta], [ca.hcat(centres), ca.hcat(shapes)],
+                ["x0", "k", "K", "theta"], ["centres", "shapes"])
+        return self._rollouts[horizon]
+
+    # numeric wrappers ------------------------------------------------------------------------
+    def _theta(self, theta: ArrayLike | None) -> NDArray[np.float64]:
+        if theta is None:
+            theta = self._model.parameter_vector()
+        return as_vector(np.ravel(np.asarray(theta, dtype=np.float64)), "theta", self.n_parameters)
+
+    def predict(self, x0: ArrayLike, k: ArrayLike, K: ArrayLike,
+                theta: ArrayLike | None = None) -> tuple[NDArray[np.float64],
+                                                         NDArray[np.float64]]:
+        """Validated numeric tube.
+
+        Parameters
+        ----------
+        x0 : array_like, shape (n_x,)
+        k : array_like, shape (n_u, T)
+        K : array_like, shape (T, n_u, n_x) or (n_u, n_x T)
+        theta : array_like, shape (n_parameters,), optional
+            Default: ``model.parameter_vector()``.
+
+        Returns
+        -------
+        centres : ndarray, shape (n_x, T)
+        shapes : ndarray, shape (T, n_x, n_x)
+        """
+        x0_ = as_vector(x0, "x0", self.n_x)
+        k_ = as_matrix(k, "k", self.n_u)
+        horizon = k_.shape[1]
+        K_ = as_array(K, "K")
+        if K_.ndim == 3:
+            K_ = as_array(K_, "K", shape=(horizon, self.n_u, self.n_x))
+            K_ = np.hstack(list(K_)) if horizon else K_
+        K_ = as_matrix(K_, "K", self.n_u, self.n_x * horizon)
+        centres, shapes = self.rollout_function(horizon)(x0_, k_, K_, self._theta(theta))
+        shapes_ = np.asarray(shapes).reshape(self.n_x, horizon, self.n_x).transpose(1, 0, 2)
+        return np.asarray(centres), shapes_
+
+    def propagate(self, p: ArrayLike, Q: ArrayLike, K: ArrayLike, k: ArrayLike,
+                  theta: ArrayLike | None = None) -> tuple[NDArray[np.float64],
+                                                           NDArray[np.float64]]:
+        """Validated numeric one step, shapes (n_x,) and (n_x, n_x); see :meth:`one_step`."""
+        p_ = as_vector(p, "p", self.n_x)
+        Q_ = check_symmetric_psd(as_matrix(Q, "Q", self.n_x, self.n_x), "Q")
+        K_ = as_matrix(K, "K", self.n_u, self.n_x)
+        k_ = as_vector(k, "k", self.n_u)
+        p_next, Q_next = self.one_step(p_, Q_, K_, k_, self._theta(theta))
+        return np.asarray(p_next).ravel(), np.asarray(Q_next)
+
+    def __repr__(self) -> str:
+        return (f"EllipsoidalPredictor(n_x={self.n_x}, n_u={self.n_u}, beta={self.beta}, "
+                f"eigenvalue_bound={self.eigenvalue_bound!r})")

@@ -1,0 +1,204 @@
+"""SafeMPC: the LQR known answer, Algorithm 3's fallback chain, bad input, one build."""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+import scipy.linalg
+
+import safempc as sm
+from models.dynamics import LinearModel
+from models.residual import LipschitzConstants
+from safempc.controller import SafeMPC
+from safempc.plan import InputSource
+from solvers import IpoptOptions, IpoptSolver, SolveResult
+from _residuals import ConstantResidual
+
+A = np.array([[1.0, 0.1], [0.0, 1.0]])
+B = np.array([[0.005], [0.1]])
+Q = np.diag([1.0, 2.0])
+R = np.array([[0.5]])
+
+
+class _Backup:
+    """LQR of (A, B, Q, R), saturated to |u| <= limit."""
+
+    def __init__(self, limit: float = 1e3) -> None:
+        self.Q, self.R = Q, R
+        P = scipy.linalg.solve_discrete_are(A, B, Q, R)
+        self.P = P
+        self.gain = -np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+        self.limit = limit
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        return np.clip(np.asarray(x) @ self.gain.T, -self.limit, self.limit)
+
+
+def _config(horizon: int, box: float = 1e3, **settings) -> sm.SafeMPCConfig:
+    backup = _Backup()
+    defaults = dict(
+        horizon=horizon,
+        safe_set=sm.Polytope.from_box([-box, -box], [box, box]),
+        input_constraints=sm.Polytope.from_box([-box], [box]),
+        lipschitz=LipschitzConstants.zeros(2),
+        objective="tracking",
+        tracking=sm.TrackingCost(Q, R, terminal_weight=backup.P),
+        solver=IpoptOptions(tol=1e-12, max_iter=200),
+    )
+    defaults.update(settings)
+    return sm.SafeMPCConfig(**defaults)
+
+
+@pytest.mark.parametrize("horizon", [1, 3, 5])
+def test_first_input_equals_lqr_without_model_error(horizon: int) -> None:
+    """Zero model error, no active constraint, terminal weight = LQR cost-to-go: the
+    MPC's first input is the LQR input (dynamic programming)."""
+    backup = _Backup()
+    controller = SafeMPC(_config(horizon), LinearModel(A, B), ConstantResidual(2, 1),
+                         backup)
+    for x in ([0.3, -0.2], [-1.0, 0.5], [2.0, 1.0]):
+        u = controller.step(np.array(x))
+        assert controller.info.feasible, controller.info
+        assert controller.info.source is InputSource.PLAN
+        np.testing.assert_allclose(u, backup(np.array(x)), atol=1e-6)
+
+
+class _FailAfter:
+    """A solver factory whose solver succeeds ``n_ok`` times, then fails."""
+
+    def __init__(self, n_ok: int) -> None:
+        self.n_ok = n_ok
+        self.calls = 0
+
+    def __call__(self, problem):
+        real = IpoptSolver(problem, IpoptOptions(tol=1e-10))
+        outer = self
+
+        class Solver:
+            def solve(self, *args, **kwargs) -> SolveResult:
+                outer.calls += 1
+                result = real.solve(*args, **kwargs)
+                if outer.calls <= outer.n_ok:
+                    return result
+                return SolveResult(False, "mocked failure", 3, 1e-3, result.x, result.f,
+                                   result.g, result.lam_x, result.lam_g)
+
+        return Solver()
+
+
+def test_fallback_applies_the_shifted_plan_then_the_backup() -> None:
+    horizon = 4
+    backup = _Backup()
+    factory = _FailAfter(n_ok=1)
+    controller = SafeMPC(_config(horizon), LinearModel(A, B), ConstantResidual(2, 1),
+                         backup, solver=factory)
+    x = np.array([0.5, -0.3])
+    u0 = controller.step(x)
+    plan = controller.plan
+    assert controller.info.source is InputSource.PLAN
+    xs, inputs, infos = [x], [u0], [controller.info]
+    for _ in range(horizon + 1):
+        x = A @ x + B @ inputs[-1]
+        xs.append(x)
+        inputs.append(controller.step(x))
+        infos.append(controller.info)
+    sources = [info.source for info in infos]
+    assert sources == [InputSource.PLAN] + [InputSource.SHIFTED] * (horizon - 1) + \
+        [InputSource.BACKUP] * 2
+    assert [info.plan_step for info in infos[1:horizon]] == list(range(1, horizon))
+    for i in range(1, horizon):
+        expected = plan.k[i] + plan.gains[i] @ (xs[i] - plan.centres[i - 1])
+        np.testing.assert_allclose(inputs[i], expected, atol=1e-12)
+    np.testing.assert_allclose(inputs[horizon], backup(xs[horizon]), atol=1e-12)
+    assert all(info.status == "mocked failure" for info in infos[1:])
+    assert not any(info.feasible for info in infos[1:])
+
+
+def test_backup_before_the_first_plan_and_margin_check_rejects_bad_plans() -> None:
+    """A solver that 'succeeds' with a plan violating the terminal constraint is not
+    trusted: the margins are re-checked numerically."""
+    backup = _Backup()
+
+    def lying_solver(problem):
+        real = IpoptSolver(problem)
+
+        class Solver:
+            def solve(self, x0, *args, **kwargs):
+                result = real.solve(x0, *args, **kwargs)
+                bad = np.full_like(result.x, 50.0)  # far outside the small safe set
+                return SolveResult(True, "Solve_Succeeded", 1, 1e-3, bad, 0.0, result.g,
+                                   result.lam_x, result.lam_g)
+
+        return Solver()
+
+    config = _config(2, box=1.0, objective="exploration", tracking=None)
+    controller = SafeMPC(config, LinearModel(A, B), ConstantResidual(2, 1, std=1e-3),
+                         backup, solver=lying_solver)
+    x = np.array([0.1, 0.0])
+    u = controller.step(x)
+    assert controller.info.source is InputSource.BACKUP
+    assert not controller.info.feasible
+    assert "margin" in controller.info.status
+    np.testing.assert_allclose(u, backup(x))
+
+
+def test_strict_mode_raises() -> None:
+    config = _config(2, strict=True)
+    controller = SafeMPC(config, LinearModel(A, B), ConstantResidual(2, 1), _Backup(),
+                         solver=_FailAfter(n_ok=0))
+    with pytest.raises(sm.PlanningError):
+        controller.step(np.array([0.1, 0.1]))
+
+
+@pytest.mark.parametrize("x,error", [([0.1], sm.DimensionError),
+                                     ([np.nan, 0.0], sm.NonFiniteError),
+                                     ([[0.1, 0.2]], sm.DimensionError)])
+def test_bad_state_raises_before_any_solve(x, error) -> None:
+    factory = _FailAfter(n_ok=10)
+    controller = SafeMPC(_config(2), LinearModel(A, B), ConstantResidual(2, 1), _Backup(),
+                         solver=factory)
+    with pytest.raises(error, match="x"):
+        controller.step(np.array(x))
+    assert factory.calls == 0
+
+
+def test_update_model_changes_parameters_only(monkeypatch) -> None:
+    builds = []
+    original = ca.nlpsol
+    monkeypatch.setattr(ca, "nlpsol", lambda *a, **k: builds.append(1) or original(*a, **k))
+    model = ConstantResidual(2, 1, std=1e-6)
+    controller = SafeMPC(_config(2), LinearModel(A, B), model, _Backup())
+    n_built = len(builds)
+    x = np.array([0.2, 0.0])
+    for _ in range(5):
+        u = controller.step(x)
+        x_next = A @ x + B @ u
+        controller.update_model(x, u, x_next)
+        x = x_next
+    assert len(builds) == n_built
+    assert controller.n_builds == 1
+    assert len(model.added) == 5
+    z, y = model.added[0]
+    np.testing.assert_allclose(y, 0.0, atol=1e-12)  # the prior is exact here
+
+
+def test_mismatched_dimensions_raise() -> None:
+    with pytest.raises(sm.DimensionError):
+        SafeMPC(_config(2), LinearModel(np.eye(3), np.ones((3, 1))), ConstantResidual(3, 1),
+                _Backup())
+    with pytest.raises(sm.DimensionError):
+        SafeMPC(_config(2), LinearModel(A, B), ConstantResidual(3, 1), _Backup())
+
+
+def test_config_validation() -> None:
+    with pytest.raises(sm.ParameterError, match="horizon"):
+        _config(0)
+    with pytest.raises(sm.ParameterError, match="beta"):
+        _config(2, beta=-1.0)
+    with pytest.raises(sm.ParameterError, match="tracking"):
+        _config(2, tracking=None)
+    with pytest.raises(sm.ParameterError, match="objective"):
+        _config(2, objective="fastest")
+    with pytest.raises(sm.DimensionError, match="feedback_gains"):
+        _config(2, feedback_gains=np.ones((2, 2)))
