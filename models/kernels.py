@@ -351,7 +351,43 @@ def learn_hyperparameters(inputs: NDArray[np.float64], targets: NDArray[np.float
     tuple
         ``(lengthscales (d,), signal_variance, linear_variance, noise_variance)``.
     """
-    model, likelihood = gpytorch_model(inputs, targets, kernel, linear, noise_lower_bound)
+    best: tuple[float, tuple] | None = None
+    failures: list[str] = []
+    spread = np.std(inputs, axis=0)
+    lengthscales = np.where(spread > 0, spread, 1.0)
+    linear_init = 0.1 / max(float(np.mean(np.sum(inputs**2, axis=1))), 1e-12)
+    # The marginal likelihood of noise-dominated outputs has a second, over-fitting optimum
+    # (short lengthscales, small noise) that a small initial noise runs into; start from a
+    # few noise levels and keep the best optimum.
+    for noise in NOISE_INITIALISATIONS:
+        values = (lengthscales, 1.0, linear_init, max(noise, 10.0 * noise_lower_bound))
+        model, likelihood = gpytorch_model(inputs, targets, kernel, linear,
+                                           noise_lower_bound, values)
+        try:
+            final_loss = _maximise(model, likelihood, optimizer, n_iterations, learning_rate,
+                                   inputs.shape[0])
+        except (RuntimeError, ValueError) as error:  # NaN or not-PD covariance on the way
+            failures.append(f"noise init {noise}: {error}")
+            continue
+        found = _read(model, likelihood, linear)
+        if not (np.isfinite(final_loss) and all(np.all(np.isfinite(v)) for v in found)):
+            failures.append(f"noise init {noise}: non-finite result")
+        elif best is None or final_loss < best[0]:
+            best = (final_loss, found)
+    if best is None:
+        raise ParameterError("every marginal-likelihood fit failed (try a smaller "
+                             "learning_rate or optimizer='adam'): " + "; ".join(failures))
+    return best[1]
+
+
+#: Initial noise variances (standardised scale) of the restarts of
+#: :func:`learn_hyperparameters`.
+NOISE_INITIALISATIONS = (0.01, 0.1, 0.5)
+
+
+def _maximise(model: "_ExactGP", likelihood: gpytorch.likelihoods.GaussianLikelihood,
+              optimizer: str, n_iterations: int, learning_rate: float, n_points: int) -> float:
+    """Run the optimiser on the negative exact marginal log likelihood; its final value."""
     model.train()
     likelihood.train()
     mll = gpytorch.mlls.ExactMarginalLogLikelihood(likelihood, model)
@@ -360,7 +396,7 @@ def learn_hyperparameters(inputs: NDArray[np.float64], targets: NDArray[np.float
     def loss() -> torch.Tensor:
         return -mll(model(x), y)
 
-    with _torch_threads(1 if inputs.shape[0] <= _SMALL else torch.get_num_threads()), \
+    with _torch_threads(1 if n_points <= _SMALL else torch.get_num_threads()), \
             gpytorch.settings.max_cholesky_size(10**9), \
             gpytorch.settings.fast_computations(False, False, False):
         if optimizer == "adam":
@@ -381,6 +417,12 @@ def learn_hyperparameters(inputs: NDArray[np.float64], targets: NDArray[np.float
                 return value
 
             lbfgs.step(closure)
+        with torch.no_grad():
+            return float(loss())
+
+
+def _read(model: "_ExactGP", likelihood: gpytorch.likelihoods.GaussianLikelihood,
+          linear: bool) -> tuple[NDArray[np.float64], float, float, float]:
     covar = model.covar_module
     scaled = covar.kernels[0] if linear else covar
     with torch.no_grad():

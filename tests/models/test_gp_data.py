@@ -186,3 +186,22 @@ def test_residual_data_from_transitions() -> None:
     Z, Y = residual_data(X, U, X_next, prior)
     np.testing.assert_array_equal(Z, np.hstack([X, U]))
     np.testing.assert_allclose(Y, np.tile([0.5, -0.25], (5, 1)), atol=1e-14)
+
+
+def test_fit_does_not_explain_noise_with_short_lengthscales() -> None:
+    """Targets = linear function + white noise of std 0.01 (the pendulum's theta residual
+    looks like this). From a small initial noise the marginal likelihood has an
+    over-fitting optimum (short lengthscales, tiny noise); the fit must find the noise."""
+    rng = np.random.default_rng(0)
+    Z = rng.uniform(-1.0, 1.0, size=(200, 3))
+    signal = Z @ np.array([-0.002, -0.003, -0.018])
+    Y = np.column_stack([signal + 0.01 * rng.standard_normal(200),
+                         np.sin(2 * Z[:, 0]) + 0.01 * rng.standard_normal(200)])
+    gp = GPResidualModel("matern52", True, max_points=200).fit(Z, Y)
+    hyp = gp.hyperparameters_
+    noise_std = np.sqrt(hyp.noise_variance) * hyp.target_scale
+    assert 0.007 < noise_std[0] < 0.013, noise_std
+    Z_test = rng.uniform(-0.8, 0.8, size=(100, 3))
+    mean, _ = gp.predict(Z_test)
+    error = mean[:, 0] - Z_test @ np.array([-0.002, -0.003, -0.018])
+    assert np.mean(np.abs(error)) < 0.003, np.mean(np.abs(error))
