@@ -28,6 +28,7 @@ from models.dynamics import PriorModel
 from models.exceptions import DimensionError
 from models.residual import ResidualModel
 from safempc.controller import SafeMPC
+from safempc.predictor import call_inline
 
 __all__ = ["CautiousPredictor", "CautiousMPC"]
 
@@ -81,19 +82,25 @@ class CautiousPredictor:
         ----------
         x0 : (n_x, 1); k : (n_u, T); K : list of T gains (n_u, n_x); theta : (n_p, 1)
         """
+        centres, shapes, _ = self.rollout_with_std(x0, k, K, theta)
+        return centres, shapes
+
+    def rollout_with_std(self, x0, k, K, theta):
+        """As :meth:`rollout`, plus the model's std at ``(m_t, k_t)``, t = 0..T-1."""
         n_x = self.n_x
         mean, cov = x0, ca.DM.zeros(n_x, n_x)
-        centres, shapes = [], []
+        centres, shapes, stds = [], [], []
         for t in range(k.shape[1]):
             u = k[:, t]
-            mu, sigma, jac = self._residual(ca.vertcat(mean, u), theta)
+            mu, sigma, jac = call_inline(self._residual, ca.vertcat(mean, u), theta)
             A_h, B_h = self.prior.symbolic_jacobians(mean, u)
             G = (A_h + jac[:, :n_x]) + ca.mtimes(B_h + jac[:, n_x:], K[t])
             cov = ca.mtimes([G, cov, G.T]) + ca.diag(sigma ** 2) + self._noise
             mean = self.prior.symbolic(mean, u) + mu
             centres.append(mean)
             shapes.append(self.beta ** 2 * cov)
-        return centres, shapes
+            stds.append(sigma)
+        return centres, shapes, stds
 
     @lru_cache(maxsize=None)
     def rollout_function(self, horizon: int) -> ca.Function:

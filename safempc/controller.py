@@ -180,7 +180,7 @@ class SafeMPC:
             tail = np.asarray(self.backup(self.plan.centres[-1]), float).reshape(-1)
             x0 = problem.shift(warm.x, tail)
             lam_x = problem.shift(warm.lam_x, np.zeros(self.config.n_u))
-            lam_g = warm.lam_g
+            lam_g = problem.shift_constraint_multipliers(warm.lam_g)
         else:
             x0, lam_x, lam_g = self._initial_guess(state), None, None
         return self.solver.solve(x0, params, problem.lbx, problem.ubx, problem.lbg,

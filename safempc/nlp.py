@@ -21,7 +21,7 @@ from models.dynamics import PriorModel
 from models.residual import ResidualModel
 from safempc.config import SafeMPCConfig
 from safempc.objectives import TrajectorySymbols, build_objective
-from safempc.predictor import EllipsoidalPredictor
+from safempc.predictor import EllipsoidalPredictor, call_inline
 from safempc.tightening import TubeConstraints
 from solvers import NLPProblem
 
@@ -79,10 +79,8 @@ class SafeMPCProblem:
         gains = [K_stack[:, t * n_x:(t + 1) * n_x] for t in range(T)]
 
         # ---- safety trajectory
-        centres, shapes = predictor.rollout(x0, k, gains, theta)
+        centres, shapes, std = predictor.rollout_with_std(x0, k, gains, theta)
         residual = model.casadi_function()
-        points = [x0, *centres[:-1]]
-        std = [residual(ca.vertcat(points[t], k[:, t]), theta)[1] for t in range(T)]
 
         # ---- performance trajectory
         perf_states = perf_inputs = perf_std = None
@@ -95,7 +93,7 @@ class SafeMPCProblem:
                 u = perf_inputs[:, t]
                 if perf.feedback and 0 < t < T:
                     u = gains[t] @ (m - centres[t - 1]) + u
-                mean, sigma, _ = residual(ca.vertcat(m, u), theta)
+                mean, sigma, _ = call_inline(residual, ca.vertcat(m, u), theta)
                 perf_states.append(prior.symbolic(m, u) + mean)
                 perf_std.append(sigma)
                 applied.append(u)
@@ -113,6 +111,17 @@ class SafeMPCProblem:
         g = ca.vertcat(g_tube, *constraint_parts)
         self.lbg = np.concatenate([np.asarray(lbg_tube, float).ravel(), *lower_parts])
         self.ubg = np.concatenate([np.asarray(ubg_tube, float).ravel(), *upper_parts])
+        # Row blocks of g, in order: (rows per step, number of steps); a block of steps
+        # moves one step earlier when the plan is shifted.
+        tube = self.tube
+        n_state = 0 if tube.state is None else tube.state.n_rows
+        self._row_blocks = [
+            (n_state, (T - 1) if tube.terminal is not None else T),
+            (config.input_constraints.n_rows, T),
+            (0 if tube.terminal is None else tube.terminal.n_rows, 1),
+            (config.input_constraints.n_rows, len(constraint_parts)),
+        ]
+        assert sum(r * n for r, n in self._row_blocks) == self.lbg.shape[0]
 
         deviation = None
         if perf is not None:
@@ -165,6 +174,18 @@ class SafeMPCProblem:
                 perf_inputs = np.zeros((self.perf_horizon, self.n_u))
             parts.append(np.asarray(perf_inputs, float)[r:].reshape(-1))
         return np.concatenate(parts)
+
+    def shift_constraint_multipliers(self, lam_g: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Constraint multipliers shifted by one step (zeros for the new last step): the
+        warm start that matches :meth:`shift`."""
+        out, start = [], 0
+        for rows, steps in self._row_blocks:
+            block = np.asarray(lam_g[start:start + rows * steps]).reshape(steps, rows)
+            start += rows * steps
+            if steps > 1:
+                block = np.vstack([block[1:], np.zeros((1, rows))])
+            out.append(block.reshape(-1))
+        return np.concatenate(out)
 
     def shift(self, w: NDArray[np.float64], tail: NDArray[np.float64]) -> NDArray[np.float64]:
         """The decision vector shifted by one step, ``tail`` (n_u,) appended to both

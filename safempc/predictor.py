@@ -66,6 +66,19 @@ def remainder_half_widths(radius: Expr, sigma: Expr, curvature: Expr, std_lipsch
     return 0.5 * curvature * radius ** 2 + beta * (sigma + std_lipschitz * radius)
 
 
+def call_inline(function: ca.Function, *args: Expr) -> list[Expr]:
+    """Evaluate ``function`` with its graph inlined into symbolic arguments.
+
+    An MX call node is differentiated through derivative functions generated per call,
+    which made the exact Hessian of the SafeMPC Lagrangian ~3x slower than differentiating
+    the inlined expressions (measured: 5.3 ms against 1.6 ms for five GP stages at 150
+    points). Numeric arguments are evaluated directly.
+    """
+    if all(_is_numeric(arg) for arg in args):
+        return function(*args) if function.n_out() > 1 else [function(*args)]
+    return function.call(list(args), True, False)
+
+
 def _is_numeric(value: object) -> bool:
     return not isinstance(value, (ca.SX, ca.MX))
 
@@ -219,12 +232,15 @@ class EllipsoidalPredictor:
         Q1 : shape (n_x, n_x)
             CasADi expressions (DM for numeric input).
         """
+        return self._from_point(x, u, theta)[:2]
+
+    def _from_point(self, x: Expr, u: Expr, theta: Expr) -> tuple[Expr, Expr, Expr]:
         x = _column(x, "x", self.n_x)
         u = _column(u, "u", self.n_u)
         theta = _column(theta, "theta", self.n_parameters)
-        h, _, _ = self._h(x, u)
-        mean, std, _ = self._residual(ca.vertcat(x, u), theta)
-        return h + mean, self._add_noise(box_to_ellipsoid_shape(self._beta * std))
+        h, _, _ = call_inline(self._h, x, u)
+        mean, std, _ = call_inline(self._residual, ca.vertcat(x, u), theta)
+        return h + mean, self._add_noise(box_to_ellipsoid_shape(self._beta * std)), std
 
     def one_step(self, p: Expr, Q: Expr, K: Expr, k: Expr, theta: Expr) -> tuple[Expr, Expr]:
         """``R+`` from ``R = E(p, Q)`` under ``u = K (x - p) + k``.
@@ -243,6 +259,10 @@ class EllipsoidalPredictor:
         p_next : shape (n_x, 1)
         Q_next : shape (n_x, n_x)
         """
+        return self._step(p, Q, K, k, theta)[:2]
+
+    def _step(self, p: Expr, Q: Expr, K: Expr, k: Expr, theta: Expr
+              ) -> tuple[Expr, Expr, Expr]:
         p = _column(p, "p", self.n_x)
         Q = _matrix(Q, "Q", self.n_x, self.n_x)
         if _is_numeric(Q):
@@ -251,8 +271,8 @@ class EllipsoidalPredictor:
         k = _column(k, "k", self.n_u)
         theta = _column(theta, "theta", self.n_parameters)
         n_x = self.n_x
-        h, A_h, B_h = self._h(p, k)
-        mean, std, jac = self._residual(ca.vertcat(p, k), theta)
+        h, A_h, B_h = call_inline(self._h, p, k)
+        mean, std, jac = call_inline(self._residual, ca.vertcat(p, k), theta)
         p_next = h + mean
         G = (A_h + jac[:, :n_x]) + ca.mtimes(B_h + jac[:, n_x:], K)
         linear = ca.mtimes(ca.mtimes(G, Q), ca.transpose(G))
@@ -262,7 +282,7 @@ class EllipsoidalPredictor:
         d = remainder_half_widths(radius, std, self._curvature, self._std_lipschitz,
                                   self._beta)
         Q_next = minkowski_shape(linear, box_to_ellipsoid_shape(d))
-        return p_next, self._add_noise(Q_next)
+        return p_next, self._add_noise(Q_next), std
 
     def rollout(self, x0: Expr, k: Expr, K: Sequence[Expr],
                 theta: Expr) -> tuple[list[Expr], list[Expr]]:
@@ -282,6 +302,20 @@ class EllipsoidalPredictor:
         centres : list of T expressions, shape (n_x, 1)
         shapes : list of T expressions, shape (n_x, n_x)
         """
+        centres, shapes, _ = self.rollout_with_std(x0, k, K, theta)
+        return centres, shapes
+
+    def rollout_with_std(self, x0: Expr, k: Expr, K: Sequence[Expr], theta: Expr
+                         ) -> tuple[list[Expr], list[Expr], list[Expr]]:
+        """As :meth:`rollout`, plus the model's std at the linearisation points.
+
+        Returns
+        -------
+        centres, shapes : as :meth:`rollout`
+        std : list of T expressions, shape (n_x, 1)
+            ``sigma(p_t, k_t)`` for t = 0..T-1 (``p_0 = x0``), the very expressions the
+            tube uses (objectives built on them add no second evaluation of the model).
+        """
         if not isinstance(k, (ca.SX, ca.MX, ca.DM)):
             k = ca.DM(as_matrix(k, "k", self.n_u))
         if k.shape[0] != self.n_u or k.shape[1] < 1:
@@ -290,13 +324,14 @@ class EllipsoidalPredictor:
         horizon = k.shape[1]
         if len(K) != horizon:
             raise DimensionError(f"K must hold T = {horizon} gains, got {len(K)}")
-        p, Q = self.one_step_from_point(x0, k[:, 0], theta)
-        centres, shapes = [p], [Q]
+        p, Q, std = self._from_point(x0, k[:, 0], theta)
+        centres, shapes, stds = [p], [Q], [std]
         for t in range(1, horizon):
-            p, Q = self.one_step(p, Q, K[t], k[:, t], theta)
+            p, Q, std = self._step(p, Q, K[t], k[:, t], theta)
             centres.append(p)
             shapes.append(Q)
-        return centres, shapes
+            stds.append(std)
+        return centres, shapes, stds
 
     def rollout_function(self, horizon: int) -> ca.Function:
         """A cached CasADi function of the tube over ``horizon`` steps.
