@@ -24,7 +24,7 @@ __all__ = ["PerformanceTrajectory", "TrackingCost", "SafeMPCConfig", "Objective"
 #: scalar to MINIMISE.
 Objective = Union[str, Callable[..., object]]
 
-OBJECTIVES = ("exploration", "exploration_performance", "tracking")
+OBJECTIVES = ("exploration", "initial_std", "exploration_performance", "tracking")
 
 
 @dataclass(frozen=True)
@@ -128,7 +128,8 @@ class SafeMPCConfig:
         gain of the prior model with the backup's weights, the same at every step. They
         are NLP parameters, not decision variables.
     objective : str or callable, default "exploration"
-        "exploration" maximises the summed std along the safety trajectory (5.14);
+        "exploration" maximises the summed std along the safety trajectory;
+        "initial_std" maximises ``||sigma(x0, u0)||`` (5.14), for static exploration;
         "exploration_performance" the summed std along the performance trajectory minus
         its deviation penalty; "tracking" minimises :attr:`tracking`. A callable receives
         :class:`safempc.objectives.TrajectorySymbols` and returns a CasADi scalar to
@@ -142,10 +143,15 @@ class SafeMPCConfig:
         :mod:`safempc.eigen_bounds`); default: that module's default.
     noise_shape : array_like, shape (n_x, n_x), optional
         Ellipsoid bounding additive process noise at the confidence the user wants.
+    initial_state_set : Polytope, optional
+        Make the initial state a decision variable constrained to this set (static
+        exploration: the system can be reset to any state). Use
+        :meth:`safempc.SafeMPC.plan`; ``step`` needs a measured state and refuses.
     solver : IpoptOptions, optional
     margin_tolerance : float, default 1e-6
-        A returned plan counts as feasible only if every constraint margin, re-evaluated
-        numerically, is >= -margin_tolerance.
+        Every tube constraint of the NLP is tightened by this back-off, so that a solution
+        within the solver's tolerances still satisfies the exact constraints; a returned
+        plan counts as feasible only if every margin, re-evaluated numerically, is >= 0.
     strict : bool, default False
         Raise :class:`safempc.exceptions.PlanningError` instead of falling back.
     """
@@ -162,6 +168,7 @@ class SafeMPCConfig:
     performance: PerformanceTrajectory | None = None
     eigenvalue_bound: str | None = None
     noise_shape: NDArray[np.float64] | None = None
+    initial_state_set: Polytope | None = None
     solver: IpoptOptions = field(default_factory=IpoptOptions)
     margin_tolerance: float = 1e-6
     strict: bool = False
@@ -211,6 +218,12 @@ class SafeMPCConfig:
         if self.performance is not None and self.performance.shared_inputs > self.horizon:
             raise ParameterError(f"performance.shared_inputs ({self.performance.shared_inputs})"
                                  f" must not exceed the safety horizon ({self.horizon})")
+        if self.initial_state_set is not None:
+            if not isinstance(self.initial_state_set, Polytope):
+                raise ParameterError("initial_state_set must be a Polytope or None")
+            if self.initial_state_set.dim != n_x or not self.initial_state_set.bounded:
+                raise ParameterError("initial_state_set must be a bounded polytope of the "
+                                     "state dimension")
         if self.noise_shape is not None:
             object.__setattr__(self, "noise_shape",
                                as_matrix(self.noise_shape, "noise_shape", n_x, n_x))

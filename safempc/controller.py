@@ -8,7 +8,7 @@ import control
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from models._validation import as_vector
+from models._validation import as_array, as_vector
 from models.dynamics import PriorModel
 from models.exceptions import DimensionError, ParameterError
 from models.residual import ResidualModel
@@ -152,8 +152,11 @@ class SafeMPC:
             the last feasible plan; once that is used up (or before any plan), the backup.
             :attr:`info` records which.
         """
+        if self.problem.free_initial_state:
+            raise ParameterError("this configuration optimises the initial state "
+                                 "(initial_state_set); use plan() instead of step()")
         state = as_vector(x, "x", self.config.n_x)
-        result = self._solve(state)
+        result = self._solve(state, self._warm_guess())
         plan, reason = self._verify(state, result)
         if plan is not None:
             self.plan, self._plan_age, self._warm = plan, 0, result
@@ -164,6 +167,38 @@ class SafeMPC:
             raise PlanningError(f"no feasible plan at x = {state}: {reason}")
         return self._fallback(state, result, reason)
 
+    def plan_once(self, x: ArrayLike, guess: ArrayLike | None = None
+                  ) -> tuple[Plan | None, StepInfo]:
+        """Solve the problem once, without applying anything or touching the fallback.
+
+        Parameters
+        ----------
+        x : array_like, shape (n_x,)
+            The state; with ``initial_state_set`` in the configuration, the initial guess
+            of the optimised initial state.
+        guess : array_like, shape (T, n_u), optional
+            Initial guess of the feed-forward inputs; default the backup's inputs along
+            the prior's nominal trajectory from ``x``.
+
+        Returns
+        -------
+        plan : Plan or None
+            The verified plan (its ``x0`` is the chosen initial state), or None.
+        info : StepInfo
+            ``source`` is PLAN when a plan was found, else BACKUP (nothing was applied).
+        """
+        state = as_vector(x, "x", self.config.n_x)
+        if guess is None:
+            start = self._initial_guess(state)
+        else:
+            k = as_array(guess, "guess", shape=(self.config.horizon, self.config.n_u))
+            start = self.problem.join(k, None, state)
+        result = self._solve(state, (start, None, None))
+        plan, reason = self._verify(state, result)
+        source = InputSource.PLAN if plan is not None else InputSource.BACKUP
+        margin = plan.min_margin if plan is not None else np.nan
+        return plan, self._info(result, plan is not None, source, 0, margin, reason)
+
     # ---- internals ----------------------------------------------------------------
     def _make_predictor(self) -> EllipsoidalPredictor:
         config = self.config
@@ -172,17 +207,24 @@ class SafeMPC:
         return EllipsoidalPredictor(self.prior, self.model, config.lipschitz, config.beta,
                                     noise_shape=config.noise_shape, **options)
 
-    def _solve(self, state: NDArray[np.float64]) -> SolveResult:
+    def _warm_guess(self) -> tuple[NDArray[np.float64], NDArray[np.float64],
+                                   NDArray[np.float64]] | None:
+        """The last solution shifted by one step, with its multipliers, if there is one."""
+        warm, plan, problem = self._warm, self.plan, self.problem
+        if warm is None or plan is None:
+            return None
+        tail = np.asarray(self.backup(plan.centres[-1]), float).reshape(-1)
+        return (problem.shift(warm.x, tail),
+                problem.shift(warm.lam_x, np.zeros(self.config.n_u)),
+                problem.shift_constraint_multipliers(warm.lam_g))
+
+    def _solve(self, state: NDArray[np.float64],
+               start: tuple[NDArray[np.float64], NDArray[np.float64] | None,
+                            NDArray[np.float64] | None] | None) -> SolveResult:
         problem = self.problem
         params = problem.parameters(state, self._theta, self.gains, self._target)
-        warm = self._warm
-        if warm is not None and self.plan is not None:
-            tail = np.asarray(self.backup(self.plan.centres[-1]), float).reshape(-1)
-            x0 = problem.shift(warm.x, tail)
-            lam_x = problem.shift(warm.lam_x, np.zeros(self.config.n_u))
-            lam_g = problem.shift_constraint_multipliers(warm.lam_g)
-        else:
-            x0, lam_x, lam_g = self._initial_guess(state), None, None
+        x0, lam_x, lam_g = start if start is not None else (self._initial_guess(state),
+                                                            None, None)
         return self.solver.solve(x0, params, problem.lbx, problem.ubx, problem.lbg,
                                  problem.ubg, lam_x, lam_g)
 
@@ -197,7 +239,7 @@ class SafeMPC:
             inputs.append(u)
             x = self.prior(x, u)
         inputs = np.asarray(inputs)
-        return self.problem.join(inputs[:T], inputs[:H] if H else None)
+        return self.problem.join(inputs[:T], inputs[:H] if H else None, state)
 
     def _verify(self, state: NDArray[np.float64], result: SolveResult
                 ) -> tuple[Plan | None, str]:
@@ -206,6 +248,11 @@ class SafeMPC:
             return None, result.status
         solution = self.problem.split(result.x)
         k = solution.k
+        if solution.x0 is not None:
+            state = solution.x0
+            inside = self.config.initial_state_set.margins(state).min()
+            if inside < 0:
+                return None, f"initial state outside its set by {-inside:.3g}"
         K_stack = np.hstack(list(self.gains))
         centres, shapes = self._rollout(state, k.T, K_stack, self._theta)
         centres = np.asarray(centres).T                              # (T, n_x)
@@ -213,7 +260,7 @@ class SafeMPC:
         shapes = np.asarray(shapes).reshape(n_x, self.config.horizon, n_x).transpose(1, 0, 2)
         margins = self.problem.tube.margins(list(centres), list(shapes), k.T, list(self.gains))
         min_margin = float(margins["min"])
-        if not np.isfinite(min_margin) or min_margin < -self.config.margin_tolerance:
+        if not np.isfinite(min_margin) or min_margin < 0.0:
             return None, f"constraint margin {min_margin:.3g} after {result.status}"
         return Plan(x0=state.copy(), centres=centres, shapes=shapes, k=k, gains=self.gains,
                     min_margin=min_margin, perf_inputs=solution.perf_inputs), result.status

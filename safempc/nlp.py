@@ -38,10 +38,13 @@ class Solution:
         Safety feed-forward inputs.
     perf_inputs : ndarray, shape (H, n_u), or None
         All performance inputs (the first r equal ``k[:r]``).
+    x0 : ndarray, shape (n_x,), or None
+        The initial state, when it is a decision variable.
     """
 
     k: NDArray[np.float64]
     perf_inputs: NDArray[np.float64] | None
+    x0: NDArray[np.float64] | None = None
 
 
 class SafeMPCProblem:
@@ -68,6 +71,7 @@ class SafeMPCProblem:
         perf = config.performance
         self.perf_horizon = perf.horizon if perf is not None else 0
         self.n_free_perf = (perf.horizon - perf.shared_inputs) if perf is not None else 0
+        self.free_initial_state = config.initial_state_set is not None
 
         # ---- symbols
         k = ca.MX.sym("k", n_u, T)
@@ -104,10 +108,20 @@ class SafeMPCProblem:
                 lower_parts.append(np.zeros(U.n_rows))
                 upper_parts.append(np.full(U.n_rows, np.inf))
 
+        # ---- a free initial state must lie in its set
+        if self.free_initial_state:
+            X0 = config.initial_state_set
+            constraint_parts.append(ca.DM(X0.h) - ca.mtimes(ca.DM(X0.H), x0))
+            lower_parts.append(np.zeros(X0.n_rows))
+            upper_parts.append(np.full(X0.n_rows, np.inf))
+
         # ---- tube constraints (5.11c-e)
         self.tube = TubeConstraints(config.state_constraints, config.input_constraints,
                                     config.safe_set if terminal_set else None)
         g_tube, lbg_tube, ubg_tube = self.tube.symbolic(centres, shapes, k, gains)
+        # Back off from every tube constraint by the margin tolerance, so that a solution
+        # within Ipopt's tolerances still has non-negative exact margins (re-checked).
+        lbg_tube = np.asarray(lbg_tube, float) + config.margin_tolerance
         g = ca.vertcat(g_tube, *constraint_parts)
         self.lbg = np.concatenate([np.asarray(lbg_tube, float).ravel(), *lower_parts])
         self.ubg = np.concatenate([np.asarray(ubg_tube, float).ravel(), *upper_parts])
@@ -119,7 +133,8 @@ class SafeMPCProblem:
             (n_state, (T - 1) if tube.terminal is not None else T),
             (config.input_constraints.n_rows, T),
             (0 if tube.terminal is None else tube.terminal.n_rows, 1),
-            (config.input_constraints.n_rows, len(constraint_parts)),
+            (config.input_constraints.n_rows, self.n_free_perf),
+            (config.initial_state_set.n_rows if self.free_initial_state else 0, 1),
         ]
         assert sum(r * n for r, n in self._row_blocks) == self.lbg.shape[0]
 
@@ -133,46 +148,61 @@ class SafeMPCProblem:
             target=target, tracking=config.tracking, deviation_weight=deviation)
         f = build_objective(config, self.symbols)
 
-        w = ca.vertcat(ca.vec(k), ca.vec(v))
-        p = ca.vertcat(x0, theta, ca.vec(K_stack), target)
+        if self.free_initial_state:
+            w = ca.vertcat(ca.vec(k), ca.vec(v), x0)
+            p = ca.vertcat(theta, ca.vec(K_stack), target)
+        else:
+            w = ca.vertcat(ca.vec(k), ca.vec(v))
+            p = ca.vertcat(x0, theta, ca.vec(K_stack), target)
         self.nlp = NLPProblem(x=w, p=p, f=f, g=g)
 
-        # ---- bounds on w: the bounding box of U (implied by u(R) in U, so exact-safe).
+        # ---- bounds on w: the bounding box of U (implied by u(R) in U, so exact-safe),
+        # and that of the initial-state set.
         low, high = config.input_constraints.bounding_box()
-        n_w = T + self.n_free_perf
-        self.lbx = np.tile(low, n_w)
-        self.ubx = np.tile(high, n_w)
+        n_inputs = T + self.n_free_perf
+        self.lbx, self.ubx = np.tile(low, n_inputs), np.tile(high, n_inputs)
+        if self.free_initial_state:
+            x_low, x_high = config.initial_state_set.bounding_box()
+            self.lbx = np.concatenate([self.lbx, x_low])
+            self.ubx = np.concatenate([self.ubx, x_high])
 
     # ---- numbers in and out ----------------------------------------------------------
     def parameters(self, x0: NDArray[np.float64], theta: NDArray[np.float64],
                    gains: NDArray[np.float64], target: NDArray[np.float64]
                    ) -> NDArray[np.float64]:
         """The parameter vector for state ``x0`` (n_x,), model parameters ``theta``,
-        gains (T, n_u, n_x) and tracking target (n_x,)."""
+        gains (T, n_u, n_x) and tracking target (n_x,). With a free initial state,
+        ``x0`` is not a parameter and is ignored."""
         K_stack = np.hstack(list(gains))  # (n_u, n_x * T)
-        return np.concatenate([x0, theta, K_stack.ravel(order="F"), target])
+        parts = [theta, K_stack.ravel(order="F"), target]
+        return np.concatenate(parts if self.free_initial_state else [x0, *parts])
 
     def split(self, w: NDArray[np.float64]) -> Solution:
         """Split a decision vector into safety and performance inputs."""
         n_u, T = self.n_u, self.horizon
-        k = np.asarray(w[:n_u * T]).reshape(T, n_u)
+        w = np.asarray(w, dtype=float)
+        k = w[:n_u * T].reshape(T, n_u)
+        end = n_u * (T + self.n_free_perf)
         perf = None
         if self.config.performance is not None:
             r = self.config.performance.shared_inputs
-            free = np.asarray(w[n_u * T:]).reshape(self.n_free_perf, n_u)
-            perf = np.vstack([k[:r], free])
-        return Solution(k=k, perf_inputs=perf)
+            perf = np.vstack([k[:r], w[n_u * T:end].reshape(self.n_free_perf, n_u)])
+        x0 = w[end:end + self.n_x].copy() if self.free_initial_state else None
+        return Solution(k=k, perf_inputs=perf, x0=x0)
 
-    def join(self, k: NDArray[np.float64], perf_inputs: NDArray[np.float64] | None = None
-             ) -> NDArray[np.float64]:
-        """The decision vector of safety inputs ``k`` (T, n_u) and performance inputs
-        (H, n_u) (the shared first r rows of ``perf_inputs`` are ignored)."""
+    def join(self, k: NDArray[np.float64], perf_inputs: NDArray[np.float64] | None = None,
+             x0: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+        """The decision vector of safety inputs ``k`` (T, n_u), performance inputs
+        (H, n_u) (the shared first r rows of ``perf_inputs`` are ignored) and, with a
+        free initial state, ``x0`` (n_x,) (default: zeros)."""
         parts = [np.asarray(k, float).reshape(-1)]
         if self.config.performance is not None:
             r = self.config.performance.shared_inputs
             if perf_inputs is None:
                 perf_inputs = np.zeros((self.perf_horizon, self.n_u))
             parts.append(np.asarray(perf_inputs, float)[r:].reshape(-1))
+        if self.free_initial_state:
+            parts.append(np.zeros(self.n_x) if x0 is None else np.asarray(x0, float))
         return np.concatenate(parts)
 
     def shift_constraint_multipliers(self, lam_g: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -193,5 +223,5 @@ class SafeMPCProblem:
         sol = self.split(w)
         k = np.vstack([sol.k[1:], tail[None]])
         perf = None if sol.perf_inputs is None else np.vstack([sol.perf_inputs[1:], tail[None]])
-        return self.join(k, perf)
+        return self.join(k, perf, sol.x0)
 

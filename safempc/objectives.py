@@ -15,8 +15,8 @@ import casadi as ca
 from models.exceptions import ParameterError
 from safempc.config import SafeMPCConfig, TrackingCost
 
-__all__ = ["TrajectorySymbols", "build_objective", "exploration", "exploration_performance",
-           "tracking"]
+__all__ = ["TrajectorySymbols", "build_objective", "exploration", "initial_std",
+           "exploration_performance", "tracking"]
 
 
 @dataclass(frozen=True)
@@ -71,6 +71,15 @@ def exploration(s: TrajectorySymbols) -> ca.MX:
     return -ca.sum1(ca.vertcat(*s.std))
 
 
+def initial_std(s: TrajectorySymbols) -> ca.MX:
+    """Minus ``||sigma(x0, u0)||_2`` (5.14): the most informative first sample."""
+    return -ca.sqrt(ca.sumsqr(s.std[0]) + _EPS_NORM)
+
+
+#: Added under the square root of the std norm (smooth where the std vanishes).
+_EPS_NORM = 1e-16
+
+
 def exploration_performance(s: TrajectorySymbols) -> ca.MX:
     """Minus the summed std along the performance trajectory, plus the penalty
     ``sum_t (m_t - p_t)^T Q_perf (m_t - p_t)`` for the steps both trajectories have."""
@@ -106,6 +115,7 @@ def tracking(s: TrajectorySymbols) -> ca.MX:
 
 _BY_NAME: dict[str, Callable[[TrajectorySymbols], ca.MX]] = {
     "exploration": exploration,
+    "initial_std": initial_std,
     "exploration_performance": exploration_performance,
     "tracking": tracking,
 }
