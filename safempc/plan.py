@@ -63,6 +63,9 @@ class InputSource(str, Enum):
     SHIFTED = "shifted"       #: step i >= 1 of the last feasible plan
     BACKUP = "backup"         #: the backup controller
 
+    def __str__(self) -> str:
+        return self.value
+
 
 @dataclass(frozen=True)
 class StepInfo:

@@ -1,0 +1,177 @@
+"""Closed-loop setups shared by the closed-loop tests and the controller benchmark.
+
+A setup is the recipe of :mod:`safempc.demo`: GP hyperparameters fitted ONCE on random
+transitions of the region the tubes can reach and then fixed, initial data from the backup
+near the origin, Lipschitz constants from :meth:`GPResidualModel.estimate_lipschitz` on that
+region (a sampled estimate with a safety factor), and a :class:`SafeMPC` on the plant's safe
+set, input box and state constraints.
+
+The expensive parts (the hyperparameter fit and the Lipschitz estimate) are cached per
+plant and seed with :func:`functools.lru_cache`; every call returns a FRESH GP and
+controller, since both are mutated by a closed-loop run.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from models.cartpole import CartPole
+from models.gp import GPHyperparameters, GPResidualModel, residual_data
+from models.pendulum import InvertedPendulum
+from models.plant import Plant
+from models.residual import LipschitzConstants
+from safempc.backup import LQRBackup
+from safempc.config import SafeMPCConfig, TrackingCost
+from safempc.controller import SafeMPC
+
+__all__ = ["Setup", "pendulum_setup", "cartpole_setup", "PENDULUM_REGION", "CARTPOLE_REGION",
+           "CARTPOLE_TARGET"]
+
+#: Half-widths of the box of ``z = (theta, theta', u)`` on which the pendulum's
+#: hyperparameters and Lipschitz constants are fitted (as in :mod:`safempc.demo`).
+PENDULUM_REGION = np.array([0.6, 2.5, 1.0])
+#: Half-widths of the box of ``z = (x, x', theta, theta', u)`` for the cart-pole.
+CARTPOLE_REGION = np.array([3.0, 2.0, 0.5, 2.5, 4.0])
+#: The cart-pole's tracking target: the cart at x = 2.5 m, beyond the safe set's
+#: x <= 0.92 * 2.6 = 2.39 m and close to the state constraint x <= 3 m.
+CARTPOLE_TARGET = np.array([2.5, 0.0, 0.0, 0.0])
+#: The cart-pole GP ignores the cart position (the dynamics do not depend on it).
+CARTPOLE_INPUT_MAP = np.eye(5)[1:]
+
+_N_HYPER = 200
+_N_INITIAL = 25
+#: Half-widths of the box of initial states (inside the safe sets) from which the 25
+#: initial backup transitions start.
+_INITIAL_HALF_WIDTHS = {"pendulum": np.array([0.1, 0.3]),
+                        "cartpole": np.array([0.3, 0.3, 0.05, 0.2])}
+
+
+@dataclass
+class Setup:
+    """Everything a closed-loop run needs.
+
+    Attributes
+    ----------
+    plant : Plant
+        The true plant (with its default process noise when stepped with an rng).
+    backup : LQRBackup
+    gp : GPResidualModel
+        The residual model, fitted on the initial data, hyperparameters fixed.
+    config : SafeMPCConfig
+    controller : SafeMPC
+    rng : numpy.random.Generator
+        The run's generator (process noise), already advanced past the setup's draws.
+    """
+
+    plant: Plant
+    backup: LQRBackup
+    gp: GPResidualModel
+    config: SafeMPCConfig
+    controller: SafeMPC
+    rng: np.random.Generator
+
+
+def _random_transitions(plant: Plant, region: NDArray[np.float64], n: int,
+                        rng: np.random.Generator) -> tuple[NDArray[np.float64],
+                                                           NDArray[np.float64]]:
+    Z = rng.uniform(-region, region, size=(n, region.size))
+    X, U = Z[:, :plant.n_x], Z[:, plant.n_x:]
+    return residual_data(X, U, plant.step(X, U, rng), plant.prior())
+
+
+@functools.lru_cache(maxsize=None)
+def _hyperparameters(name: str) -> GPHyperparameters:
+    """The hyperparameters of plant ``name``, fitted once on 200 noisy random transitions
+    (seed 1234, independent of the run seeds)."""
+    plant, region, input_map = _PLANTS[name]()
+    rng = np.random.default_rng(1234)
+    Z, Y = _random_transitions(plant, region, _N_HYPER, rng)
+    gp = GPResidualModel(max_points=_N_HYPER, input_map=input_map).fit(Z, Y)
+    return gp.hyperparameters_
+
+
+@functools.lru_cache(maxsize=None)
+def _initial(name: str, seed: int) -> tuple[NDArray[np.float64], NDArray[np.float64],
+                                            LipschitzConstants, int]:
+    """Initial data (25 backup transitions from small states), the Lipschitz estimate of
+    the GP fitted on it, and the state of the seed's generator afterwards (as a seed)."""
+    plant, region, input_map = _PLANTS[name]()
+    rng = np.random.default_rng(seed)
+    backup = LQRBackup.for_plant(plant)
+    small = _INITIAL_HALF_WIDTHS[name]
+    states = rng.uniform(-small, small, size=(_N_INITIAL, plant.n_x))
+    inputs = backup(states)
+    Z, Y = residual_data(states, inputs, plant.step(states, inputs, rng), plant.prior())
+    gp = GPResidualModel(hyperparameters=_hyperparameters(name), input_map=input_map).fit(Z, Y)
+    lipschitz = gp.estimate_lipschitz(-region, region, n_samples=500, safety_factor=2.0,
+                                      rng=rng)
+    return Z, Y, lipschitz, int(rng.integers(2**31))
+
+
+def _pendulum() -> tuple[Plant, NDArray[np.float64], None]:
+    return InvertedPendulum(), PENDULUM_REGION, None
+
+
+def _cartpole() -> tuple[Plant, NDArray[np.float64], NDArray[np.float64]]:
+    return CartPole(), CARTPOLE_REGION, CARTPOLE_INPUT_MAP
+
+
+_PLANTS = {"pendulum": _pendulum, "cartpole": _cartpole}
+
+
+def _make(name: str, horizon: int, seed: int, max_points: int,
+          **settings: Any) -> Setup:
+    plant, _, input_map = _PLANTS[name]()
+    Z, Y, lipschitz, run_seed = _initial(name, seed)
+    gp = GPResidualModel(hyperparameters=_hyperparameters(name), input_map=input_map,
+                         max_points=max_points).fit(Z, Y)
+    backup = LQRBackup.for_plant(plant)
+    config = SafeMPCConfig.for_plant(plant, horizon=horizon, lipschitz=lipschitz, **settings)
+    controller = SafeMPC(config, plant.prior(), gp, backup)
+    return Setup(plant=plant, backup=backup, gp=gp, config=config, controller=controller,
+                 rng=np.random.default_rng(run_seed))
+
+
+def pendulum_setup(horizon: int, seed: int = 0, max_points: int = 150,
+                   **settings: Any) -> Setup:
+    """The pendulum of :mod:`safempc.demo`: dynamic exploration by default.
+
+    Parameters
+    ----------
+    horizon : int
+        Safety horizon T.
+    seed : int, default 0
+        Seed of the initial data, the Lipschitz samples and the run's process noise.
+    max_points : int, default 150
+        GP capacity (slots in the NLP's parameter vector).
+    **settings
+        Further :class:`SafeMPCConfig` fields; default ``objective="exploration"``.
+    """
+    settings.setdefault("objective", "exploration")
+    return _make("pendulum", horizon, seed, max_points, **settings)
+
+
+def cartpole_setup(horizon: int, seed: int = 0, max_points: int = 150,
+                   **settings: Any) -> Setup:
+    """The cart-pole tracking ``CARTPOLE_TARGET`` (the cart towards x = 2.5 m) under its
+    state constraints, by default.
+
+    Parameters
+    ----------
+    horizon : int
+    seed : int, default 0
+    max_points : int, default 150
+    **settings
+        Further :class:`SafeMPCConfig` fields; default a tracking objective with weights
+        ``diag(1, 0.1, 1, 0.1)`` on the state and 0.1 on the input.
+    """
+    if "objective" not in settings:
+        settings["objective"] = "tracking"
+        settings["tracking"] = TrackingCost(np.diag([1.0, 0.1, 1.0, 0.1]), np.array([[0.1]]),
+                                            target=CARTPOLE_TARGET)
+    return _make("cartpole", horizon, seed, max_points, **settings)
