@@ -96,6 +96,11 @@ class PriorModel(ABC):
         _, A, B = self._function(xv, uv)
         return np.asarray(A), np.asarray(B)
 
+    def casadi_function(self) -> ca.Function:
+        """``(x (n_x,1), u (n_u,1)) -> (x_next (n_x,1), A (n_x,n_x), B (n_x,n_u))``, an SX
+        function of ``h`` and its Jacobians (the same object on every call)."""
+        return self._function
+
     def symbolic_jacobians(self, x: Symbolic, u: Symbolic) -> tuple[Symbolic, Symbolic]:
         """Jacobians ``(A, B)`` as CasADi expressions at symbolic ``(x, u)``."""
         _, A, B = self._function(x, u)

@@ -28,7 +28,7 @@ from models.dynamics import PriorModel
 from models.exceptions import DimensionError
 from models.residual import ResidualModel
 from safempc.controller import SafeMPC
-from safempc.predictor import call_inline
+from safempc.predictor import call_inline, rollout_function
 
 __all__ = ["CautiousPredictor", "CautiousMPC"]
 
@@ -55,6 +55,7 @@ class CautiousPredictor:
         self.model = model
         self.beta = check_positive(beta, "beta")
         self._residual = model.casadi_function()
+        self._h = prior.casadi_function()
         n_x = prior.n_x
         self._noise = ca.DM.zeros(n_x, n_x) if noise_covariance is None else ca.DM(
             check_symmetric_psd(as_matrix(noise_covariance, "noise_covariance", n_x, n_x),
@@ -93,10 +94,10 @@ class CautiousPredictor:
         for t in range(k.shape[1]):
             u = k[:, t]
             mu, sigma, jac = call_inline(self._residual, ca.vertcat(mean, u), theta)
-            A_h, B_h = self.prior.symbolic_jacobians(mean, u)
+            h, A_h, B_h = call_inline(self._h, mean, u)
             G = (A_h + jac[:, :n_x]) + ca.mtimes(B_h + jac[:, n_x:], K[t])
             cov = ca.mtimes([G, cov, G.T]) + ca.diag(sigma ** 2) + self._noise
-            mean = self.prior.symbolic(mean, u) + mu
+            mean = h + mu
             centres.append(mean)
             shapes.append(self.beta ** 2 * cov)
             stds.append(sigma)
@@ -106,16 +107,7 @@ class CautiousPredictor:
     def rollout_function(self, horizon: int) -> ca.Function:
         """``(x0, k (n_u, T), K (n_u, n_x T), theta) -> (centres (n_x, T), shapes
         (n_x, n_x T))`` for numeric evaluation."""
-        n_x, n_u = self.n_x, self.n_u
-        x0 = ca.MX.sym("x0", n_x)
-        k = ca.MX.sym("k", n_u, horizon)
-        K = ca.MX.sym("K", n_u, n_x * horizon)
-        theta = ca.MX.sym("theta", self.n_parameters)
-        gains = [K[:, t * n_x:(t + 1) * n_x] for t in range(horizon)]
-        centres, shapes = self.rollout(x0, k, gains, theta)
-        return ca.Function("cautious_rollout", [x0, k, K, theta],
-                           [ca.horzcat(*centres), ca.horzcat(*shapes)],
-                           ["x0", "k", "K", "theta"], ["centres", "shapes"])
+        return rollout_function(self, horizon, f"cautious_rollout_{horizon}")
 
 
 class CautiousMPC(SafeMPC):

@@ -117,7 +117,7 @@ class SafeMPCProblem:
 
         # ---- tube constraints (5.11c-e)
         self.tube = TubeConstraints(config.state_constraints, config.input_constraints,
-                                    config.safe_set if terminal_set else None)
+                                    config.safe_set if terminal_set else None, n_x)
         g_tube, lbg_tube, ubg_tube = self.tube.symbolic(centres, shapes, k, gains)
         # Back off from every tube constraint by the margin tolerance, so that a solution
         # within Ipopt's tolerances still has non-negative exact margins (re-checked).

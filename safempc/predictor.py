@@ -19,7 +19,7 @@ with ``(+)`` the trace-optimal outer Minkowski sum. The pieces are module-level 
 
 from __future__ import annotations
 
-from typing import Sequence, Union
+from typing import Any, Sequence, Union
 
 import casadi as ca
 import numpy as np
@@ -77,6 +77,24 @@ def call_inline(function: ca.Function, *args: Expr) -> list[Expr]:
     if all(_is_numeric(arg) for arg in args):
         return function(*args) if function.n_out() > 1 else [function(*args)]
     return function.call(list(args), True, False)
+
+
+def rollout_function(predictor: Any, horizon: int, name: str) -> ca.Function:
+    """A CasADi function of ``predictor.rollout`` over ``horizon`` steps.
+
+    ``(x0 (n_x, 1), k (n_u, T), K (n_u, n_x T), theta (n_p, 1)) -> (centres (n_x, T),
+    shapes (n_x, n_x T))``, gains and shapes stacked horizontally. Works for any object
+    with ``n_x``, ``n_u``, ``n_parameters`` and ``rollout(x0, k, gains, theta)``.
+    """
+    n_x, n_u = predictor.n_x, predictor.n_u
+    x0 = ca.MX.sym("x0", n_x)
+    k = ca.MX.sym("k", n_u, horizon)
+    K = ca.MX.sym("K", n_u, n_x * horizon)
+    theta = ca.MX.sym("theta", predictor.n_parameters)
+    gains = [K[:, t * n_x:(t + 1) * n_x] for t in range(horizon)]
+    centres, shapes = predictor.rollout(x0, k, gains, theta)
+    return ca.Function(name, [x0, k, K, theta], [ca.hcat(centres), ca.hcat(shapes)],
+                       ["x0", "k", "K", "theta"], ["centres", "shapes"])
 
 
 def _is_numeric(value: object) -> bool:
@@ -174,10 +192,7 @@ class EllipsoidalPredictor:
         self._curvature = ca.DM(np.asarray(prior.gradient_lipschitz)
                                 + np.asarray(lipschitz.mean_gradient))
         self._std_lipschitz = ca.DM(np.asarray(lipschitz.std))
-        x = ca.SX.sym("x", n_x)
-        u = ca.SX.sym("u", n_u)
-        h = prior.symbolic(x, u)
-        self._h = ca.Function("prior", [x, u], [h, ca.jacobian(h, x), ca.jacobian(h, u)])
+        self._h = prior.casadi_function()
         self._rollouts: dict[int, ca.Function] = {}
 
     # properties ----------------------------------------------------------------------------
@@ -345,16 +360,7 @@ class EllipsoidalPredictor:
         if horizon < 1:
             raise ParameterError(f"horizon must be >= 1, got {horizon}")
         if horizon not in self._rollouts:
-            n_x, n_u = self.n_x, self.n_u
-            x0 = ca.MX.sym("x0", n_x)
-            k = ca.MX.sym("k", n_u, horizon)
-            K = ca.MX.sym("K", n_u, n_x * horizon)
-            theta = ca.MX.sym("theta", self.n_parameters)
-            gains = [K[:, t * n_x:(t + 1) * n_x] for t in range(horizon)]
-            centres, shapes = self.rollout(x0, k, gains, theta)
-            self._rollouts[horizon] = ca.Function(
-                f"tube_{horizon}", [x0, k, K, theta], [ca.hcat(centres), ca.hcat(shapes)],
-                ["x0", "k", "K", "theta"], ["centres", "shapes"])
+            self._rollouts[horizon] = rollout_function(self, horizon, f"tube_{horizon}")
         return self._rollouts[horizon]
 
     # numeric wrappers ------------------------------------------------------------------------

@@ -131,6 +131,8 @@ class TubeConstraints:
     terminal : Polytope or None
         The safe set; ``R_T`` must lie inside it. ``None`` drops the terminal constraint
         (the cautious baseline); then the state constraints also apply to ``R_T``.
+    state_dim : int, optional
+        The state dimension; needed only when ``state`` and ``terminal`` are both None.
 
     Notes
     -----
@@ -141,6 +143,7 @@ class TubeConstraints:
     state: Polytope | None
     inputs: Polytope
     terminal: Polytope | None
+    state_dim: int | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.inputs, Polytope):
@@ -149,18 +152,20 @@ class TubeConstraints:
             value = getattr(self, name)
             if value is not None and not isinstance(value, Polytope):
                 raise ParameterError(f"{name} must be a Polytope or None")
-        if self.state is None and self.terminal is None:
-            raise ParameterError("state and terminal cannot both be None: the state "
-                                 "dimension would be unknown")
-        if (self.state is not None and self.terminal is not None
-                and self.state.dim != self.terminal.dim):
-            raise DimensionError(f"state has dimension {self.state.dim}, terminal "
-                                 f"{self.terminal.dim}")
+        dims = {p.dim for p in (self.state, self.terminal) if p is not None}
+        if self.state_dim is not None:
+            dims.add(int(self.state_dim))
+        if not dims:
+            raise ParameterError("state_dim is needed when state and terminal are both None")
+        if len(dims) > 1:
+            raise DimensionError(f"state, terminal and state_dim disagree on the state "
+                                 f"dimension: {sorted(dims)}")
+        object.__setattr__(self, "state_dim", dims.pop())
 
     @property
     def n_x(self) -> int:
         """State dimension."""
-        return (self.terminal if self.terminal is not None else self.state).dim
+        return int(self.state_dim)
 
     def _state_steps(self, horizon: int) -> int:
         """Tube sets the state constraints apply to: R_1..R_{T-1}, and R_T without a
