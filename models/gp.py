@@ -255,6 +255,34 @@ class GPResidualModel:
         """``(z, theta) -> (mean (n_outputs,1), variance (n_outputs,1))``, for checks."""
         return self._export()[2]
 
+    def std_lipschitz_bound(self) -> NDArray[np.float64]:
+        """A guaranteed Lipschitz constant of the posterior std, per output, for ANY data.
+
+        The posterior std is ``sigma(z) = ||A^(1/2) phi(z)||`` with ``0 <= A <= I`` in the
+        kernel's feature space, so ``|sigma(z) - sigma(z')| <= d_k(z, z')``, the kernel
+        metric ``d_k^2 = k(z,z) + k(z',z') - 2 k(z,z')``. For ``s^2 rho(delta) + v z^T z'``,
+        Bochner's theorem gives ``1 - rho(delta) <= delta^T Lambda delta / 2`` with
+        ``Lambda = -Hess rho(0)`` (``diag(1/l^2)`` for RBF, ``5/3 diag(1/l^2)`` for
+        Matern-5/2), hence ``d_k <= sqrt(s^2 lambda_max(Lambda) + v) ||P|| ||z - z'||``.
+        Times the target scale; the exported std (smooth clamp plus eps) is no steeper.
+        Unlike :meth:`estimate_lipschitz` this is a bound, independent of the data and of
+        any region, and it is loose where the data make the std flat.
+
+        Returns
+        -------
+        ndarray, shape (n_outputs,)
+        """
+        self._require_fitted()
+        hyp = self.hyperparameters_
+        curvature = 1.0 if self.kernel == "rbf" else 5.0 / 3.0
+        map_norm = float(np.linalg.norm(self._map, 2))
+        bounds = np.empty(self.n_outputs)
+        for j in range(self.n_outputs):
+            lengthscales, signal, linear, _ = hyp.output(j)
+            rate = signal * curvature / float(np.min(lengthscales)) ** 2 + linear
+            bounds[j] = hyp.target_scale[j] * map_norm * np.sqrt(rate)
+        return bounds
+
     def estimate_lipschitz(self, lower: ArrayLike, upper: ArrayLike, n_samples: int = 1000,
                            safety_factor: float = 1.5,
                            rng: Optional[np.random.Generator] = None) -> LipschitzConstants:

@@ -205,3 +205,24 @@ def test_fit_does_not_explain_noise_with_short_lengthscales() -> None:
     mean, _ = gp.predict(Z_test)
     error = mean[:, 0] - Z_test @ np.array([-0.002, -0.003, -0.018])
     assert np.mean(np.abs(error)) < 0.003, np.mean(np.abs(error))
+
+
+@pytest.mark.parametrize("kernel,linear", [("rbf", False), ("matern52", True)])
+def test_std_lipschitz_bound_holds_on_random_pairs(kernel: str, linear: bool) -> None:
+    """The data-independent bound is >= every difference quotient of the exported std,
+    including pairs straddling training points (where the std is steepest), and it is
+    attained to within a factor 2.5 by some pair (measured: 0.58-0.67 of it)."""
+    rng = np.random.default_rng(3)
+    Z = rng.uniform(-1.0, 1.0, size=(30, 3))
+    Y = np.column_stack([np.sin(3 * Z[:, 0]), Z[:, 1] * Z[:, 2]]) \
+        + 0.01 * rng.standard_normal((30, 2))
+    gp = GPResidualModel(kernel, linear, n_iterations=30).fit(Z, Y)
+    bound = gp.std_lipschitz_bound()
+    a = np.vstack([rng.uniform(-2, 2, size=(3000, 3)), Z + 1e-3 * rng.standard_normal(Z.shape)])
+    b = a + rng.normal(scale=rng.choice([1e-3, 1e-2, 1e-1, 1.0], size=(a.shape[0], 1)),
+                       size=a.shape)
+    _, va = gp.predict(a)
+    _, vb = gp.predict(b)
+    quotient = np.abs(np.sqrt(va) - np.sqrt(vb)) / np.linalg.norm(a - b, axis=1)[:, None]
+    assert np.all(quotient <= bound * (1 + 1e-9))
+    assert np.all(quotient.max(axis=0) > 0.4 * bound)
