@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from typing import Callable, Protocol
 
 import control
@@ -225,8 +226,15 @@ class SafeMPC:
         params = problem.parameters(state, self._theta, self.gains, self._target)
         x0, lam_x, lam_g = start if start is not None else (self._initial_guess(state),
                                                             None, None)
-        return self.solver.solve(x0, params, problem.lbx, problem.ubx, problem.lbg,
-                                 problem.ubg, lam_x, lam_g)
+        begin = time.perf_counter()
+        try:
+            return self.solver.solve(x0, params, problem.lbx, problem.ubx, problem.lbg,
+                                     problem.ubg, lam_x, lam_g)
+        except Exception as error:  # noqa: BLE001 - a solver failure is a result
+            n_w, n_g = problem.nlp.n_x, problem.nlp.n_g
+            return SolveResult(False, f"solver raised {type(error).__name__}: {error}", 0,
+                               time.perf_counter() - begin, np.full(n_w, np.nan), np.nan,
+                               np.full(n_g, np.nan), np.zeros(n_w), np.zeros(n_g))
 
     def _initial_guess(self, state: NDArray[np.float64]) -> NDArray[np.float64]:
         """The backup's inputs along the prior's nominal trajectory."""

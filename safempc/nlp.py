@@ -112,7 +112,7 @@ class SafeMPCProblem:
         if self.free_initial_state:
             X0 = config.initial_state_set
             constraint_parts.append(ca.DM(X0.h) - ca.mtimes(ca.DM(X0.H), x0))
-            lower_parts.append(np.zeros(X0.n_rows))
+            lower_parts.append(np.full(X0.n_rows, config.margin_tolerance))
             upper_parts.append(np.full(X0.n_rows, np.inf))
 
         # ---- tube constraints (5.11c-e)

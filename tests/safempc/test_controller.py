@@ -202,3 +202,69 @@ def test_config_validation() -> None:
         _config(2, objective="fastest")
     with pytest.raises(sm.DimensionError, match="feedback_gains"):
         _config(2, feedback_gains=np.ones((2, 2)))
+
+
+def test_a_solver_that_raises_is_a_fallback_not_a_crash() -> None:
+    def raising(problem):
+        class Solver:
+            def solve(self, *args, **kwargs):
+                raise RuntimeError("licence expired")
+        return Solver()
+
+    backup = _Backup()
+    controller = SafeMPC(_config(2), LinearModel(A, B), ConstantResidual(2, 1), backup,
+                         solver=raising)
+    x = np.array([0.2, 0.1])
+    u = controller.step(x)
+    assert controller.info.source is InputSource.BACKUP
+    assert "licence expired" in controller.info.status
+    np.testing.assert_allclose(u, backup(x))
+
+
+def test_user_objective_receives_named_symbols() -> None:
+    """A callable objective: push the last centre's velocity towards 0.3; the solution
+    must do what the objective asks (known answer up to Ipopt's tolerance)."""
+    seen = {}
+
+    def objective(s: sm.TrajectorySymbols):
+        seen.update(n_centres=len(s.centres), n_std=len(s.std), k_shape=s.k.shape)
+        return (s.centres[-1][1] - 0.3) ** 2 + 1e-6 * ca.sumsqr(s.k)
+
+    controller = SafeMPC(_config(3, objective=objective, tracking=None), LinearModel(A, B),
+                         ConstantResidual(2, 1), _Backup())
+    controller.step(np.zeros(2))
+    assert seen == {"n_centres": 3, "n_std": 3, "k_shape": (1, 3)}
+    assert controller.info.feasible
+    assert controller.plan.centres[-1][1] == pytest.approx(0.3, abs=1e-4)
+
+
+def test_performance_trajectory_shares_its_first_input() -> None:
+    perf = sm.PerformanceTrajectory(horizon=6, shared_inputs=1)
+    tracking = sm.TrackingCost(np.diag([1.0, 0.1]), np.eye(1) * 0.1, target=[1.0, 0.0])
+    config = _config(2, objective="tracking", tracking=tracking, performance=perf)
+    controller = SafeMPC(config, LinearModel(A, B), ConstantResidual(2, 1), _Backup())
+    u = controller.step(np.zeros(2))
+    plan = controller.plan
+    assert plan.perf_inputs.shape == (6, 1)
+    np.testing.assert_allclose(plan.perf_inputs[0], plan.k[0])
+    np.testing.assert_allclose(u, plan.k[0])
+    assert not np.allclose(plan.perf_inputs[1], plan.k[1])  # the rest is its own
+
+
+def test_free_initial_state_stays_in_its_set() -> None:
+    """Static exploration: x0 is a decision variable in its box; maximising the first
+    input's distance from zero through a callable objective drives x0 to a corner
+    where the tube still fits."""
+    box = sm.Polytope.from_box([-0.5, -0.5], [0.5, 0.5])
+
+    def objective(s):
+        return -(s.x0[0] + s.x0[1])
+
+    config = _config(2, box=1.0, objective=objective, tracking=None, initial_state_set=box)
+    controller = SafeMPC(config, LinearModel(A, B), ConstantResidual(2, 1, 1e-3), _Backup())
+    with pytest.raises(sm.ParameterError, match="plan"):
+        controller.step(np.zeros(2))
+    plan, info = controller.plan_once(np.zeros(2))
+    assert plan is not None and info.feasible
+    assert np.all(box.margins(plan.x0) >= -1e-9)
+    np.testing.assert_allclose(plan.x0, [0.5, 0.5], atol=1e-5)
