@@ -15,7 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.exceptions import ParameterError
-from models.kernels import GPHyperparameters, kernel_columns, kernel_diagonal
+from models.kernels import GPHyperparameters, kernel_diagonal, kernel_matrix
 
 __all__ = ["greedy_max_variance"]
 
@@ -47,7 +47,11 @@ def greedy_max_variance(inputs: NDArray[np.float64], hyperparameters: GPHyperpar
     noise = hyperparameters.noise_variance
     variance = np.array([kernel_diagonal(kind, inputs, *hyperparameters.output(j)[1:3])
                          for j in range(n_out)])              # (n_out, N)
-    factors = np.zeros((n_out, count, n))                     # rows: pivoted Cholesky
+    # All kernel columns at once (exact differences), then a pivoted Cholesky sweep of
+    # K + s_n^2 I per output with columns in the last axis: factors[j, :, t] is column t.
+    kernels = np.stack([kernel_matrix(kind, inputs, inputs, *hyperparameters.output(j)[:3])
+                        for j in range(n_out)])              # (n_out, N, N)
+    factors = np.zeros((n_out, n, count))
     chosen = np.zeros(count, dtype=np.intp)
     available = np.ones(n, dtype=bool)
     for t in range(count):
@@ -55,8 +59,8 @@ def greedy_max_variance(inputs: NDArray[np.float64], hyperparameters: GPHyperpar
         pivot = int(np.argmax(score))
         chosen[t] = pivot
         available[pivot] = False
-        columns = kernel_columns(kind, inputs, inputs[pivot], hyperparameters)
-        columns -= np.einsum("jt,jtn->jn", factors[:, :t, pivot], factors[:, :t, :])
-        factors[:, t, :] = columns / np.sqrt(columns[:, pivot] + noise)[:, None]
-        variance -= factors[:, t, :] ** 2
+        columns = kernels[:, :, pivot] - np.matmul(factors[:, :, :t],
+                                                   factors[:, pivot, :t, None])[:, :, 0]
+        factors[:, :, t] = columns / np.sqrt(columns[:, pivot] + noise)[:, None]
+        variance -= factors[:, :, t] ** 2
     return chosen
