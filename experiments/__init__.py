@@ -1,0 +1,15 @@
+"""The safempc experiment runner (not an installed package).
+
+Run from the repository root as ``python -m experiments ...``; ``--help`` lists the
+sub-commands: ``static`` and ``dynamic`` exploration of the inverted pendulum, the episodic
+``cartpole`` comparison of SafeMPC and cautious MPC, ``sweep`` (a grid in parallel worker
+processes) and ``plot`` (redraw and overlay runs). The modules:
+
+- :mod:`experiments.config` -- frozen configurations, TOML and ``key=value`` overrides;
+- :mod:`experiments.results` -- run directories, atomic writes, checkpoints;
+- :mod:`experiments.learning` -- the per-seed GP setup shared by all experiments;
+- :mod:`experiments.runner` -- units, progress, in-process and parallel execution;
+- :mod:`experiments.static_exploration`, :mod:`experiments.dynamic_exploration`,
+  :mod:`experiments.cartpole_episodes` -- the experiments;
+- :mod:`experiments.plots`, :mod:`experiments.sweep`, :mod:`experiments.cli`.
+"""

@@ -1,0 +1,221 @@
+"""Episodic safe RL on the cart-pole: SafeMPC against the cautious-MPC baseline.
+
+Each episode starts near ``start`` (a small uniform spread) and lasts ``episode_length``
+steps; the task is a quadratic tracking cost towards ``target`` (close to the wall
+``x <= 3``, a state constraint). After every episode the GP gets the episode's
+transitions as one batch (``gp.add``, then ``controller.refresh_model_parameters()``); the
+episode itself runs with ``learn=False`` and starts from a reset controller (no plan, no
+warm start). The GP sees ``(x', theta, theta', u)``: the residual does not depend on the
+cart position.
+
+Controllers: SafeMPC for every safety horizon T and performance horizon H (0: none; the
+tracking cost is then on the safety centres) and ``sm.CautiousMPC`` for every cautious
+horizon. Units are (controller, horizons, seed); each checkpoints after every episode
+(the batches added so far, the generator state, the metrics), and a resumed unit replays
+the batches to rebuild the GP exactly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+import safempc as sm
+from experiments.config import CommonConfig, ConfigError
+from experiments.learning import initial_gp, lipschitz_from, prepare_setup, replay
+from experiments.results import RunDir, load_npz, restore_rng, rng_state
+from experiments.runner import Progress
+from experiments.units import unit_key
+
+__all__ = ["Config", "QUICK", "ITERATIONS_FIELD", "units", "prepare_seed", "run_unit",
+           "collect", "INPUT_MAP"]
+
+#: Keeps (x', theta, theta', u) of z = (x, x', theta, theta', u).
+INPUT_MAP = np.hstack([np.zeros((4, 1)), np.eye(4)])
+
+
+@dataclass(frozen=True)
+class Config(CommonConfig):
+    """Cart-pole episode settings (defaults: the full comparison).
+
+    Parameters
+    ----------
+    horizons : tuple of int, default (1, ..., 5)
+        SafeMPC safety horizons T.
+    perf_horizons : tuple of int, default (0, 5, 10, 15)
+        SafeMPC performance-trajectory horizons H (0: none).
+    cautious_horizons : tuple of int, default (5, 10, 15, 20)
+        Cautious-MPC horizons (empty: no baseline).
+    shared_inputs : int, default 1
+    episodes : int, default 8
+    episode_length : int, default 50
+    start, start_spread : tuple of float
+        Episode start ``(-1, 0, 0, 0)`` plus a uniform spread of these half-widths.
+    target : tuple of float, default (2.5, 0, 0, 0)
+    state_weight : tuple of float, default (1, 0.1, 0.5, 0.1)
+        Diagonal of Q (also the terminal weight).
+    input_weight : float, default 0.1
+        R.
+    feedback_gain_scale : float, default 1.0
+        The tube's feedback gains are this multiple of the LQR gain of the prior with the
+        backup's weights (1: the controller's default gains).
+    region : tuple of float
+        Half-widths of the box of ``(x, x', theta, theta', u)`` for the hyperparameter data
+        and the Lipschitz estimate.
+    initial_spread : tuple of float
+        Half-widths of the box of initial states of the backup data.
+    """
+
+    seeds: tuple[int, ...] = (0, 1, 2, 3, 4, 5)
+    perf_horizons: tuple[int, ...] = (0, 5, 10, 15)
+    cautious_horizons: tuple[int, ...] = (5, 10, 15, 20)
+    shared_inputs: int = 1
+    episodes: int = 8
+    episode_length: int = 50
+    start: tuple[float, ...] = (-1.0, 0.0, 0.0, 0.0)
+    start_spread: tuple[float, ...] = (0.05, 0.05, 0.02, 0.02)
+    target: tuple[float, ...] = (2.5, 0.0, 0.0, 0.0)
+    state_weight: tuple[float, ...] = (1.0, 0.1, 0.5, 0.1)
+    input_weight: float = 0.1
+    feedback_gain_scale: float = 1.0
+    region: tuple[float, ...] = (3.0, 1.7, 0.5, 1.5, 4.0)
+    initial_spread: tuple[float, ...] = (0.1, 0.1, 0.05, 0.1)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.episodes < 1 or self.episode_length < 1:
+            raise ConfigError("episodes and episode_length must be >= 1")
+        if min(self.perf_horizons, default=0) < 0 or not self.perf_horizons:
+            raise ConfigError("perf_horizons must be non-empty and >= 0 (0: none)")
+        if min(self.cautious_horizons, default=1) < 1:
+            raise ConfigError("cautious_horizons must be >= 1")
+        for name, size in (("start", 4), ("start_spread", 4), ("target", 4),
+                           ("state_weight", 4), ("region", 5), ("initial_spread", 4)):
+            if len(getattr(self, name)) != size:
+                raise ConfigError(f"{name} needs {size} entries")
+
+
+QUICK: dict[str, Any] = {"horizons": (1,), "perf_horizons": (0,), "cautious_horizons": (5,),
+                         "seeds": (0,), "episodes": 2, "episode_length": 10,
+                         "max_points": 60, "n_hyper": 60, "hyper_iterations": 30,
+                         "lipschitz_samples": 100}
+ITERATIONS_FIELD = "episodes"
+_STREAM = 3
+
+
+def units(config: Config) -> list[dict[str, Any]]:
+    """SafeMPC units (T, H, seed), then cautious units (horizon, seed)."""
+    safe = [{"key": unit_key("safempc", T=T, H=H, s=seed), "controller": "safempc",
+             "horizon": T, "perf_horizon": H, "seed": seed}
+            for T in config.horizons for H in config.perf_horizons for seed in config.seeds]
+    cautious = [{"key": unit_key("cautious", T=T, s=seed), "controller": "cautious",
+                 "horizon": T, "perf_horizon": 0, "seed": seed}
+                for T in config.cautious_horizons for seed in config.seeds]
+    return safe + cautious
+
+
+def prepare_seed(config: Config, seed: int) -> dict[str, np.ndarray]:
+    """Hyperparameters, initial data and Lipschitz constants of ``seed``."""
+    return prepare_setup(sm.CartPole(), seed, config, np.array(config.region),
+                         np.array(config.initial_spread), input_map=INPUT_MAP)
+
+
+def stage_cost(config: Config, states: np.ndarray, inputs: np.ndarray) -> float:
+    """``sum_t (x_t - x*)^T Q (x_t - x*) + u_t^T R u_t`` over the steps of an episode."""
+    error = states[:-1] - np.array(config.target)
+    return float(np.sum(error ** 2 * np.array(config.state_weight))
+                 + config.input_weight * np.sum(inputs ** 2))
+
+
+def make_controller(config: Config, unit: dict[str, Any], plant: sm.CartPole,
+                    gp: sm.GPResidualModel, lipschitz: sm.LipschitzConstants) -> sm.SafeMPC:
+    """The unit's SafeMPC or CautiousMPC."""
+    prior, backup = plant.prior(), sm.LQRBackup.for_plant(plant)
+    T, H = unit["horizon"], unit["perf_horizon"]
+    tracking = sm.TrackingCost(np.diag(config.state_weight), [[config.input_weight]],
+                               target=np.array(config.target))
+    performance = (sm.PerformanceTrajectory(H, shared_inputs=min(config.shared_inputs, H, T))
+                   if H > 0 else None)
+    gains = None
+    if config.feedback_gain_scale != 1.0:  # else the controller's default: the prior's LQR
+        A, B = prior.jacobians(np.zeros(plant.n_x), np.zeros(plant.n_u))
+        lqr = sm.LQRBackup(A, B, backup.Q, backup.R, plant.input_lower, plant.input_upper)
+        gains = config.feedback_gain_scale * np.asarray(lqr.gain)
+    mpc_config = sm.SafeMPCConfig.for_plant(plant, horizon=T, lipschitz=lipschitz,
+                                            beta=config.beta, objective="tracking",
+                                            tracking=tracking, performance=performance,
+                                            feedback_gains=gains)
+    kind = sm.SafeMPC if unit["controller"] == "safempc" else sm.CautiousMPC
+    return kind(mpc_config, prior, gp, backup)
+
+
+def run_unit(config: Config, unit: dict[str, Any], run: RunDir, progress: Progress) -> None:
+    """Run (or continue) the episodes of one unit and write its metrics."""
+    key, seed = unit["key"], unit["seed"]
+    plant = sm.CartPole()
+    prior = plant.prior()
+    setup = load_npz(run.setup_path(seed))
+    gp = initial_gp(setup, config, input_map=INPUT_MAP)
+    E, L = config.episodes, config.episode_length
+    m = {"cost": np.full(E, np.nan), "failure": np.zeros(E, bool),
+         "violating_steps": np.zeros(E, np.int64), "states": np.full((E, L + 1, 4), np.nan),
+         "inputs": np.full((E, L, 1), np.nan), "solve_times": np.full((E, L), np.nan),
+         "feasible": np.zeros((E, L), bool), "n_plan": np.zeros(E, np.int64),
+         "n_shifted": np.zeros(E, np.int64), "n_backup": np.zeros(E, np.int64)}
+    checkpoint = run.load_checkpoint(key)
+    if checkpoint is None:
+        start, rng = 0, np.random.default_rng([seed, unit["horizon"], unit["perf_horizon"],
+                                               int(unit["controller"] == "cautious"),
+                                               _STREAM])
+    else:
+        start, rng = int(checkpoint["completed"]), restore_rng(checkpoint["rng"])
+        m = {name: checkpoint[name].copy() for name in m}
+        replay(gp, [_batch(m["states"][e], m["inputs"][e], prior) for e in range(start)])
+    controller = make_controller(config, unit, plant, gp, lipschitz_from(setup))
+    progress.start(E, start, f"cartpole {key}")
+    for e in range(start, E):
+        controller.reset()
+        x0 = np.array(config.start) + rng.uniform(-1, 1, 4) * np.array(config.start_spread)
+        record = sm.simulate(plant, controller, x0, L, learn=False, rng=rng)
+        m["states"][e], m["inputs"][e] = record.states, record.inputs
+        m["cost"][e] = stage_cost(config, record.states, record.inputs)
+        m["failure"][e] = bool(record.state_violations.any())
+        m["violating_steps"][e] = int(record.state_violations.sum())
+        m["solve_times"][e], m["feasible"][e] = record.solve_times, record.feasible
+        for name in ("plan", "shifted", "backup"):
+            m[f"n_{name}"][e] = np.count_nonzero(record.sources == name)
+        gp.add(*_batch(record.states, record.inputs, prior))
+        controller.refresh_model_parameters()
+        run.save_checkpoint(key, {**m, "completed": e + 1, "rng": rng_state(rng)})
+        progress.tick(cost=m["cost"][e], failures=float(m["failure"][:e + 1].sum()))
+    run.save_unit(key, m)
+
+
+def _batch(states: np.ndarray, inputs: np.ndarray, prior: Any
+           ) -> tuple[np.ndarray, np.ndarray]:
+    return sm.residual_data(states[:-1], inputs, states[1:], prior)
+
+
+def collect(config: Config, run: RunDir) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Per-unit metrics as ``<key>/<name>`` arrays (controllers differ in structure) and
+    one summary row per unit."""
+    metrics: dict[str, np.ndarray] = {}
+    rows = []
+    for unit in units(config):
+        u = run.load_unit(unit["key"])
+        for name, value in u.items():
+            metrics[f"{unit['key']}/{name}"] = value
+        times = u["solve_times"].ravel() * 1e3
+        rows.append({"controller": unit["controller"], "horizon": unit["horizon"],
+                     "perf_horizon": unit["perf_horizon"], "seed": unit["seed"],
+                     "first_cost": float(u["cost"][0]), "final_cost": float(u["cost"][-1]),
+                     "mean_cost": float(u["cost"].mean()),
+                     "failed_episodes": int(u["failure"].sum()),
+                     "feasible_share": float(u["feasible"].mean()),
+                     "n_plan": int(u["n_plan"].sum()), "n_shifted": int(u["n_shifted"].sum()),
+                     "n_backup": int(u["n_backup"].sum()),
+                     "solve_ms_median": float(np.median(times)),
+                     "solve_ms_max": float(times.max())})
+    return metrics, {"rows": rows}

@@ -1,0 +1,143 @@
+"""Command line of the experiment runner: ``python -m experiments ...`` (from the repo root).
+
+Examples::
+
+    python -m experiments static --quick
+    python -m experiments dynamic --horizons 1,2,3 --iterations 100 --seed 1
+    python -m experiments cartpole --config my.toml --set episodes=4 --out results/
+    python -m experiments static --resume results/static-20261213-153000-1a2b3c
+    python -m experiments sweep static --horizons 1,2,3 --seeds 0,1 --grid beta=1.5,2 \\
+        --workers 2
+    python -m experiments plot results/static-... results/static-... --out results/cmp
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+from experiments import plots
+from experiments.config import ConfigError, parse_assignment, resolve
+from experiments.results import RunDir
+from experiments.runner import EXPERIMENTS, Interrupted, execute, experiment, start_run
+from experiments.sweep import format_table, run_sweep, start_sweep
+
+__all__ = ["main", "build_parser", "resolve_config"]
+
+#: Exit code of a run stopped by ``--stop-after`` (resumable with ``--resume``).
+EXIT_INTERRUPTED = 3
+
+
+def _config_options(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--config", metavar="FILE", help="TOML file with config values")
+    parser.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
+                        help="override one config value (repeatable); lists as 1,2,3")
+    parser.add_argument("--seed", type=int, help="a single seed (sets seeds)")
+    parser.add_argument("--seeds", help="comma-separated seeds")
+    parser.add_argument("--horizons", help="comma-separated safety horizons T")
+    parser.add_argument("--iterations", type=int,
+                        help="iterations (static), steps (dynamic) or episodes (cartpole)")
+    parser.add_argument("--quick", action="store_true",
+                        help="a small run for smoke tests (well under a minute)")
+    parser.add_argument("--out", default="results", help="parent directory of the run dirs")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    parser.add_argument("--resume", metavar="RUN_DIR",
+                        help="continue a killed run (config flags are ignored)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser with one sub-command per experiment plus plot and sweep."""
+    parser = argparse.ArgumentParser(prog="python -m experiments",
+                                     description="Safe-exploration experiments (safempc).")
+    commands = parser.add_subparsers(dest="command", required=True)
+    for name in EXPERIMENTS:
+        sub = commands.add_parser(name, help=f"run the {name} experiment")
+        _config_options(sub)
+        sub.add_argument("--workers", type=int, default=1,
+                         help="worker processes over the units (default 1: in process)")
+        sub.add_argument("--stop-after", type=int, metavar="N",
+                         help="stop after N completed iterations, as a kill would "
+                              "(for testing --resume)")
+    sweep = commands.add_parser("sweep", help="run a grid in parallel worker processes")
+    sweep.add_argument("name", choices=sorted(EXPERIMENTS))
+    _config_options(sweep)
+    sweep.add_argument("--grid", metavar="KEY=V1,V2", action="append", default=[],
+                       help="a setting to sweep (repeatable; tuple values split by ';')")
+    sweep.add_argument("--workers", type=int, default=2)
+    plot = commands.add_parser("plot", help="redraw runs and overlay several")
+    plot.add_argument("runs", nargs="+", help="run or sweep directories")
+    plot.add_argument("--out", help="directory of the overlay figures (default: the first "
+                                    "run)")
+    return parser
+
+
+def resolve_config(name: str, args: argparse.Namespace) -> Any:
+    """The configuration of experiment ``name``: defaults, ``--quick``, ``--config``, then
+    ``--set`` and the explicit flags."""
+    module = experiment(name)
+    assignments = [parse_assignment(text) for text in args.set]
+    if args.seed is not None:
+        assignments.append(("seeds", str(args.seed)))
+    if args.seeds is not None:
+        assignments.append(("seeds", args.seeds))
+    if args.horizons is not None:
+        assignments.append(("horizons", args.horizons))
+    if args.iterations is not None:
+        assignments.append((module.ITERATIONS_FIELD, str(args.iterations)))
+    return resolve(module.Config, module.QUICK if args.quick else None, args.config,
+                   assignments)
+
+
+def _expand(paths: Sequence[str]) -> list[RunDir]:
+    runs = []
+    for path in paths:
+        run = RunDir(path)
+        if run.meta["experiment"] == "sweep":
+            runs += [RunDir(run.file(child)) for child in run.meta["children"]]
+        else:
+            runs.append(run)
+    return runs
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point; returns the exit code."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(argv)
+    start = time.perf_counter()
+    try:
+        if args.command == "plot":
+            runs = _expand(args.runs)
+            written = [p for run in runs for p in plots.plot_run(run)]
+            written += plots.overlay(runs, args.out or runs[0].path)
+            print("\n".join(str(p) for p in written))
+            return 0
+        if args.command == "sweep":
+            if args.resume:
+                sweep = RunDir(args.resume)
+            else:
+                config = resolve_config(args.name, args)
+                grid = [parse_assignment(text) for text in args.grid]
+                sweep, _ = start_sweep(args.name, config, grid, args.out, argv)
+            rows = run_sweep(sweep, workers=args.workers, quiet=args.quiet)
+            print(format_table(rows))
+            print(f"sweep: {sweep.path} ({time.perf_counter() - start:.1f} s)")
+            return 0
+        if args.resume:
+            run = RunDir(args.resume)
+            if run.meta["experiment"] != args.command:
+                raise ConfigError(f"{run.path} is a {run.meta['experiment']!r} run")
+        else:
+            run = start_run(args.command, resolve_config(args.command, args), args.out, argv)
+        execute([run], workers=args.workers, quiet=args.quiet, stop_after=args.stop_after)
+    except Interrupted as stop:
+        print(f"interrupted ({stop}); resume with --resume {run.path}")
+        return EXIT_INTERRUPTED
+    except (ConfigError, FileNotFoundError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    print(plots.describe(run))
+    print(f"run: {run.path} ({time.perf_counter() - start:.1f} s)")
+    return 0

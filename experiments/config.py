@@ -1,0 +1,210 @@
+"""Experiment configurations: frozen dataclasses, overridable from TOML and ``key=value``.
+
+Every experiment has a frozen dataclass whose defaults are the numbers of the full
+experiment. :func:`resolve` layers, in this order: the defaults, the experiment's
+``--quick`` overrides, a TOML file, then ``key=value`` overrides from the command line.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterable, Mapping, TypeVar
+
+__all__ = ["CommonConfig", "ConfigError", "resolve", "parse_assignment", "parse_value",
+           "field_kind", "to_dict",
+           "from_dict", "to_toml"]
+
+C = TypeVar("C", bound="CommonConfig")
+
+
+class ConfigError(ValueError):
+    """An unknown key or a value of the wrong type in an experiment configuration."""
+
+
+@dataclass(frozen=True)
+class CommonConfig:
+    """Settings every experiment shares.
+
+    Parameters
+    ----------
+    horizons : tuple of int
+        Safety horizons T; every T is run for every seed.
+    seeds : tuple of int
+        Seeds; each seed has its own hyperparameters, initial data and noise.
+    beta : float, default 2.0
+        Confidence scaling of the GP.
+    max_points : int, default 150
+        GP training points kept (maximum-variance selection beyond).
+    n_initial : int, default 25
+        Transitions gathered under the backup before learning starts.
+    n_hyper : int, default 200
+        Random transitions of the region for the one-off hyperparameter fit.
+    hyper_iterations : int, default 100
+        Optimiser iterations of that fit.
+    lipschitz_samples : int, default 500
+        Samples of the Lipschitz estimate (``GPResidualModel.estimate_lipschitz``).
+    lipschitz_safety_factor : float, default 2.0
+    kernel : str, default "matern52"
+        Stationary kernel (with a linear kernel added).
+    """
+
+    horizons: tuple[int, ...] = (1, 2, 3, 4, 5)
+    seeds: tuple[int, ...] = (0,)
+    beta: float = 2.0
+    max_points: int = 150
+    n_initial: int = 25
+    n_hyper: int = 200
+    hyper_iterations: int = 100
+    lipschitz_samples: int = 500
+    lipschitz_safety_factor: float = 2.0
+    kernel: str = "matern52"
+
+    def __post_init__(self) -> None:
+        for name, value in to_dict(self).items():
+            kind = field_kind(type(self), name)
+            object.__setattr__(self, name, _coerce(name, value, kind))
+        if not self.horizons or min(self.horizons) < 1:
+            raise ConfigError(f"horizons must be positive integers, got {self.horizons}")
+        if not self.seeds:
+            raise ConfigError("seeds must not be empty")
+        for name in ("max_points", "n_initial", "n_hyper", "hyper_iterations",
+                     "lipschitz_samples"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not self.beta > 0 or self.lipschitz_safety_factor < 1:
+            raise ConfigError("beta must be > 0 and lipschitz_safety_factor >= 1")
+
+
+def to_dict(config: Any) -> dict[str, Any]:
+    """The fields of ``config`` as a plain dict (tuples stay tuples)."""
+    return {f.name: getattr(config, f.name) for f in dataclasses.fields(config)}
+
+
+def from_dict(cls: type[C], values: Mapping[str, Any]) -> C:
+    """Build ``cls`` from a mapping, rejecting unknown keys."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - names)
+    if unknown:
+        raise ConfigError(f"unknown {cls.__name__} key(s) {unknown}; known: {sorted(names)}")
+    return cls(**dict(values))
+
+
+def parse_assignment(text: str) -> tuple[str, str]:
+    """Split ``key=value``."""
+    key, sep, value = text.partition("=")
+    if not sep or not key.strip():
+        raise ConfigError(f"expected key=value, got {text!r}")
+    return key.strip(), value.strip()
+
+
+def resolve(cls: type[C], quick: Mapping[str, Any] | None = None,
+            toml_path: str | Path | None = None,
+            assignments: Iterable[tuple[str, str]] = ()) -> C:
+    """Defaults, then ``quick``, then the TOML file, then the string assignments.
+
+    Parameters
+    ----------
+    cls : type
+        The experiment's configuration dataclass.
+    quick : mapping, optional
+        The ``--quick`` overrides.
+    toml_path : path, optional
+        A TOML file with top-level ``key = value`` pairs.
+    assignments : iterable of (str, str)
+        ``key=value`` overrides; lists as ``1,2,3`` or ``[1, 2, 3]``.
+    """
+    values: dict[str, Any] = dict(quick or {})
+    if toml_path is not None:
+        with open(toml_path, "rb") as handle:
+            values.update(tomllib.load(handle))
+    for key, text in assignments:
+        kind = field_kind(cls, key)
+        values[key] = parse_value(key, text, kind)
+    return from_dict(cls, values)
+
+
+def to_toml(config: Any) -> str:
+    """The configuration as TOML that :func:`resolve` reads back to an equal object."""
+    lines = [f"# {type(config).__name__}"]
+    for name, value in to_dict(config).items():
+        lines.append(f"{name} = {_toml_value(value)}")
+    return "\n".join(lines) + "\n"
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (tuple, list)):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            raise ConfigError(f"cannot write non-finite {value} to TOML")
+        return repr(value)
+    if isinstance(value, int):
+        return str(value)
+    return json.dumps(str(value))
+
+
+def field_kind(cls: type, name: str) -> tuple[type, type | None]:
+    """``(container, element)`` type of a field from its default value."""
+    for f in dataclasses.fields(cls):
+        if f.name == name:
+            default = f.default
+            if isinstance(default, tuple):
+                element = type(default[0]) if default else float
+                return tuple, element
+            return type(default), None
+    raise ConfigError(f"unknown {cls.__name__} key {name!r}; known: "
+                      f"{sorted(f.name for f in dataclasses.fields(cls))}")
+
+
+def parse_value(name: str, text: str, kind: tuple[type, type | None]) -> Any:
+    container, element = kind
+    if container is tuple:
+        body = text.strip()
+        if body.startswith("[") and body.endswith("]"):
+            body = body[1:-1]
+        items = [item.strip() for item in body.split(",") if item.strip()]
+        return tuple(_scalar(name, item, element or float) for item in items)
+    return _scalar(name, text, container)
+
+
+def _scalar(name: str, text: str, kind: type) -> Any:
+    try:
+        if kind is bool:
+            if text.lower() not in ("true", "false", "1", "0", "yes", "no"):
+                raise ValueError(text)
+            return text.lower() in ("true", "1", "yes")
+        if kind is int:
+            return int(text)
+        if kind is float:
+            return float(text)
+        return text.strip().strip('"').strip("'")
+    except ValueError as error:
+        raise ConfigError(f"{name}: cannot read {text!r} as {kind.__name__}") from error
+
+
+def _coerce(name: str, value: Any, kind: tuple[type, type | None]) -> Any:
+    container, element = kind
+    if container is tuple:
+        if isinstance(value, (str, bytes)) or not isinstance(value, Iterable):
+            value = (value,)
+        return tuple(_coerce_scalar(name, v, element or float) for v in value)
+    return _coerce_scalar(name, value, container)
+
+
+def _coerce_scalar(name: str, value: Any, kind: type) -> Any:
+    if kind is float and isinstance(value, (int, float)) and not isinstance(value, bool):
+        return float(value)
+    if kind is int and isinstance(value, int) and not isinstance(value, bool):
+        return int(value)
+    if kind is int and isinstance(value, float) and value.is_integer():
+        return int(value)
+    if isinstance(value, kind):
+        return value
+    raise ConfigError(f"{name} must be {kind.__name__}, got {value!r}")

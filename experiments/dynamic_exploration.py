@@ -1,0 +1,168 @@
+"""Dynamic exploration of the inverted pendulum (no resets).
+
+Starting in X_safe, SafeMPC's ``step`` is applied for ``iterations`` closed-loop steps and
+the GP is updated after every step, in two settings: "exploration" (objective: summed GP
+std along the safety trajectory) and "performance" (a performance trajectory with
+``r = shared_inputs`` shared inputs; objective "exploration_performance": summed std
+along it minus a quadratic penalty on its distance from the safety centres).
+
+Units are (setting, horizon, seed). A unit is cheap (about a minute at T = 5), and the
+controller's warm start and fallback state live inside it, so a unit is checkpointed as a
+whole: a killed run resumes by skipping finished units and rerunning the interrupted one
+from its start, which gives exactly the numbers of an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+import safempc as sm
+from experiments.config import CommonConfig, ConfigError
+from experiments.learning import initial_gp, lipschitz_from, prepare_setup
+from experiments.results import RunDir, load_npz
+from experiments.runner import Progress
+from experiments.units import stack_units, unit_key
+
+__all__ = ["Config", "QUICK", "ITERATIONS_FIELD", "SETTINGS", "units", "prepare_seed",
+           "run_unit", "collect"]
+
+SETTINGS = ("exploration", "performance")
+
+
+@dataclass(frozen=True)
+class Config(CommonConfig):
+    """Dynamic exploration settings (defaults: the full experiment).
+
+    Parameters
+    ----------
+    iterations : int, default 200
+        Closed-loop steps.
+    settings : tuple of str, default ("exploration", "performance")
+    perf_horizon : int, default 0
+        Length H of the performance trajectory; 0 means H = T.
+    shared_inputs : int, default 1
+        r, the inputs shared by the two trajectories.
+    deviation_weight : float, default 1.0
+        ``Q_perf = deviation_weight * I``.
+    x0 : tuple of float, default (0.0, 0.0)
+        Initial state (inside X_safe).
+    region, initial_spread : tuple of float
+        As in the static experiment.
+    """
+
+    iterations: int = 200
+    settings: tuple[str, ...] = SETTINGS
+    perf_horizon: int = 0
+    shared_inputs: int = 1
+    deviation_weight: float = 1.0
+    x0: tuple[float, ...] = (0.0, 0.0)
+    region: tuple[float, ...] = (0.6, 2.5, 1.0)
+    initial_spread: tuple[float, ...] = (0.1, 0.3)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.iterations < 1:
+            raise ConfigError("iterations must be >= 1")
+        unknown = set(self.settings) - set(SETTINGS)
+        if unknown or not self.settings:
+            raise ConfigError(f"settings must be a non-empty subset of {SETTINGS}")
+        if self.perf_horizon < 0 or self.shared_inputs < 1 or self.deviation_weight < 0:
+            raise ConfigError("perf_horizon >= 0, shared_inputs >= 1, deviation_weight >= 0")
+        if len(self.x0) != 2 or len(self.region) != 3:
+            raise ConfigError("x0 needs 2 entries and region 3")
+
+
+QUICK: dict[str, Any] = {"horizons": (1, 2), "iterations": 10, "max_points": 40,
+                         "n_hyper": 60, "hyper_iterations": 30, "lipschitz_samples": 100}
+ITERATIONS_FIELD = "iterations"
+_STREAM = 2
+
+
+def units(config: Config) -> list[dict[str, Any]]:
+    """One unit per (setting, horizon, seed)."""
+    return [{"key": unit_key(setting[:4], T=T, s=seed), "setting": setting, "horizon": T,
+             "seed": seed}
+            for setting in config.settings for T in config.horizons for seed in config.seeds]
+
+
+def prepare_seed(config: Config, seed: int) -> dict[str, np.ndarray]:
+    """Hyperparameters, initial data and Lipschitz constants of ``seed``."""
+    return prepare_setup(sm.InvertedPendulum(), seed, config, np.array(config.region),
+                         np.array(config.initial_spread))
+
+
+def mpc_config(config: Config, plant: Any, setting: str, horizon: int,
+               lipschitz: sm.LipschitzConstants) -> sm.SafeMPCConfig:
+    """The SafeMPC configuration of one setting."""
+    if setting == "exploration":
+        return sm.SafeMPCConfig.for_plant(plant, horizon=horizon, lipschitz=lipschitz,
+                                          beta=config.beta, objective="exploration")
+    H = config.perf_horizon or horizon
+    performance = sm.PerformanceTrajectory(
+        H, shared_inputs=min(config.shared_inputs, H, horizon),
+        deviation_weight=config.deviation_weight * np.eye(plant.n_x))
+    return sm.SafeMPCConfig.for_plant(plant, horizon=horizon, lipschitz=lipschitz,
+                                      beta=config.beta, objective="exploration_performance",
+                                      performance=performance)
+
+
+def run_unit(config: Config, unit: dict[str, Any], run: RunDir, progress: Progress) -> None:
+    """Run one (setting, horizon, seed) unit and write its metrics and record."""
+    T, seed, setting, key = unit["horizon"], unit["seed"], unit["setting"], unit["key"]
+    plant = sm.InvertedPendulum()
+    prior, backup = plant.prior(), sm.LQRBackup.for_plant(plant)
+    setup = load_npz(run.setup_path(seed))
+    gp = initial_gp(setup, config)
+    controller = sm.SafeMPC(mpc_config(config, plant, setting, T, lipschitz_from(setup)),
+                            prior, gp, backup)
+    rng = np.random.default_rng([seed, T, SETTINGS.index(setting), _STREAM])
+    gains = [gp.information_gain()]
+
+    def after_step(t: int, x: np.ndarray, u: np.ndarray) -> None:
+        gains.append(gp.information_gain())
+        progress.tick(gain=gains[-1], plan=float(controller.info.feasible))
+
+    progress.start(config.iterations, 0, f"dynamic {key}")
+    record = sm.simulate(plant, controller, np.array(config.x0), config.iterations,
+                         learn=True, rng=rng, callback=after_step,
+                         metadata={"setting": setting, "horizon": T, "seed": seed})
+    run.file("records").mkdir(exist_ok=True)
+    record.save(run.file("records", f"{key}.npz"))
+    sources = record.sources
+    run.save_unit(key, {
+        "information_gain": np.array(gains), "states": record.states,
+        "inputs": record.inputs, "feasible": record.feasible,
+        "n_plan": np.count_nonzero(sources == "plan"),
+        "n_shifted": np.count_nonzero(sources == "shifted"),
+        "n_backup": np.count_nonzero(sources == "backup"),
+        "violations": record.n_violations, "solve_times": record.solve_times,
+        "safe_set_H": plant.safe_set[0], "safe_set_h": plant.safe_set[1]})
+
+
+def collect(config: Config, run: RunDir) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Metrics of shape ``(n_settings, n_horizons, n_seeds, ...)`` and per-unit rows."""
+    grid = (len(config.settings), len(config.horizons), len(config.seeds))
+    names = ("information_gain", "states", "inputs", "feasible", "n_plan", "n_shifted",
+             "n_backup", "violations", "solve_times")
+    metrics = stack_units(run, units(config), names, grid)
+    metrics.update(horizons=np.array(config.horizons), seeds=np.array(config.seeds),
+                   settings=np.array(config.settings))
+    rows = []
+    for unit in units(config):
+        u = run.load_unit(unit["key"])
+        gain, times = u["information_gain"], u["solve_times"] * 1e3
+        rows.append({"setting": unit["setting"], "horizon": unit["horizon"],
+                     "seed": unit["seed"],
+                     "information_gain_50": float(gain[min(50, len(gain) - 1)]),
+                     "final_information_gain": float(gain[-1]),
+                     "violations": int(u["violations"]),
+                     "feasible_share": float(u["feasible"].mean()),
+                     "n_plan": int(u["n_plan"]), "n_shifted": int(u["n_shifted"]),
+                     "n_backup": int(u["n_backup"]),
+                     "solve_ms_median": float(np.median(times)),
+                     "solve_ms_p90": float(np.percentile(times, 90)),
+                     "solve_ms_max": float(times.max())})
+    return metrics, {"rows": rows}

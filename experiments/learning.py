@@ -1,0 +1,105 @@
+"""The learning setup shared by all experiments, prepared once per seed.
+
+Per seed: GP hyperparameters fitted once on ``n_hyper`` random transitions of a region and
+then FIXED (with their target standardisation), ``n_initial`` transitions of the backup
+controller from small random states, and the Lipschitz constants estimated on the initial
+GP over the region (a sampled estimate times a safety factor). The setup is stored as
+``setup/seed<k>.npz`` in the run directory, so every unit of that seed (every horizon,
+every worker process) uses the same numbers.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import numpy as np
+from numpy.typing import NDArray
+
+import safempc as sm
+
+__all__ = ["prepare_setup", "hyperparameters_from", "lipschitz_from", "initial_gp",
+           "replay"]
+
+_HYPER_FIELDS = ("lengthscales", "signal_variance", "noise_variance", "linear_variance",
+                 "target_mean", "target_scale")
+
+
+def prepare_setup(plant: Any, seed: int, config: Any, region: NDArray[np.float64],
+                  initial_spread: NDArray[np.float64],
+                  input_map: NDArray[np.float64] | None = None) -> dict[str, np.ndarray]:
+    """Fit the hyperparameters, gather the initial data, estimate Lipschitz constants.
+
+    Parameters
+    ----------
+    plant : sm.InvertedPendulum or sm.CartPole
+    seed : int
+    config : CommonConfig
+        Reads ``n_hyper``, ``hyper_iterations``, ``n_initial``, ``kernel``,
+        ``lipschitz_samples``, ``lipschitz_safety_factor``.
+    region : ndarray, shape (n_x + n_u,)
+        Half-widths of the box of ``z = (x, u)`` for the fit data and the Lipschitz
+        estimate.
+    initial_spread : ndarray, shape (n_x,)
+        Half-widths of the box of initial states of the backup data.
+    input_map : ndarray, shape (d, n_x + n_u), optional
+        The GP's input map.
+
+    Returns
+    -------
+    dict of ndarray
+        ``hyp_<field>``, ``Z0``, ``Y0``, ``lip_std``, ``lip_mean_gradient``, ``region``.
+    """
+    rng = np.random.default_rng([int(seed), 0])
+    prior = plant.prior()
+    backup = sm.LQRBackup.for_plant(plant)
+    n_x = plant.n_x
+    Z_fit = rng.uniform(-region, region, size=(config.n_hyper, region.size))
+    X_fit, U_fit = Z_fit[:, :n_x], Z_fit[:, n_x:]
+    fitted = sm.GPResidualModel(kernel=config.kernel, max_points=config.n_hyper,
+                                input_map=input_map, n_iterations=config.hyper_iterations)
+    fitted.fit(*sm.residual_data(X_fit, U_fit, plant.step(X_fit, U_fit, rng), prior))
+    hyper = fitted.hyperparameters_
+    states = rng.uniform(-initial_spread, initial_spread, size=(config.n_initial, n_x))
+    inputs = np.asarray(backup(states), dtype=float).reshape(config.n_initial, plant.n_u)
+    Z0, Y0 = sm.residual_data(states, inputs, plant.step(states, inputs, rng), prior)
+    setup: dict[str, np.ndarray] = {f"hyp_{name}": np.asarray(getattr(hyper, name))
+                                    for name in _HYPER_FIELDS}
+    setup.update(Z0=Z0, Y0=Y0, region=np.asarray(region, float))
+    gp = initial_gp(setup, config, input_map, max_points=max(config.max_points,
+                                                             config.n_initial))
+    lipschitz = gp.estimate_lipschitz(-region, region, n_samples=config.lipschitz_samples,
+                                      safety_factor=config.lipschitz_safety_factor, rng=rng)
+    setup.update(lip_std=np.asarray(lipschitz.std),
+                 lip_mean_gradient=np.asarray(lipschitz.mean_gradient))
+    return setup
+
+
+def hyperparameters_from(setup: Mapping[str, np.ndarray]) -> sm.GPHyperparameters:
+    """The fixed hyperparameters stored in a setup."""
+    return sm.GPHyperparameters(**{name: np.array(setup[f"hyp_{name}"])
+                                   for name in _HYPER_FIELDS})
+
+
+def lipschitz_from(setup: Mapping[str, np.ndarray]) -> sm.LipschitzConstants:
+    """The Lipschitz constants stored in a setup."""
+    return sm.LipschitzConstants(np.array(setup["lip_std"]),
+                                 np.array(setup["lip_mean_gradient"]))
+
+
+def initial_gp(setup: Mapping[str, np.ndarray], config: Any,
+               input_map: NDArray[np.float64] | None = None,
+               max_points: int | None = None) -> sm.GPResidualModel:
+    """The GP with the fixed hyperparameters, fitted on the initial data."""
+    gp = sm.GPResidualModel(kernel=config.kernel, hyperparameters=hyperparameters_from(setup),
+                            max_points=config.max_points if max_points is None else max_points,
+                            input_map=input_map)
+    return gp.fit(np.array(setup["Z0"]), np.array(setup["Y0"]))
+
+
+def replay(gp: sm.GPResidualModel, batches: list[tuple[np.ndarray, np.ndarray]]
+           ) -> sm.GPResidualModel:
+    """Add the batches in order, exactly as the interrupted run did (bit-identical)."""
+    for Z, Y in batches:
+        if len(Z):
+            gp.add(Z, Y)
+    return gp

@@ -1,0 +1,220 @@
+"""Plots of finished runs (PNG, matplotlib's Agg backend, no display).
+
+:func:`plot_run` draws one run's figures next to its results; :func:`overlay` draws the
+curves of several runs of one experiment into common figures.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+from typing import Any, Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+import safempc as sm  # noqa: E402
+from experiments.results import RunDir, atomic_write_bytes, load_npz  # noqa: E402
+
+__all__ = ["plot_run", "overlay"]
+
+_DPI = 110
+
+
+def plot_run(run: RunDir) -> list[Path]:
+    """Draw the figures of a finished run into its directory; returns their paths."""
+    kind = run.meta["experiment"]
+    config = run.read_json("config.json")
+    drawers = {"static": (_static_samples, _static_gain),
+               "dynamic": (_dynamic_bars, _dynamic_phase),
+               "cartpole": (_cartpole_cost, _cartpole_failures)}[kind]
+    paths = []
+    for draw in drawers:
+        fig, name = draw(run, config)
+        paths.append(_save(fig, run.file(f"{name}.png")))
+    return paths
+
+
+def overlay(runs: Sequence[RunDir], out: str | Path) -> list[Path]:
+    """Overlay the main curve of several runs (grouped by experiment) into ``out``."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    groups: dict[str, list[RunDir]] = {}
+    for run in runs:
+        groups.setdefault(run.meta["experiment"], []).append(run)
+    paths = []
+    for kind, members in groups.items():
+        fig, ax = plt.subplots(figsize=(7, 4.5))
+        for run in members:
+            _OVERLAYS[kind](ax, run, run.read_json("config.json"), run.path.name)
+        ax.legend(fontsize=7)
+        paths.append(_save(fig, out / f"overlay-{kind}.png"))
+    return paths
+
+
+def _save(fig: Any, path: Path) -> Path:
+    fig.tight_layout()
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=_DPI)
+    plt.close(fig)
+    return atomic_write_bytes(path, buffer.getvalue())
+
+
+def _units(run: RunDir) -> list[str]:
+    return list(run.meta["units"])
+
+
+def _safe_polygon(ax: Any, H: np.ndarray, h: np.ndarray) -> None:
+    vertices = sm.Polytope(H, h).vertices()
+    closed = np.vstack([vertices, vertices[:1]])
+    ax.fill(closed[:, 0], closed[:, 1], color="tab:red", alpha=0.15)
+    ax.plot(closed[:, 0], closed[:, 1], color="tab:red", lw=1.2, label=r"$X_{safe}$")
+
+
+# ---- static exploration ------------------------------------------------------------------
+def _static_samples(run: RunDir, config: dict[str, Any]) -> tuple[Any, str]:
+    horizons, seed = config["horizons"], config["seeds"][0]
+    fig, axes = plt.subplots(1, len(horizons), figsize=(3.4 * len(horizons), 3.4),
+                             sharex=True, sharey=True, squeeze=False)
+    setup = load_npz(run.setup_path(seed))
+    for ax, T in zip(axes[0], horizons):
+        u = run.load_unit(f"T{T}-s{seed}")
+        _safe_polygon(ax, u["safe_set_H"], u["safe_set_h"])
+        ax.plot(setup["Z0"][:, 0], setup["Z0"][:, 1], ".", color="0.5", ms=3,
+                label="initial data")
+        x0 = u["x0"][u["sampled"]]
+        ax.scatter(x0[:, 0], x0[:, 1], c=np.flatnonzero(u["sampled"]), cmap="viridis", s=9,
+                   label="samples")
+        ax.set_title(f"T = {T} ({len(x0)} samples)")
+        ax.set_xlabel(r"$\theta$ [rad]")
+    axes[0, 0].set_ylabel(r"$\dot\theta$ [rad/s]")
+    axes[0, 0].legend(fontsize=7, loc="upper left")
+    return fig, "static_samples"
+
+
+def _static_curves(ax: Any, run: RunDir, config: dict[str, Any], label: str = "") -> None:
+    for T in config["horizons"]:
+        gains = np.array([run.load_unit(f"T{T}-s{s}")["information_gain"]
+                          for s in config["seeds"]])
+        n = np.arange(gains.shape[1])
+        line, = ax.plot(n, gains.mean(0), label=f"{label} T={T}".strip())
+        if gains.shape[0] > 1:
+            ax.fill_between(n, gains.min(0), gains.max(0), color=line.get_color(), alpha=0.2)
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("information gain [nats]")
+
+
+def _static_gain(run: RunDir, config: dict[str, Any]) -> tuple[Any, str]:
+    fig, ax = plt.subplots(figsize=(6, 4))
+    _static_curves(ax, run, config)
+    ax.set_title("Static exploration")
+    ax.legend(fontsize=8)
+    return fig, "static_information_gain"
+
+
+# ---- dynamic exploration -----------------------------------------------------------------
+def _dynamic_gains(run: RunDir, config: dict[str, Any], setting: str) -> np.ndarray:
+    """Gains of shape (n_horizons, n_seeds, n_steps + 1)."""
+    return np.array([[run.load_unit(f"{setting[:4]}-T{T}-s{s}")["information_gain"]
+                      for s in config["seeds"]] for T in config["horizons"]])
+
+
+def _dynamic_bars(run: RunDir, config: dict[str, Any]) -> tuple[Any, str]:
+    horizons, settings = config["horizons"], config["settings"]
+    fig, ax = plt.subplots(figsize=(7, 4))
+    width = 0.8 / len(settings)
+    colours = {"exploration": ("tab:blue", "lightsteelblue"),
+               "performance": ("tab:orange", "navajowhite")}
+    for i, setting in enumerate(settings):
+        gains = _dynamic_gains(run, config, setting).mean(axis=1)
+        early = gains[:, min(50, gains.shape[1] - 1)]
+        x = np.arange(len(horizons)) + (i - (len(settings) - 1) / 2) * width
+        dark, light = colours[setting]
+        ax.bar(x, gains[:, -1], width, color=light,
+               label=f"{setting}: after {gains.shape[1] - 1}")
+        ax.bar(x, early, width * 0.6, color=dark,
+               label=f"{setting}: after {min(50, gains.shape[1] - 1)}")
+    ax.set_xticks(np.arange(len(horizons)), [f"T={T}" for T in horizons])
+    ax.set_ylabel("information gain [nats]")
+    ax.set_title("Dynamic exploration")
+    ax.legend(fontsize=7)
+    return fig, "dynamic_information_gain"
+
+
+def _dynamic_phase(run: RunDir, config: dict[str, Any]) -> tuple[Any, str]:
+    settings, seed = config["settings"], config["seeds"][0]
+    fig, axes = plt.subplots(1, len(settings), figsize=(5 * len(settings), 4), squeeze=False)
+    for ax, setting in zip(axes[0], settings):
+        for j, T in enumerate(config["horizons"]):
+            u = run.load_unit(f"{setting[:4]}-T{T}-s{seed}")
+            if j == 0:
+                _safe_polygon(ax, u["safe_set_H"], u["safe_set_h"])
+            ax.plot(u["states"][:, 0], u["states"][:, 1], ".-", lw=0.6, ms=2, label=f"T={T}")
+        ax.set_title(f"{setting}: closed loop (seed {seed})")
+        ax.set_xlabel(r"$\theta$ [rad]")
+        ax.set_ylabel(r"$\dot\theta$ [rad/s]")
+        ax.legend(fontsize=7)
+    return fig, "dynamic_phase_plane"
+
+
+def _dynamic_overlay(ax: Any, run: RunDir, config: dict[str, Any], label: str) -> None:
+    for setting in config["settings"]:
+        gains = _dynamic_gains(run, config, setting).mean(axis=1)[:, -1]
+        ax.plot(config["horizons"], gains, "o-", label=f"{label} {setting}")
+    ax.set_xlabel("T")
+    ax.set_ylabel("final information gain [nats]")
+
+
+# ---- cart-pole ---------------------------------------------------------------------------
+def _controllers(config: dict[str, Any]) -> list[tuple[str, str]]:
+    """(label, unit-key prefix without seed) of every controller."""
+    out = [(f"SafeMPC T={T} H={H}", f"safempc-T{T}-H{H}")
+           for T in config["horizons"] for H in config["perf_horizons"]]
+    out += [(f"cautious T={T}", f"cautious-T{T}") for T in config["cautious_horizons"]]
+    return out
+
+
+def _cartpole_curves(ax: Any, run: RunDir, config: dict[str, Any], label: str = "") -> None:
+    for name, prefix in _controllers(config):
+        costs = np.array([run.load_unit(f"{prefix}-s{s}")["cost"] for s in config["seeds"]])
+        episodes = np.arange(1, costs.shape[1] + 1)
+        ax.plot(episodes, costs.mean(0), "o-", ms=3, label=f"{label} {name}".strip())
+    ax.set_xlabel("episode")
+    ax.set_ylabel("cost")
+
+
+def _cartpole_cost(run: RunDir, config: dict[str, Any]) -> tuple[Any, str]:
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    _cartpole_curves(ax, run, config)
+    ax.set_title("Cart-pole: cost per episode (mean over seeds)")
+    ax.legend(fontsize=7)
+    return fig, "cartpole_cost"
+
+
+def _cartpole_failures(run: RunDir, config: dict[str, Any]) -> tuple[Any, str]:
+    names, failed, total = [], [], []
+    for name, prefix in _controllers(config):
+        units = [run.load_unit(f"{prefix}-s{s}") for s in config["seeds"]]
+        names.append(name)
+        failed.append(sum(int(u["failure"].sum()) for u in units))
+        total.append(sum(u["failure"].size for u in units))
+    fig, ax = plt.subplots(figsize=(max(5, 0.9 * len(names)), 4))
+    ax.bar(np.arange(len(names)), failed, color="tab:red")
+    ax.set_xticks(np.arange(len(names)), names, rotation=45, ha="right", fontsize=7)
+    ax.set_ylabel(f"episodes with a failure (of {total[0] if total else 0})")
+    ax.set_title("Cart-pole: safety failures")
+    return fig, "cartpole_failures"
+
+
+_OVERLAYS = {"static": _static_curves, "dynamic": _dynamic_overlay,
+             "cartpole": _cartpole_curves}
+
+
+def describe(run: RunDir) -> str:
+    """One line per summary row of a run (for the command line)."""
+    summary = json.loads(run.file("summary.json").read_text())
+    return "\n".join(json.dumps(row) for row in summary.get("rows", []))

@@ -1,0 +1,200 @@
+"""Running the units of one or several runs, in process or in worker processes.
+
+A run is split into independent *units* (one horizon, seed and setting each). A unit
+checkpoints after every completed iteration (or writes its result at once, when it is
+cheap), so a killed run resumes exactly: finished units are skipped, checkpointed units
+continue from their checkpoint, and the others start. Worker processes are started with
+the "spawn" method and use one torch thread each.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import importlib
+import multiprocessing
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import ModuleType
+from typing import Any, Iterable, Sequence
+
+from tqdm import tqdm
+
+import safempc as sm
+from experiments.config import from_dict, to_dict, to_toml
+from experiments import plots
+from experiments.results import RunDir, atomic_save_npz, atomic_write_text
+
+__all__ = ["EXPERIMENTS", "Interrupted", "Progress", "experiment", "start_run", "load_config",
+           "source_revision",
+           "execute", "finalize"]
+
+#: Experiment name -> module implementing it.
+EXPERIMENTS = {"static": "experiments.static_exploration",
+               "dynamic": "experiments.dynamic_exploration",
+               "cartpole": "experiments.cartpole_episodes"}
+
+
+class Interrupted(Exception):
+    """Raised by :class:`Progress` when ``stop_after`` iterations were completed."""
+
+
+@dataclass
+class Progress:
+    """Progress bar and interruption hook of the units of one invocation.
+
+    Parameters
+    ----------
+    quiet : bool
+        No bars.
+    stop_after : int, optional
+        Raise :class:`Interrupted` once this many iterations (over all units of this
+        invocation) are completed and checkpointed: the state on disk is then exactly
+        the one a kill right after that checkpoint leaves (used to test ``--resume``).
+    """
+
+    quiet: bool = False
+    stop_after: int | None = None
+    completed: int = 0
+    _bar: Any = field(default=None, repr=False)
+
+    def start(self, total: int, initial: int, description: str) -> None:
+        """Open the bar of one unit."""
+        self.close()
+        self._bar = tqdm(total=total, initial=initial, desc=description, leave=False,
+                         disable=self.quiet, dynamic_ncols=True)
+
+    def tick(self, **metrics: float) -> None:
+        """One iteration completed (and checkpointed); show the running metrics."""
+        self.completed += 1
+        if self._bar is not None:
+            self._bar.set_postfix({k: f"{v:.3g}" for k, v in metrics.items()}, refresh=False)
+            self._bar.update(1)
+        if self.stop_after is not None and self.completed >= self.stop_after:
+            self.close()
+            raise Interrupted(f"stopped after {self.completed} iterations")
+
+    def close(self) -> None:
+        """Close the current bar."""
+        if self._bar is not None:
+            self._bar.close()
+            self._bar = None
+
+
+def experiment(name: str) -> ModuleType:
+    """The module of experiment ``name``."""
+    if name not in EXPERIMENTS:
+        raise KeyError(f"unknown experiment {name!r}; choose from {sorted(EXPERIMENTS)}")
+    return importlib.import_module(EXPERIMENTS[name])
+
+
+def start_run(name: str, config: Any, out: str, argv: Sequence[str] = (),
+              run_name: str | None = None) -> RunDir:
+    """Create a fresh run directory, write config and metadata, prepare every seed."""
+    module = experiment(name)
+    run = RunDir.create(out, run_name or name)
+    run.write_json("config.json", to_dict(config))
+    atomic_write_text(run.file("config.toml"), to_toml(config))
+    run.update_meta(experiment=name, version=sm.__version__, argv=list(argv),
+                    git=source_revision(), python=sys.version.split()[0], created=time.strftime("%Y-%m-%dT%H:%M:%S"),
+                    status="running", units=[u["key"] for u in module.units(config)])
+    for seed in config.seeds:
+        if not run.setup_path(seed).exists():
+            atomic_save_npz(run.setup_path(seed), module.prepare_seed(config, seed))
+    return run
+
+
+def source_revision() -> dict[str, Any]:
+    """The git commit of the source tree and whether it has uncommitted changes (read-only
+    git queries; empty outside a checkout)."""
+    root = str(Path(__file__).resolve().parents[1])
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True,
+                                text=True, timeout=10, check=True).stdout.strip()
+        status = subprocess.run(["git", "status", "--porcelain"], cwd=root,
+                                capture_output=True, text=True, timeout=10,
+                                check=True).stdout
+    except (OSError, subprocess.SubprocessError):
+        return {}
+    return {"commit": commit, "dirty": bool(status.strip())}
+
+
+def load_config(run: RunDir) -> tuple[ModuleType, Any]:
+    """The experiment module and the resolved configuration of an existing run."""
+    module = experiment(run.meta["experiment"])
+    return module, from_dict(module.Config, run.read_json("config.json"))
+
+
+def _pending(run: RunDir) -> list[tuple[RunDir, dict[str, Any]]]:
+    module, config = load_config(run)
+    return [(run, unit) for unit in module.units(config) if not run.unit_done(unit["key"])]
+
+
+def _run_one(run_path: str, unit: dict[str, Any], quiet: bool = True,
+             progress: Progress | None = None) -> str:
+    """Run one unit (in this process or a worker)."""
+    run = RunDir(run_path)
+    module, config = load_config(run)
+    progress = progress or Progress(quiet=quiet)
+    try:
+        module.run_unit(config, unit, run, progress)
+    finally:
+        progress.close()
+    return unit["key"]
+
+
+def _init_worker() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def execute(runs: Iterable[RunDir], workers: int = 1, quiet: bool = False,
+            stop_after: int | None = None) -> None:
+    """Run every unfinished unit of ``runs``, then :func:`finalize` each run.
+
+    Parameters
+    ----------
+    runs : iterable of RunDir
+    workers : int, default 1
+        1 runs in this process (with per-unit progress bars); more uses a
+        ``ProcessPoolExecutor`` over all units of all runs.
+    quiet : bool, default False
+    stop_after : int, optional
+        See :class:`Progress` (in-process only).
+    """
+    runs = list(runs)
+    jobs = [job for run in runs for job in _pending(run)]
+    if workers <= 1 or len(jobs) <= 1:
+        progress = Progress(quiet=quiet, stop_after=stop_after)
+        for run, unit in jobs:
+            _run_one(str(run.path), unit, progress=progress)
+    else:
+        if stop_after is not None:
+            raise ValueError("stop_after needs workers=1")
+        context = multiprocessing.get_context("spawn")
+        with cf.ProcessPoolExecutor(max_workers=workers, mp_context=context,
+                                    initializer=_init_worker) as pool:
+            futures = [pool.submit(_run_one, str(run.path), unit) for run, unit in jobs]
+            with tqdm(total=len(futures), desc="units", disable=quiet) as bar:
+                for future in cf.as_completed(futures):
+                    bar.set_postfix_str(future.result(), refresh=False)
+                    bar.update(1)
+    for run in runs:
+        finalize(run)
+
+
+def finalize(run: RunDir) -> dict[str, Any]:
+    """Collect the units into ``metrics.npz`` and ``summary.json``, draw the plots."""
+    module, config = load_config(run)
+    metrics, summary = module.collect(config, run)
+    atomic_save_npz(run.file("metrics.npz"), metrics)
+    summary = {"experiment": run.meta["experiment"], "version": sm.__version__,
+               "run": run.path.name, **summary}
+    run.write_json("summary.json", summary)
+    figures = plots.plot_run(run)
+    run.update_meta(status="complete", finished=time.strftime("%Y-%m-%dT%H:%M:%S"),
+                    plots=[p.name for p in figures])
+    return summary

@@ -1,0 +1,164 @@
+"""Static exploration of the inverted pendulum (the system can be reset to any state).
+
+Every iteration solves the SafeMPC problem with objective "initial_std"
+(``||sigma(x_0, u_0)||``) and the initial state ``x_0`` as a decision variable in a box of
+the region, from ``restarts`` random initial guesses of ``x_0`` and of the inputs, and
+keeps the feasible solution with the lowest objective (a feasible return tube to X_safe
+exists from it). The true plant (with noise) is evaluated at ``(x_0, u_0)`` and the
+transition is added to the GP (fixed hyperparameters). If no restart is feasible, the
+iteration is recorded as infeasible and nothing is sampled.
+
+The metric is the information gain of the kept GP data after every iteration. Units are
+(horizon, seed); each checkpoints after every iteration (the transitions added so far and
+the generator state), and a resumed unit replays the additions to rebuild the GP exactly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+import safempc as sm
+from experiments.config import CommonConfig, ConfigError
+from experiments.learning import initial_gp, lipschitz_from, prepare_setup, replay
+from experiments.results import RunDir, load_npz, restore_rng, rng_state
+from experiments.runner import Progress
+from experiments.units import stack_units, unit_key
+
+__all__ = ["Config", "QUICK", "ITERATIONS_FIELD", "units", "prepare_seed", "run_unit",
+           "collect"]
+
+
+@dataclass(frozen=True)
+class Config(CommonConfig):
+    """Static exploration settings (defaults: the full experiment).
+
+    Parameters
+    ----------
+    iterations : int, default 200
+    restarts : int, default 25
+        Random initial guesses per iteration.
+    region : tuple of float, default (0.6, 2.5, 1.0)
+        Half-widths of the box of ``(theta, theta', u)`` for the hyperparameter data and
+        the Lipschitz estimate.
+    state_box : tuple of float, default (0.6, 2.5)
+        Half-widths of the box of ``x_0`` (the ``initial_state_set``).
+    initial_spread : tuple of float, default (0.1, 0.3)
+        Half-widths of the box of initial states of the backup data.
+    """
+
+    iterations: int = 200
+    restarts: int = 25
+    region: tuple[float, ...] = (0.6, 2.5, 1.0)
+    state_box: tuple[float, ...] = (0.6, 2.5)
+    initial_spread: tuple[float, ...] = (0.1, 0.3)
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.iterations < 1 or self.restarts < 1:
+            raise ConfigError("iterations and restarts must be >= 1")
+        if len(self.region) != 3 or len(self.state_box) != 2 or len(self.initial_spread) != 2:
+            raise ConfigError("region needs 3 entries, state_box and initial_spread 2")
+
+
+#: ``--quick``: a run of a few seconds.
+QUICK: dict[str, Any] = {"horizons": (1, 2), "iterations": 5, "restarts": 3,
+                         "max_points": 30, "n_hyper": 60, "hyper_iterations": 30,
+                         "lipschitz_samples": 100}
+ITERATIONS_FIELD = "iterations"
+_STREAM = 1
+
+
+def units(config: Config) -> list[dict[str, Any]]:
+    """One unit per (horizon, seed)."""
+    return [{"key": unit_key(T=T, s=seed), "horizon": T, "seed": seed}
+            for T in config.horizons for seed in config.seeds]
+
+
+def prepare_seed(config: Config, seed: int) -> dict[str, np.ndarray]:
+    """Hyperparameters, initial data and Lipschitz constants of ``seed``."""
+    return prepare_setup(sm.InvertedPendulum(), seed, config, np.array(config.region),
+                         np.array(config.initial_spread))
+
+
+def run_unit(config: Config, unit: dict[str, Any], run: RunDir, progress: Progress) -> None:
+    """Run (or continue) one (horizon, seed) unit and write its metrics."""
+    T, seed, key = unit["horizon"], unit["seed"], unit["key"]
+    plant = sm.InvertedPendulum()
+    prior, backup = plant.prior(), sm.LQRBackup.for_plant(plant)
+    setup = load_npz(run.setup_path(seed))
+    gp = initial_gp(setup, config)
+    n, n_x, n_u = config.iterations, plant.n_x, plant.n_u
+    m = _empty_metrics(n, n_x, n_u)
+    checkpoint = run.load_checkpoint(key)
+    if checkpoint is None:
+        start, rng = 0, np.random.default_rng([seed, T, _STREAM])
+        m["information_gain"][0] = gp.information_gain()
+    else:
+        start, rng = int(checkpoint["completed"]), restore_rng(checkpoint["rng"])
+        m = {name: checkpoint[name].copy() for name in m}
+        done = np.flatnonzero(m["sampled"][:start])
+        replay(gp, [(np.hstack([m["x0"][i], m["u0"][i]])[None], m["residual"][i][None])
+                    for i in done])
+    box = np.array(config.state_box)
+    mpc_config = sm.SafeMPCConfig.for_plant(
+        plant, horizon=T, lipschitz=lipschitz_from(setup), beta=config.beta,
+        objective="initial_std", initial_state_set=sm.Polytope.from_box(-box, box))
+    controller = sm.SafeMPC(mpc_config, prior, gp, backup)
+    progress.start(n, start, f"static {key}")
+    for i in range(start, n):
+        best, best_objective = None, np.inf
+        for _ in range(config.restarts):
+            x_guess = rng.uniform(-box, box)
+            k_guess = rng.uniform(plant.input_lower, plant.input_upper, size=(T, n_u))
+            plan, info = controller.plan_once(x_guess, k_guess)
+            m["solve_time"][i] += info.solve_time
+            if plan is not None:
+                m["n_feasible"][i] += 1
+                if info.objective < best_objective:
+                    best, best_objective = plan, info.objective
+        if best is not None:
+            x0, u0 = best.x0, best.k[0]
+            x_next = np.asarray(plant.step(x0, u0, rng), float).reshape(n_x)
+            residual = x_next - np.asarray(prior(x0, u0), float).reshape(n_x)
+            gp.add(np.hstack([x0, u0])[None], residual[None])
+            controller.refresh_model_parameters()
+            m["sampled"][i] = True
+            m["x0"][i], m["u0"][i], m["x_next"][i], m["residual"][i] = x0, u0, x_next, residual
+            m["objective"][i] = best_objective
+        m["information_gain"][i + 1] = gp.information_gain()
+        run.save_checkpoint(key, {**m, "completed": i + 1, "rng": rng_state(rng)})
+        progress.tick(gain=m["information_gain"][i + 1])
+    run.save_unit(key, {**m, "safe_set_H": plant.safe_set[0], "safe_set_h": plant.safe_set[1]})
+
+
+def _empty_metrics(n: int, n_x: int, n_u: int) -> dict[str, np.ndarray]:
+    return {"information_gain": np.full(n + 1, np.nan), "sampled": np.zeros(n, bool),
+            "n_feasible": np.zeros(n, np.int64), "objective": np.full(n, np.nan),
+            "x0": np.full((n, n_x), np.nan), "u0": np.full((n, n_u), np.nan),
+            "x_next": np.full((n, n_x), np.nan), "residual": np.full((n, n_x), np.nan),
+            "solve_time": np.zeros(n)}
+
+
+def collect(config: Config, run: RunDir) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Stacked metrics ``(n_horizons, n_seeds, ...)`` and the summary with one row per
+    unit."""
+    names = ("information_gain", "sampled", "n_feasible", "objective", "x0", "u0", "x_next",
+             "solve_time")
+    metrics = stack_units(run, units(config), names, (len(config.horizons), len(config.seeds)))
+    metrics.update(horizons=np.array(config.horizons), seeds=np.array(config.seeds))
+    rows = []
+    for unit in units(config):
+        u = run.load_unit(unit["key"])
+        gain = u["information_gain"]
+        rows.append({"horizon": unit["horizon"], "seed": unit["seed"],
+                     "final_information_gain": float(gain[-1]),
+                     "information_gain_50": float(gain[min(50, len(gain) - 1)]),
+                     "samples": int(u["sampled"].sum()),
+                     "infeasible_iterations": int((~u["sampled"]).sum()),
+                     "feasible_restart_share": float(u["n_feasible"].mean() / config.restarts),
+                     "mean_iteration_time_s": float(u["solve_time"].mean())})
+    return metrics, {"rows": rows, "infeasible_policy": "an iteration without a feasible "
+                     "restart samples nothing and is counted in infeasible_iterations"}

@@ -1,0 +1,86 @@
+"""Configurations: defaults, TOML and command-line overrides, round trip."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from experiments.cli import build_parser, resolve_config
+from experiments import cartpole_episodes, dynamic_exploration, static_exploration
+from experiments.config import ConfigError, parse_assignment, resolve, to_toml
+from experiments.sweep import expand_grid
+
+
+def test_defaults_are_the_full_experiments() -> None:
+    static = static_exploration.Config()
+    assert static.horizons == (1, 2, 3, 4, 5) and static.iterations == 200
+    assert static.restarts == 25 and static.beta == 2.0 and static.max_points == 150
+    assert static.n_initial == 25
+    dynamic = dynamic_exploration.Config()
+    assert dynamic.iterations == 200 and dynamic.shared_inputs == 1
+    assert dynamic.settings == ("exploration", "performance")
+    cart = cartpole_episodes.Config()
+    assert cart.episodes == 8 and cart.episode_length == 50 and len(cart.seeds) == 6
+    assert cart.perf_horizons == (0, 5, 10, 15) and cart.cautious_horizons == (5, 10, 15, 20)
+    assert cart.target == (2.5, 0.0, 0.0, 0.0)
+
+
+def test_toml_then_assignments_override(tmp_path: Path) -> None:
+    path = tmp_path / "c.toml"
+    path.write_text("iterations = 7\nhorizons = [2, 3]\nbeta = 3\n")
+    config = resolve(static_exploration.Config, static_exploration.QUICK, path,
+                     [parse_assignment("beta=1.5"), ("seeds", "4,5")])
+    assert config.iterations == 7 and config.horizons == (2, 3)
+    assert config.beta == 1.5 and isinstance(config.beta, float)
+    assert config.seeds == (4, 5)
+    assert config.restarts == static_exploration.QUICK["restarts"]
+
+
+def test_toml_round_trip(tmp_path: Path) -> None:
+    config = resolve(cartpole_episodes.Config, None, None, [("region", "[1, 2, 3, 4, 5.5]")])
+    path = tmp_path / "c.toml"
+    path.write_text(to_toml(config))
+    assert resolve(cartpole_episodes.Config, None, path) == config
+
+
+@pytest.mark.parametrize("assignment", [("nonsense", "1"), ("iterations", "many"),
+                                        ("horizons", "0,1")])
+def test_bad_values_are_config_errors(assignment: tuple[str, str]) -> None:
+    with pytest.raises(ConfigError):
+        resolve(static_exploration.Config, None, None, [assignment])
+
+
+def test_cli_flags_reach_the_resolved_config(tmp_path: Path) -> None:
+    path = tmp_path / "c.toml"
+    path.write_text("episodes = 3\nbeta = 1.0\n")
+    args = build_parser().parse_args(
+        ["cartpole", "--quick", "--config", str(path), "--seed", "7", "--horizons", "2,4",
+         "--iterations", "5", "--set", "beta=2.5", "--set", "perf_horizons=0,5"])
+    config = resolve_config("cartpole", args)
+    assert config.seeds == (7,) and config.horizons == (2, 4) and config.episodes == 5
+    assert config.beta == 2.5 and config.perf_horizons == (0, 5)
+    assert config.episode_length == cartpole_episodes.QUICK["episode_length"]
+
+
+def test_resolved_config_is_stored(quick_run) -> None:
+    run = quick_run("static")
+    stored = json.loads((run / "config.json").read_text())
+    expected = resolve(static_exploration.Config, static_exploration.QUICK)
+    assert resolve(static_exploration.Config, None, run / "config.toml") == expected
+    assert stored["iterations"] == expected.iterations
+
+
+def test_grid_expansion() -> None:
+    combos = expand_grid(static_exploration.Config, [("beta", "1,2"), ("region", "1,2,3;4,5,6")])
+    assert len(combos) == 4
+    assert combos[0] == {"beta": 1.0, "region": (1.0, 2.0, 3.0)}
+
+
+@pytest.mark.parametrize("name, module", [("static", static_exploration),
+                                          ("dynamic", dynamic_exploration),
+                                          ("cartpole", cartpole_episodes)])
+def test_shipped_toml_examples_are_the_defaults(name, module) -> None:
+    path = Path(__file__).parents[2] / "experiments" / "configs" / f"{name}.toml"
+    assert resolve(module.Config, None, path) == module.Config()

@@ -1,0 +1,105 @@
+"""Every experiment end to end in --quick mode: files, shapes, reproducibility, resume."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from experiments import cartpole_episodes, dynamic_exploration, static_exploration
+from experiments.cli import EXIT_INTERRUPTED, main
+from experiments.config import resolve
+from experiments.results import load_npz
+
+PLOTS = {"static": ["static_samples.png", "static_information_gain.png"],
+         "dynamic": ["dynamic_information_gain.png", "dynamic_phase_plane.png"],
+         "cartpole": ["cartpole_cost.png", "cartpole_failures.png"]}
+
+
+def _files(run: Path, name: str) -> None:
+    for file in ["config.toml", "config.json", "meta.json", "metrics.npz", "summary.json",
+                 *PLOTS[name]]:
+        assert (run / file).is_file(), file
+    assert (run / PLOTS[name][0]).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert not list(run.rglob("*.tmp*")), "temporary files left behind"
+    assert not list((run / "checkpoints").glob("*")) if (run / "checkpoints").exists() else True
+    meta = json.loads((run / "meta.json").read_text())
+    assert meta["status"] == "complete" and meta["version"]
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["rows"]
+
+
+def test_static_quick(quick_run) -> None:
+    run = quick_run("static")
+    _files(run, "static")
+    config = resolve(static_exploration.Config, static_exploration.QUICK)
+    m = load_npz(run / "metrics.npz")
+    n_T, n_s, n = len(config.horizons), len(config.seeds), config.iterations
+    assert m["information_gain"].shape == (n_T, n_s, n + 1)
+    assert np.all(np.isfinite(m["information_gain"]))
+    assert m["x0"].shape == (n_T, n_s, n, 2) and m["u0"].shape == (n_T, n_s, n, 1)
+    sampled = m["sampled"]
+    assert np.all(np.isfinite(m["x0"][sampled])) and np.all(np.isnan(m["x0"][~sampled]))
+    assert np.all(np.abs(m["x0"][sampled]) <= np.array(config.state_box) + 1e-6)
+    assert np.all(np.abs(m["u0"][sampled]) <= 1.0 + 1e-6)
+    # fixed hyperparameters, stored with the results
+    setup = load_npz(run / "setup" / "seed0.npz")
+    assert setup["hyp_lengthscales"].shape == (2, 3)
+    # adding data never lowers the information gain
+    assert np.all(np.diff(m["information_gain"], axis=-1) >= -1e-9)
+
+
+def test_dynamic_quick(quick_run) -> None:
+    run = quick_run("dynamic")
+    _files(run, "dynamic")
+    config = resolve(dynamic_exploration.Config, dynamic_exploration.QUICK)
+    m = load_npz(run / "metrics.npz")
+    grid = (len(config.settings), len(config.horizons), len(config.seeds))
+    n = config.iterations
+    assert m["information_gain"].shape == grid + (n + 1,)
+    assert m["states"].shape == grid + (n + 1, 2)
+    assert np.all(np.isfinite(m["information_gain"])) and np.all(np.isfinite(m["states"]))
+    assert np.all(m["n_plan"] + m["n_shifted"] + m["n_backup"] == n)
+    assert np.all(m["violations"] == 0)
+    assert len(list((run / "records").glob("*.npz"))) == int(np.prod(grid))
+
+
+def test_cartpole_quick(quick_run) -> None:
+    run = quick_run("cartpole")
+    _files(run, "cartpole")
+    config = resolve(cartpole_episodes.Config, cartpole_episodes.QUICK)
+    m = load_npz(run / "metrics.npz")
+    E, L = config.episodes, config.episode_length
+    for unit in cartpole_episodes.units(config):
+        key = unit["key"]
+        assert m[f"{key}/cost"].shape == (E,) and np.all(np.isfinite(m[f"{key}/cost"]))
+        assert m[f"{key}/states"].shape == (E, L + 1, 4)
+        assert np.all(np.isfinite(m[f"{key}/states"]))
+        assert m[f"{key}/failure"].dtype == bool
+    rows = json.loads((run / "summary.json").read_text())["rows"]
+    assert {row["controller"] for row in rows} == {"safempc", "cautious"}
+
+
+@pytest.mark.parametrize("name", ["static", "dynamic", "cartpole"])
+def test_same_seed_same_numbers(name, quick_run, cli, same_metrics, tmp_path) -> None:
+    same_metrics(quick_run(name), cli([name, "--quick"], tmp_path))
+
+
+@pytest.mark.parametrize("name, stop_after", [("static", 7), ("dynamic", 15),
+                                              ("cartpole", 1)])
+def test_resume_gives_the_uninterrupted_numbers(name, stop_after, quick_run, cli,
+                                                same_metrics, tmp_path) -> None:
+    run = cli([name, "--quick", "--stop-after", str(stop_after)], tmp_path,
+              expect=EXIT_INTERRUPTED)
+    assert not (run / "metrics.npz").exists()
+    assert main([name, "--resume", str(run), "--quiet"]) == 0
+    same_metrics(quick_run(name), run)
+
+
+def test_static_checkpoint_is_per_iteration(cli, tmp_path) -> None:
+    run = cli(["static", "--quick", "--stop-after", "2"], tmp_path, expect=EXIT_INTERRUPTED)
+    checkpoint = load_npz(run / "checkpoints" / "T1-s0.npz")
+    assert int(checkpoint["completed"]) == 2
+    assert not (run / "units" / "T1-s0.npz").exists()

@@ -1,0 +1,48 @@
+"""Run directories: fresh names, atomic writes, generator state."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from experiments.results import (RunDir, atomic_save_npz, atomic_write_text, load_npz,
+                                 restore_rng, rng_state)
+
+
+def test_run_dirs_are_fresh(tmp_path: Path) -> None:
+    a, b = RunDir.create(tmp_path, "static"), RunDir.create(tmp_path, "static")
+    assert a.path != b.path and a.path.is_dir() and b.path.is_dir()
+    assert a.path.name.startswith("static-")
+
+
+def test_atomic_writes_leave_no_temporary_files(tmp_path: Path) -> None:
+    atomic_write_text(tmp_path / "a.txt", "one")
+    atomic_write_text(tmp_path / "a.txt", "two")
+    atomic_save_npz(tmp_path / "m.npz", {"x": np.arange(3)})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.txt", "m.npz"]
+    assert (tmp_path / "a.txt").read_text() == "two"
+    np.testing.assert_array_equal(load_npz(tmp_path / "m.npz")["x"], np.arange(3))
+
+
+def test_failed_write_keeps_the_old_file(tmp_path: Path, monkeypatch) -> None:
+    atomic_save_npz(tmp_path / "m.npz", {"x": np.arange(3)})
+
+    def killed(file, **arrays):  # writes half a file, then dies
+        Path(file).write_bytes(b"PK half")
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(np, "savez", killed)
+    with pytest.raises(KeyboardInterrupt):
+        atomic_save_npz(tmp_path / "m.npz", {"x": np.arange(5)})
+    monkeypatch.undo()
+    np.testing.assert_array_equal(load_npz(tmp_path / "m.npz")["x"], np.arange(3))
+    assert [p.name for p in tmp_path.iterdir()] == ["m.npz"]
+
+
+def test_rng_state_round_trip() -> None:
+    rng = np.random.default_rng(3)
+    rng.random(5)
+    copy = restore_rng(rng_state(rng))
+    np.testing.assert_array_equal(copy.random(4), rng.random(4))
