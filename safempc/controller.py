@@ -210,14 +210,18 @@ class SafeMPC:
 
     def _warm_guess(self) -> tuple[NDArray[np.float64], NDArray[np.float64],
                                    NDArray[np.float64]] | None:
-        """The last solution shifted by one step, with its multipliers, if there is one."""
+        """The last solution shifted to the current step, with its multipliers, if there
+        is one (shifted once per step since it was found: ``_plan_age + 1`` times)."""
         warm, plan, problem = self._warm, self.plan, self.problem
         if warm is None or plan is None:
             return None
         tail = np.asarray(self.backup(plan.centres[-1]), float).reshape(-1)
-        return (problem.shift(warm.x, tail),
-                problem.shift(warm.lam_x, np.zeros(self.config.n_u)),
-                problem.shift_constraint_multipliers(warm.lam_g))
+        w, lam_x, lam_g = warm.x, warm.lam_x, warm.lam_g
+        for _ in range(self._plan_age + 1):
+            w = problem.shift(w, tail)
+            lam_x = problem.shift(lam_x, np.zeros(self.config.n_u))
+            lam_g = problem.shift_constraint_multipliers(lam_g)
+        return w, lam_x, lam_g
 
     def _solve(self, state: NDArray[np.float64],
                start: tuple[NDArray[np.float64], NDArray[np.float64] | None,

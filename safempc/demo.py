@@ -70,9 +70,13 @@ def run_demo(horizon: int = 3, n_steps: int = 100, seed: int = 0, n_initial: int
     hyper = GPResidualModel(max_points=n_hyper).fit(
         *residual_data(X_fit, U_fit, plant.step(X_fit, U_fit, rng), prior)).hyperparameters_
 
-    # Initial data: the backup from small random states near the origin.
+    # Initial data: the backup from small random states near the origin, its inputs
+    # dithered by +-30 % of the input range. Without the dither u = K x exactly, the GP
+    # cannot separate the input's effect from the state's, its std keeps the prior slope
+    # along u, and no T = 5 tube fits into the safe set.
     states = rng.uniform([-0.1, -0.3], [0.1, 0.3], size=(n_initial, plant.n_x))
-    inputs = backup(states)
+    dither = 0.3 * plant.input_upper * rng.uniform(-1.0, 1.0, size=(n_initial, plant.n_u))
+    inputs = plant.clip_input(backup(states) + dither)
     Z, Y = residual_data(states, inputs, plant.step(states, inputs, rng), prior)
     gp = GPResidualModel(hyperparameters=hyper).fit(Z, Y)
     gain_before = gp.information_gain()

@@ -78,6 +78,10 @@ DEFAULT_EIGENVALUE_BOUND = "schatten8"
 
 _SCALE_FLOOR = 1e-12   # keeps s = tr(M) + floor > 0 (and 1/s moderate) at M = 0
 _DELTA = 1e-9          # relative smoothing of tr(N^k); adds at most delta * tr(M)
+#: Added to every bound: relative rounding factors cannot cover subnormal numbers, whose
+#: relative precision is lost (hypothesis found eigenvalues ~1e-321 where ``tr(M)`` came
+#: out 3 % below ``lambda_max``).
+_UNDERFLOW = 1e-300
 _ROUNDING = 1e-12      # relative inflation that covers floating-point rounding
 
 
@@ -126,7 +130,7 @@ def schatten_bound(M: Matrix, k: int) -> Matrix:
     if k < 1 or k & (k - 1):
         raise ParameterError(f"k must be a power of two, got {k}")
     if k == 1:
-        return (1.0 + _ROUNDING) * trace_bound(M)
+        return (1.0 + _ROUNDING) * trace_bound(M) + _UNDERFLOW
     s = ca.trace(M) + _SCALE_FLOOR
     P = M / s
     power = 1
@@ -135,7 +139,7 @@ def schatten_bound(M: Matrix, k: int) -> Matrix:
         power *= 2
     # tr(P P) = sum_ij P_ij P_ji, no matrix product needed.
     trace_power = ca.sum1(ca.sum2(P * ca.transpose(P)))
-    return (1.0 + _ROUNDING) * s * (trace_power + _DELTA ** k) ** (1.0 / k)
+    return (1.0 + _ROUNDING) * s * (trace_power + _DELTA ** k) ** (1.0 / k) + _UNDERFLOW
 
 
 def lambda_max_upper_bound(Q: Matrix, K: Matrix | None = None,

@@ -42,6 +42,9 @@ class IpoptOptions:
         Initial barrier parameter of a warm-started solve.
     linear_solver : str, default "mumps"
     print_level : int, default 0
+    record_time : bool, default False
+        Record CasADi's per-function timers (``t_wall_nlp_hess_l``, ``t_wall_nlp_jac_g``,
+        ``t_wall_total``, ...) in :attr:`SolveResult.stats`, for benchmarks.
     extra : mapping, optional
         Further Ipopt options by name (without the ``ipopt.`` prefix).
     """
@@ -55,6 +58,7 @@ class IpoptOptions:
     warm_mu_init: float = 1e-4
     linear_solver: str = "mumps"
     print_level: int = 0
+    record_time: bool = False
     extra: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -90,7 +94,8 @@ class IpoptOptions:
                 "warm_start_mult_bound_push": 1e-9,
             })
         ipopt.update(self.extra)
-        return {"ipopt": ipopt, "print_time": False, "error_on_fail": False}
+        return {"ipopt": ipopt, "print_time": False, "record_time": bool(self.record_time),
+                "error_on_fail": False}
 
 
 class IpoptSolver:

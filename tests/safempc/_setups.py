@@ -13,6 +13,7 @@ controller, since both are mutated by a closed-loop run.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from dataclasses import dataclass
 from typing import Any
@@ -30,7 +31,7 @@ from safempc.config import SafeMPCConfig, TrackingCost
 from safempc.controller import SafeMPC
 
 __all__ = ["Setup", "pendulum_setup", "cartpole_setup", "PENDULUM_REGION", "CARTPOLE_REGION",
-           "CARTPOLE_TARGET"]
+           "CARTPOLE_TARGET", "EXCITATION"]
 
 #: Half-widths of the box of ``z = (theta, theta', u)`` on which the pendulum's
 #: hyperparameters and Lipschitz constants are fitted (as in :mod:`safempc.demo`).
@@ -43,6 +44,19 @@ CARTPOLE_TARGET = np.array([2.5, 0.0, 0.0, 0.0])
 #: The cart-pole GP ignores the cart position (the dynamics do not depend on it).
 CARTPOLE_INPUT_MAP = np.eye(5)[1:]
 
+#: Dither of the 25 initial inputs, as a fraction of the input bound. The demo applies
+#: the pure backup ``u = K x``; then every initial ``z = (x, u)`` lies in the subspace
+#: ``u = K x``, the linear kernel's posterior std keeps its prior slope across it, and the
+#: sampled Lipschitz constant of the pendulum's theta'-std is 0.88 instead of 0.16
+#: (seed 0). With 0.88 the tube's semi-axes grow ~3x per step and no T = 5 plan exists
+#: from the origin (the demo at T = 5 finds none).
+EXCITATION = 0.3
+#: Smallest lengthscale kept from the fit, per plant. The cart-pole's fit on 200 noisy
+#: transitions returns lengthscales down to 0.04 rad on theta for outputs whose residual
+#: is mostly noise (noise variance 0.75 on the standardised scale); the sampled Lipschitz
+#: constant of the mean's gradient is then 23 and the T >= 2 tube explodes (semi-axes
+#: 1e3 at step 3). Clamping is a smoothness prior; it is applied after the fit.
+_MIN_LENGTHSCALE = {"pendulum": 0.0, "cartpole": 1.0}
 _N_HYPER = 200
 _N_INITIAL = 25
 #: Half-widths of the box of initial states (inside the safe sets) from which the 25
@@ -92,20 +106,24 @@ def _hyperparameters(name: str) -> GPHyperparameters:
     rng = np.random.default_rng(1234)
     Z, Y = _random_transitions(plant, region, _N_HYPER, rng)
     gp = GPResidualModel(max_points=_N_HYPER, input_map=input_map).fit(Z, Y)
-    return gp.hyperparameters_
+    fitted = gp.hyperparameters_
+    return dataclasses.replace(fitted, lengthscales=np.maximum(fitted.lengthscales,
+                                                               _MIN_LENGTHSCALE[name]))
 
 
 @functools.lru_cache(maxsize=None)
-def _initial(name: str, seed: int) -> tuple[NDArray[np.float64], NDArray[np.float64],
-                                            LipschitzConstants, int]:
-    """Initial data (25 backup transitions from small states), the Lipschitz estimate of
-    the GP fitted on it, and the state of the seed's generator afterwards (as a seed)."""
+def _initial(name: str, seed: int, excitation: float
+             ) -> tuple[NDArray[np.float64], NDArray[np.float64], LipschitzConstants, int]:
+    """Initial data (25 backup transitions from small states, inputs dithered by
+    ``excitation`` times the input bound), the Lipschitz estimate of the GP fitted on it,
+    and a seed for the run drawn from the seed's generator afterwards."""
     plant, region, input_map = _PLANTS[name]()
     rng = np.random.default_rng(seed)
     backup = LQRBackup.for_plant(plant)
     small = _INITIAL_HALF_WIDTHS[name]
     states = rng.uniform(-small, small, size=(_N_INITIAL, plant.n_x))
-    inputs = backup(states)
+    dither = excitation * plant.input_upper * rng.uniform(-1.0, 1.0, (_N_INITIAL, plant.n_u))
+    inputs = plant.clip_input(backup(states) + dither)
     Z, Y = residual_data(states, inputs, plant.step(states, inputs, rng), plant.prior())
     gp = GPResidualModel(hyperparameters=_hyperparameters(name), input_map=input_map).fit(Z, Y)
     lipschitz = gp.estimate_lipschitz(-region, region, n_samples=500, safety_factor=2.0,
@@ -124,10 +142,10 @@ def _cartpole() -> tuple[Plant, NDArray[np.float64], NDArray[np.float64]]:
 _PLANTS = {"pendulum": _pendulum, "cartpole": _cartpole}
 
 
-def _make(name: str, horizon: int, seed: int, max_points: int,
+def _make(name: str, horizon: int, seed: int, max_points: int, excitation: float,
           **settings: Any) -> Setup:
     plant, _, input_map = _PLANTS[name]()
-    Z, Y, lipschitz, run_seed = _initial(name, seed)
+    Z, Y, lipschitz, run_seed = _initial(name, seed, float(excitation))
     gp = GPResidualModel(hyperparameters=_hyperparameters(name), input_map=input_map,
                          max_points=max_points).fit(Z, Y)
     backup = LQRBackup.for_plant(plant)
@@ -138,7 +156,7 @@ def _make(name: str, horizon: int, seed: int, max_points: int,
 
 
 def pendulum_setup(horizon: int, seed: int = 0, max_points: int = 150,
-                   **settings: Any) -> Setup:
+                   excitation: float = EXCITATION, **settings: Any) -> Setup:
     """The pendulum of :mod:`safempc.demo`: dynamic exploration by default.
 
     Parameters
@@ -149,15 +167,18 @@ def pendulum_setup(horizon: int, seed: int = 0, max_points: int = 150,
         Seed of the initial data, the Lipschitz samples and the run's process noise.
     max_points : int, default 150
         GP capacity (slots in the NLP's parameter vector).
+    excitation : float, default EXCITATION
+        Dither of the initial inputs as a fraction of the input bound (0 reproduces the
+        demo's pure backup transitions).
     **settings
         Further :class:`SafeMPCConfig` fields; default ``objective="exploration"``.
     """
     settings.setdefault("objective", "exploration")
-    return _make("pendulum", horizon, seed, max_points, **settings)
+    return _make("pendulum", horizon, seed, max_points, excitation, **settings)
 
 
 def cartpole_setup(horizon: int, seed: int = 0, max_points: int = 150,
-                   **settings: Any) -> Setup:
+                   excitation: float = EXCITATION, **settings: Any) -> Setup:
     """The cart-pole tracking ``CARTPOLE_TARGET`` (the cart towards x = 2.5 m) under its
     state constraints, by default.
 
@@ -166,6 +187,7 @@ def cartpole_setup(horizon: int, seed: int = 0, max_points: int = 150,
     horizon : int
     seed : int, default 0
     max_points : int, default 150
+    excitation : float, default EXCITATION
     **settings
         Further :class:`SafeMPCConfig` fields; default a tracking objective with weights
         ``diag(1, 0.1, 1, 0.1)`` on the state and 0.1 on the input.
@@ -174,4 +196,4 @@ def cartpole_setup(horizon: int, seed: int = 0, max_points: int = 150,
         settings["objective"] = "tracking"
         settings["tracking"] = TrackingCost(np.diag([1.0, 0.1, 1.0, 0.1]), np.array([[0.1]]),
                                             target=CARTPOLE_TARGET)
-    return _make("cartpole", horizon, seed, max_points, **settings)
+    return _make("cartpole", horizon, seed, max_points, excitation, **settings)

@@ -268,3 +268,37 @@ def test_free_initial_state_stays_in_its_set() -> None:
     assert plan is not None and info.feasible
     assert np.all(box.margins(plan.x0) >= -1e-9)
     np.testing.assert_allclose(plan.x0, [0.5, 0.5], atol=1e-5)
+
+
+def test_warm_start_is_shifted_once_per_step_since_the_last_plan() -> None:
+    """After fallback steps the warm start must be the last solution shifted by the
+    number of steps since it was found, not by one step every time (regression)."""
+    horizon = 4
+    backup = _Backup()
+    factory = _FailAfter(n_ok=1)
+    guesses: list[np.ndarray] = []
+
+    def recording(problem):
+        solver = factory(problem)
+        inner = solver.solve
+
+        class Solver:
+            def solve(self, x0, *args, **kwargs) -> SolveResult:
+                guesses.append(np.array(x0, dtype=float))
+                return inner(x0, *args, **kwargs)
+
+        return Solver()
+
+    controller = SafeMPC(_config(horizon), LinearModel(A, B), ConstantResidual(2, 1),
+                         backup, solver=recording)
+    x = np.array([0.5, -0.3])
+    u = controller.step(x)
+    plan, problem = controller.plan, controller.problem
+    w = problem.join(plan.k)
+    tail = backup(plan.centres[-1])
+    for age in range(1, horizon):
+        x = A @ x + B @ u
+        u = controller.step(x)
+        assert controller.info.source is InputSource.SHIFTED
+        w = problem.shift(w, tail)
+        np.testing.assert_allclose(guesses[age], w, atol=1e-12)
