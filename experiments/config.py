@@ -42,6 +42,11 @@ class CommonConfig:
         GP training points kept (maximum-variance selection beyond).
     n_initial : int, default 25
         Transitions gathered under the backup before learning starts.
+    initial_excitation : float, default 0.3
+        The backup's inputs of those transitions are dithered uniformly by this fraction
+        of the input bound. With 0 (the pure backup), ``u = K x`` exactly, the GP's linear
+        kernel cannot separate the input's effect from the state's, its std keeps the
+        prior slope along ``u``, and no pendulum tube with T = 5 fits the safe set.
     n_hyper : int, default 200
         Random transitions of the region for the one-off hyperparameter fit.
     hyper_iterations : int, default 100
@@ -58,6 +63,7 @@ class CommonConfig:
     beta: float = 2.0
     max_points: int = 150
     n_initial: int = 25
+    initial_excitation: float = 0.3
     n_hyper: int = 200
     hyper_iterations: int = 100
     lipschitz_samples: int = 500

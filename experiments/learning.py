@@ -61,6 +61,9 @@ def prepare_setup(plant: Any, seed: int, config: Any, region: NDArray[np.float64
     hyper = fitted.hyperparameters_
     states = rng.uniform(-initial_spread, initial_spread, size=(config.n_initial, n_x))
     inputs = np.asarray(backup(states), dtype=float).reshape(config.n_initial, plant.n_u)
+    dither = config.initial_excitation * plant.input_upper * rng.uniform(
+        -1.0, 1.0, size=inputs.shape)
+    inputs = plant.clip_input(inputs + dither)
     Z0, Y0 = sm.residual_data(states, inputs, plant.step(states, inputs, rng), prior)
     setup: dict[str, np.ndarray] = {f"hyp_{name}": np.asarray(getattr(hyper, name))
                                     for name in _HYPER_FIELDS}

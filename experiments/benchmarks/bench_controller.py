@@ -24,7 +24,7 @@ Timing notes: ``OPENBLAS_NUM_THREADS=1`` (and OMP/MKL) is set before numpy is im
 because the machine has 2 cores and BLAS threads make the timings erratic. Hyperparameter
 fits and Lipschitz estimates are not timed. Run nothing else at the same time.
 
-Run from the repository root: ``python benchmarks/bench_controller.py [--quick]``
+Run from the repository root: ``python experiments/benchmarks/bench_controller.py [--quick]``
 (``--quick``: 30 steps per run instead of 100; the 150-point GPs then grow to 55 points
 only).
 """
@@ -60,7 +60,7 @@ UPDATE_TARGET_MS = 5.0
 
 def _load_setups() -> ModuleType:
     """The shared setups, loaded from their file (tests/ is not an installed package)."""
-    path = Path(__file__).resolve().parents[1] / "tests" / "safempc" / "_setups.py"
+    path = Path(__file__).resolve().parents[2] / "tests" / "safempc" / "_setups.py"
     spec = importlib.util.spec_from_file_location("_setups", path)
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)

@@ -1,6 +1,6 @@
 """Benchmark of the GP residual model's CasADi export against GPyTorch's prediction.
 
-Run from the repository root: ``python benchmarks/bench_gp.py``. For input widths 3
+Run from the repository root: ``python experiments/benchmarks/bench_gp.py``. For input widths 3
 (pendulum: 2 states + 1 input, 2 outputs) and 5 (cart-pole: 4 states + 1 input, 4 outputs)
 at 150 training points, Matern-5/2 + linear kernel, it prints microseconds per evaluation
 (median and [min, max] over repeats; each repeat averages many calls):

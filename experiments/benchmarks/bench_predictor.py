@@ -7,7 +7,7 @@ construction), and evaluating each (median and interquartile range over repeats)
 every eigenvalue bound. Lipschitz constants are placeholders (all 1.0): they change the
 numbers, not the cost.
 
-Run from the repository root: ``python benchmarks/bench_predictor.py``.
+Run from the repository root: ``python experiments/benchmarks/bench_predictor.py``.
 """
 
 from __future__ import annotations
