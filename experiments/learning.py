@@ -50,21 +50,14 @@ def prepare_setup(plant: Any, seed: int, config: Any, region: NDArray[np.float64
         ``hyp_<field>``, ``Z0``, ``Y0``, ``lip_std``, ``lip_mean_gradient``, ``region``.
     """
     rng = np.random.default_rng([int(seed), 0])
-    prior = plant.prior()
     backup = sm.LQRBackup.for_plant(plant)
-    n_x = plant.n_x
-    Z_fit = rng.uniform(-region, region, size=(config.n_hyper, region.size))
-    X_fit, U_fit = Z_fit[:, :n_x], Z_fit[:, n_x:]
     fitted = sm.GPResidualModel(kernel=config.kernel, max_points=config.n_hyper,
                                 input_map=input_map, n_iterations=config.hyper_iterations)
-    fitted.fit(*sm.residual_data(X_fit, U_fit, plant.step(X_fit, U_fit, rng), prior))
+    fitted.fit(*sm.random_transitions(plant, region, config.n_hyper, rng))
     hyper = fitted.hyperparameters_
-    states = rng.uniform(-initial_spread, initial_spread, size=(config.n_initial, n_x))
-    inputs = np.asarray(backup(states), dtype=float).reshape(config.n_initial, plant.n_u)
-    dither = config.initial_excitation * plant.input_upper * rng.uniform(
-        -1.0, 1.0, size=inputs.shape)
-    inputs = plant.clip_input(inputs + dither)
-    Z0, Y0 = sm.residual_data(states, inputs, plant.step(states, inputs, rng), prior)
+    states = rng.uniform(-initial_spread, initial_spread, size=(config.n_initial, plant.n_x))
+    Z0, Y0 = sm.policy_transitions(plant, backup, states, rng,
+                                   excitation=config.initial_excitation)
     setup: dict[str, np.ndarray] = {f"hyp_{name}": np.asarray(getattr(hyper, name))
                                     for name in _HYPER_FIELDS}
     setup.update(Z0=Z0, Y0=Y0, region=np.asarray(region, float))

@@ -14,6 +14,7 @@ from models.dynamics import LinearModel, NonlinearModel, PriorModel
 from models.gp import GPHyperparameters, GPResidualModel, residual_data
 from models.pendulum import InvertedPendulum, PendulumParameters
 from models.residual import LipschitzConstants, ResidualModel
+from models.transitions import policy_transitions, random_transitions
 from safempc.backup import LQRBackup
 from safempc.cautious import CautiousMPC, CautiousPredictor
 from safempc.config import PerformanceTrajectory, SafeMPCConfig, TrackingCost
@@ -48,7 +49,8 @@ __all__ = [
     # plants, priors, residual model
     "InvertedPendulum", "PendulumParameters", "CartPole", "CartPoleParameters",
     "PriorModel", "LinearModel", "NonlinearModel",
-    "GPResidualModel", "GPHyperparameters", "residual_data",
+    "GPResidualModel", "GPHyperparameters", "residual_data", "random_transitions",
+    "policy_transitions",
     "ResidualModel", "LipschitzConstants",
     # controllers
     "SafeMPCConfig", "TrackingCost", "PerformanceTrajectory", "SafeMPC", "CautiousMPC",

@@ -16,8 +16,9 @@ from typing import Sequence
 
 import numpy as np
 
-from models.gp import GPResidualModel, residual_data
+from models.gp import GPResidualModel
 from models.pendulum import InvertedPendulum
+from models.transitions import policy_transitions, random_transitions
 from safempc.backup import LQRBackup
 from safempc.config import SafeMPCConfig
 from safempc.controller import SafeMPC
@@ -65,20 +66,16 @@ def run_demo(horizon: int = 3, n_steps: int = 100, seed: int = 0, n_initial: int
     # Hyperparameters: fitted once on separate random transitions of the region the tubes
     # can reach, then kept fixed (as in the method's experiments).
     region = np.array([0.6, 2.5, float(plant.input_upper[0])])
-    Z_fit = rng.uniform(-region, region, size=(n_hyper, plant.n_x + plant.n_u))
-    X_fit, U_fit = Z_fit[:, :plant.n_x], Z_fit[:, plant.n_x:]
     hyper = GPResidualModel(max_points=n_hyper).fit(
-        *residual_data(X_fit, U_fit, plant.step(X_fit, U_fit, rng), prior)).hyperparameters_
+        *random_transitions(plant, region, n_hyper, rng)).hyperparameters_
 
     # Initial data: the backup from small random states near the origin, its inputs
     # dithered by +-30 % of the input range. Without the dither u = K x exactly, the GP
     # cannot separate the input's effect from the state's, its std keeps the prior slope
     # along u, and no T = 5 tube fits into the safe set.
     states = rng.uniform([-0.1, -0.3], [0.1, 0.3], size=(n_initial, plant.n_x))
-    dither = 0.3 * plant.input_upper * rng.uniform(-1.0, 1.0, size=(n_initial, plant.n_u))
-    inputs = plant.clip_input(backup(states) + dither)
-    Z, Y = residual_data(states, inputs, plant.step(states, inputs, rng), prior)
-    gp = GPResidualModel(hyperparameters=hyper).fit(Z, Y)
+    gp = GPResidualModel(hyperparameters=hyper).fit(
+        *policy_transitions(plant, backup, states, rng, excitation=0.3))
     gain_before = gp.information_gain()
 
     # Lipschitz constants: a sampled estimate on that region, with a safety factor.

@@ -22,10 +22,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from models.cartpole import CartPole
-from models.gp import GPHyperparameters, GPResidualModel, residual_data
+from models.gp import GPHyperparameters, GPResidualModel
 from models.pendulum import InvertedPendulum
 from models.plant import Plant
 from models.residual import LipschitzConstants
+from models.transitions import policy_transitions, random_transitions
 from safempc.backup import LQRBackup
 from safempc.config import SafeMPCConfig, TrackingCost
 from safempc.controller import SafeMPC
@@ -90,21 +91,13 @@ class Setup:
     rng: np.random.Generator
 
 
-def _random_transitions(plant: Plant, region: NDArray[np.float64], n: int,
-                        rng: np.random.Generator) -> tuple[NDArray[np.float64],
-                                                           NDArray[np.float64]]:
-    Z = rng.uniform(-region, region, size=(n, region.size))
-    X, U = Z[:, :plant.n_x], Z[:, plant.n_x:]
-    return residual_data(X, U, plant.step(X, U, rng), plant.prior())
-
-
 @functools.lru_cache(maxsize=None)
 def _hyperparameters(name: str) -> GPHyperparameters:
     """The hyperparameters of plant ``name``, fitted once on 200 noisy random transitions
     (seed 1234, independent of the run seeds)."""
     plant, region, input_map = _PLANTS[name]()
     rng = np.random.default_rng(1234)
-    Z, Y = _random_transitions(plant, region, _N_HYPER, rng)
+    Z, Y = random_transitions(plant, region, _N_HYPER, rng)
     gp = GPResidualModel(max_points=_N_HYPER, input_map=input_map).fit(Z, Y)
     fitted = gp.hyperparameters_
     return dataclasses.replace(fitted, lengthscales=np.maximum(fitted.lengthscales,
@@ -122,9 +115,7 @@ def _initial(name: str, seed: int, excitation: float
     backup = LQRBackup.for_plant(plant)
     small = _INITIAL_HALF_WIDTHS[name]
     states = rng.uniform(-small, small, size=(_N_INITIAL, plant.n_x))
-    dither = excitation * plant.input_upper * rng.uniform(-1.0, 1.0, (_N_INITIAL, plant.n_u))
-    inputs = plant.clip_input(backup(states) + dither)
-    Z, Y = residual_data(states, inputs, plant.step(states, inputs, rng), plant.prior())
+    Z, Y = policy_transitions(plant, backup, states, rng, excitation)
     gp = GPResidualModel(hyperparameters=_hyperparameters(name), input_map=input_map).fit(Z, Y)
     lipschitz = gp.estimate_lipschitz(-region, region, n_samples=500, safety_factor=2.0,
                                       rng=rng)
