@@ -119,10 +119,13 @@ def run_unit(config: Config, unit: dict[str, Any], run: RunDir, progress: Progre
     controller = sm.SafeMPC(mpc_config(config, plant, setting, T, lipschitz_from(setup)),
                             prior, gp, backup)
     rng = np.random.default_rng([seed, T, SETTINGS.index(setting), _STREAM])
-    gains = [gp.information_gain()]
+    collected = [np.asarray(setup["Z0"])]
+    gains = [gp.information_gain(collected[0])]
 
     def after_step(t: int, x: np.ndarray, u: np.ndarray) -> None:
-        gains.append(gp.information_gain())
+        # Every input collected so far, also those the GP's selection dropped.
+        collected.append(np.hstack([x, u])[None])
+        gains.append(gp.information_gain(np.vstack(collected)))
         progress.tick(gain=gains[-1], plan=float(controller.info.feasible))
 
     progress.start(config.iterations, 0, f"dynamic {key}")

@@ -8,7 +8,9 @@ exists from it). The true plant (with noise) is evaluated at ``(x_0, u_0)`` and 
 transition is added to the GP (fixed hyperparameters). If no restart is feasible, the
 iteration is recorded as infeasible and nothing is sampled.
 
-The metric is the information gain of the kept GP data after every iteration. Units are
+The metric is the information gain of all data collected so far (the initial data and every
+sample, also those the GP's maximum-variance selection dropped beyond ``max_points``),
+with the fixed hyperparameters, after every iteration. Units are
 (horizon, seed); each checkpoints after every iteration (the transitions added so far and
 the generator state), and a resumed unit replays the additions to rebuild the GP exactly.
 """
@@ -95,7 +97,7 @@ def run_unit(config: Config, unit: dict[str, Any], run: RunDir, progress: Progre
     checkpoint = run.load_checkpoint(key)
     if checkpoint is None:
         start, rng = 0, np.random.default_rng([seed, T, _STREAM])
-        m["information_gain"][0] = gp.information_gain()
+        m["information_gain"][0] = gp.information_gain(setup["Z0"])
     else:
         start, rng = int(checkpoint["completed"]), restore_rng(checkpoint["rng"])
         m = {name: checkpoint[name].copy() for name in m}
@@ -128,7 +130,7 @@ def run_unit(config: Config, unit: dict[str, Any], run: RunDir, progress: Progre
             m["sampled"][i] = True
             m["x0"][i], m["u0"][i], m["x_next"][i], m["residual"][i] = x0, u0, x_next, residual
             m["objective"][i] = best_objective
-        m["information_gain"][i + 1] = gp.information_gain()
+        m["information_gain"][i + 1] = gp.information_gain(_collected(setup["Z0"], m, i + 1))
         run.save_checkpoint(key, {**m, "completed": i + 1, "rng": rng_state(rng)})
         progress.tick(gain=m["information_gain"][i + 1])
     run.save_unit(key, {**m, "safe_set_H": plant.safe_set[0], "safe_set_h": plant.safe_set[1]})
@@ -162,3 +164,10 @@ def collect(config: Config, run: RunDir) -> tuple[dict[str, np.ndarray], dict[st
                      "mean_iteration_time_s": float(u["solve_time"].mean())})
     return metrics, {"rows": rows, "infeasible_policy": "an iteration without a feasible "
                      "restart samples nothing and is counted in infeasible_iterations"}
+
+
+def _collected(Z0: np.ndarray, m: dict[str, np.ndarray], n_done: int) -> np.ndarray:
+    """Every input collected after ``n_done`` iterations: the initial data and the samples
+    (also those the GP's selection dropped beyond ``max_points``)."""
+    sampled = m["sampled"][:n_done]
+    return np.vstack([Z0, np.hstack([m["x0"][:n_done], m["u0"][:n_done]])[sampled]])

@@ -206,12 +206,29 @@ class GPResidualModel:
             variances.append(scale**2 * clamped)
         return np.column_stack(means), np.column_stack(variances)
 
-    def information_gain(self) -> float:
-        """``0.5 * sum_j log det(I + K_j / noise_j)`` over the kept training set (2.31)."""
+    def information_gain(self, Z: Optional[ArrayLike] = None) -> float:
+        """``0.5 * sum_j log det(I + K_j / noise_j)`` (2.31), with the model's
+        hyperparameters.
+
+        Parameters
+        ----------
+        Z : array_like, shape (N, n_inputs), optional
+            The inputs to measure, e.g. every point collected so far, also those that the
+            selection dropped beyond ``max_points``. Default: the kept training set.
+        """
         self._require_fitted()
-        m = self.Z_.shape[0]
-        return float(sum(-np.sum(np.log(np.diag(linv))) - 0.5 * m * np.log(noise)
-                         for linv, noise in zip(self._linv, self.hyperparameters_.noise_variance)))
+        if Z is None:
+            m = self.Z_.shape[0]
+            return float(sum(-np.sum(np.log(np.diag(linv))) - 0.5 * m * np.log(noise)
+                             for linv, noise in zip(self._linv,
+                                                    self.hyperparameters_.noise_variance)))
+        inputs = as_array(Z, "Z", shape=(None, self.n_inputs)) @ self._map.T
+        total = 0.0
+        for j in range(self.n_outputs):
+            lengthscales, signal, linear, noise = self.hyperparameters_.output(j)
+            K = kernel_matrix(self.kernel, inputs, inputs, lengthscales, signal, linear)
+            total += 0.5 * np.linalg.slogdet(np.eye(inputs.shape[0]) + K / noise)[1]
+        return float(total)
 
     @property
     def n_inputs(self) -> int:

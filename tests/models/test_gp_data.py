@@ -226,3 +226,14 @@ def test_std_lipschitz_bound_holds_on_random_pairs(kernel: str, linear: bool) ->
     quotient = np.abs(np.sqrt(va) - np.sqrt(vb)) / np.linalg.norm(a - b, axis=1)[:, None]
     assert np.all(quotient <= bound * (1 + 1e-9))
     assert np.all(quotient.max(axis=0) > 0.4 * bound)
+
+
+def test_information_gain_of_given_inputs() -> None:
+    """On the kept set it equals the factor-based value; beyond max_points it counts the
+    dropped points too (so it keeps growing where the kept set's value is capped)."""
+    rng = np.random.default_rng(5)
+    Z = rng.uniform(-1, 1, size=(40, 3))
+    Y = np.column_stack([np.sin(Z[:, 0]), np.cos(Z[:, 1])])
+    gp = GPResidualModel("matern52", True, max_points=30, hyperparameters=HYP).fit(Z, Y)
+    assert gp.information_gain(gp.Z_) == pytest.approx(gp.information_gain(), rel=1e-10)
+    assert gp.information_gain(Z) > gp.information_gain() + 1e-3
