@@ -18,7 +18,7 @@ from models.transitions import policy_transitions, random_transitions
 from safempc.backup import LQRBackup
 from safempc.cautious import CautiousMPC, CautiousPredictor
 from safempc.config import PerformanceTrajectory, SafeMPCConfig, TrackingCost
-from safempc.controller import SafeMPC
+from safempc.controller import SafeMPC, default_gain
 from safempc.eigen_bounds import EIGENVALUE_BOUNDS, lambda_max_upper_bound
 from safempc.ellipsoid import Ellipsoid, box_to_ellipsoid_shape
 from safempc.exceptions import (
@@ -54,7 +54,7 @@ __all__ = [
     "ResidualModel", "LipschitzConstants",
     # controllers
     "SafeMPCConfig", "TrackingCost", "PerformanceTrajectory", "SafeMPC", "CautiousMPC",
-    "CautiousPredictor", "LQRBackup", "IpoptOptions", "TrajectorySymbols",
+    "CautiousPredictor", "LQRBackup", "default_gain", "IpoptOptions", "TrajectorySymbols",
     "Plan", "StepInfo", "InputSource",
     # simulation and safe sets
     "simulate", "SimulationRecord", "verify_safe_set", "SafeSetReport",

@@ -93,6 +93,7 @@ class SimulationRecord:
         path = Path(path)
         if path.suffix != ".npz":
             path = path.with_suffix(".npz")
+        path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(path.name + ".tmp.npz")
         arrays = {name: getattr(self, name) for name in self._ARRAYS}
         np.savez(tmp, metadata=np.array(json.dumps(self.metadata)), **arrays)
