@@ -17,6 +17,7 @@ with :func:`os.replace`, so a killed run never leaves a half-written file.
 from __future__ import annotations
 
 import datetime as _dt
+import io
 import json
 import os
 import secrets
@@ -83,17 +84,9 @@ def atomic_save_npz(path: str | Path, arrays: Mapping[str, Any]) -> Path:
     for name, value in arrays.items():
         if value.dtype == object:
             raise TypeError(f"{name}: object arrays would need pickles; not stored")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp.npz", dir=path.parent)
-    os.close(fd)
-    try:
-        np.savez(tmp, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    return atomic_write_bytes(path, buffer.getvalue())
 
 
 def load_npz(path: str | Path) -> dict[str, np.ndarray]:

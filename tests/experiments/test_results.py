@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -30,15 +31,19 @@ def test_failed_write_keeps_the_old_file(tmp_path: Path, monkeypatch) -> None:
     atomic_save_npz(tmp_path / "m.npz", {"x": np.arange(3)})
 
     def killed(file, **arrays):  # writes half a file, then dies
-        Path(file).write_bytes(b"PK half")
+        file.write(b"PK half")
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(np, "savez", killed)
-    with pytest.raises(KeyboardInterrupt):
-        atomic_save_npz(tmp_path / "m.npz", {"x": np.arange(5)})
-    monkeypatch.undo()
-    np.testing.assert_array_equal(load_npz(tmp_path / "m.npz")["x"], np.arange(3))
-    assert [p.name for p in tmp_path.iterdir()] == ["m.npz"]
+    def killed_on_disk(fd):  # the bytes are in the temporary file, then the process dies
+        raise KeyboardInterrupt
+
+    for module, name, fake in ((np, "savez", killed), (os, "fsync", killed_on_disk)):
+        monkeypatch.setattr(module, name, fake)
+        with pytest.raises(KeyboardInterrupt):
+            atomic_save_npz(tmp_path / "m.npz", {"x": np.arange(5)})
+        monkeypatch.undo()
+        np.testing.assert_array_equal(load_npz(tmp_path / "m.npz")["x"], np.arange(3))
+        assert [p.name for p in tmp_path.iterdir()] == ["m.npz"]
 
 
 def test_rng_state_round_trip() -> None:
