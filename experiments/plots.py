@@ -69,10 +69,8 @@ def _units(run: RunDir) -> list[str]:
 
 
 def _safe_polygon(ax: Any, H: np.ndarray, h: np.ndarray) -> None:
-    vertices = sm.Polytope(H, h).vertices()
-    closed = np.vstack([vertices, vertices[:1]])
-    ax.fill(closed[:, 0], closed[:, 1], color="tab:red", alpha=0.15)
-    ax.plot(closed[:, 0], closed[:, 1], color="tab:red", lw=1.2, label=r"$X_{safe}$")
+    sm.plot_polytope(ax, sm.Polytope(H, h), fill_alpha=0.15, color="tab:red", lw=1.2,
+                     label=r"$X_{safe}$")
 
 
 # ---- static exploration ------------------------------------------------------------------

@@ -31,7 +31,7 @@ from safempc.exceptions import (
 )
 from safempc.objectives import TrajectorySymbols
 from safempc.plan import InputSource, Plan, StepInfo
-from safempc.plotting import plot_tube
+from safempc.plotting import plot_polytope, plot_tube
 from safempc.polytope import Polytope
 from safempc.predictor import EllipsoidalPredictor
 from safempc.safe_set import SafeSetReport, largest_verified_scale, verify_safe_set
@@ -62,6 +62,7 @@ __all__ = [
     # geometry
     "Polytope", "Ellipsoid", "EllipsoidalPredictor", "TubeConstraints",
     "box_to_ellipsoid_shape", "lambda_max_upper_bound", "EIGENVALUE_BOUNDS", "plot_tube",
+    "plot_polytope",
     # errors
     "SafeMPCError", "DimensionError", "NonFiniteError", "ParameterError",
     "NotFittedError", "PlanningError",

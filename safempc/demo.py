@@ -120,7 +120,7 @@ def plot(result: DemoResult, path: str | Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from safempc.plotting import plot_tube
+    from safempc.plotting import plot_polytope, plot_tube
 
     record, controller = result.record, result.controller
     fig, (ax_phase, ax_time) = plt.subplots(1, 2, figsize=(11, 4.5))
@@ -129,7 +129,7 @@ def plot(result: DemoResult, path: str | Path) -> Path:
     if plan is not None:
         plot_tube(ax_phase, plan.centres.T, plan.shapes, safe_set=safe, x0=plan.x0)
     else:
-        _polygon(ax_phase, safe)
+        plot_polytope(ax_phase, safe, color="tab:red", label="safe set")
     ax_phase.plot(record.states[:, 0], record.states[:, 1], ".-", lw=0.8, ms=3,
                   color="tab:blue", label="closed loop")
     ax_phase.set_xlabel(r"$\theta$ [rad]")
@@ -149,12 +149,6 @@ def plot(result: DemoResult, path: str | Path) -> Path:
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
-
-
-def _polygon(ax, polytope) -> None:
-    vertices = polytope.vertices()
-    closed = np.vstack([vertices, vertices[:1]])
-    ax.plot(closed[:, 0], closed[:, 1], color="tab:red", label="safe set")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

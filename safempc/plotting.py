@@ -14,7 +14,7 @@ from numpy.typing import ArrayLike, NDArray
 from models.exceptions import DimensionError
 from safempc.polytope import Polytope
 
-__all__ = ["plot_tube", "ellipse_outline"]
+__all__ = ["plot_tube", "plot_polytope", "ellipse_outline"]
 
 
 def ellipse_outline(center: ArrayLike, shape: ArrayLike,
@@ -44,6 +44,38 @@ def _split(centres: ArrayLike | Sequence[ArrayLike],
     if Q.shape != (T, n, n):
         raise DimensionError(f"shapes must hold {T} matrices ({n}, {n}), got {Q.shape}")
     return P, Q
+
+
+def plot_polytope(ax: Any, polytope: Polytope, dims: tuple[int, int] = (0, 1), *,
+                  fill_alpha: float = 0.0, **style: Any) -> list[Any]:
+    """Draw the 2-D projection of a bounded polytope onto ``dims`` as a closed outline.
+
+    Parameters
+    ----------
+    ax : matplotlib Axes
+    polytope : Polytope
+    dims : (int, int), default (0, 1)
+    fill_alpha : float, default 0
+        Also fill the outline with this transparency (in the outline's colour).
+    **style
+        Passed to ``ax.plot`` (``color``, ``label``, ``lw``, ...).
+
+    Returns
+    -------
+    list
+        The artists drawn.
+    """
+    vertices = polytope.vertices()[:, list(dims)]
+    if polytope.dim > 2:
+        from scipy.spatial import ConvexHull
+
+        vertices = vertices[ConvexHull(vertices).vertices]
+    closed = np.vstack([vertices, vertices[:1]])
+    artists = list(ax.plot(closed[:, 0], closed[:, 1], "-", **style))
+    if fill_alpha > 0:
+        artists.extend(ax.fill(closed[:, 0], closed[:, 1], color=artists[0].get_color(),
+                               alpha=fill_alpha))
+    return artists
 
 
 def plot_tube(ax: Any, centres: ArrayLike | Sequence[ArrayLike],
@@ -88,14 +120,8 @@ def plot_tube(ax: Any, centres: ArrayLike | Sequence[ArrayLike],
         path = np.hstack([start[:, None], path])
     artists["centres"].extend(ax.plot(path[0], path[1], "o-", color=color, markersize=3))
     if safe_set is not None:
-        vertices = safe_set.vertices()[:, [i, j]]
-        if safe_set.dim > 2:
-            from scipy.spatial import ConvexHull
-
-            vertices = vertices[ConvexHull(vertices).vertices]
-        closed = np.vstack([vertices, vertices[:1]])
-        artists["safe_set"].extend(ax.plot(closed[:, 0], closed[:, 1], "-", color=safe_color,
-                                           label="safe set"))
+        artists["safe_set"].extend(plot_polytope(ax, safe_set, dims, color=safe_color,
+                                                 label="safe set"))
     ax.set_xlabel(f"x[{i}]")
     ax.set_ylabel(f"x[{j}]")
     return artists
