@@ -44,6 +44,12 @@ class Config(CommonConfig):
     ----------
     horizons : tuple of int, default (1, ..., 5)
         SafeMPC safety horizons T.
+    lipschitz_metric : str, default "kernel"
+        Unlike the pendulum experiments (and the method's source), the Lipschitz constants
+        are stated in the GP's kernel metric: the tube's LQR gain multiplies theta by 18
+        into the input, and in the Euclidean norm that reach dominates the remainder.
+        Measured (seed 0, 2 episodes, T = 2, H = 0): 0 % of the steps had a feasible plan
+        with Euclidean constants, 13 % with the kernel metric.
     perf_horizons : tuple of int, default (0, 5, 10, 15)
         SafeMPC performance-trajectory horizons H (0: none).
     cautious_horizons : tuple of int, default (5, 10, 15, 20)
@@ -69,6 +75,7 @@ class Config(CommonConfig):
     """
 
     seeds: tuple[int, ...] = (0, 1, 2, 3, 4, 5)
+    lipschitz_metric: str = "kernel"
     perf_horizons: tuple[int, ...] = (0, 5, 10, 15)
     cautious_horizons: tuple[int, ...] = (5, 10, 15, 20)
     shared_inputs: int = 1

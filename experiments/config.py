@@ -15,6 +15,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Mapping, TypeVar
 
+import safempc as sm
+
 __all__ = ["CommonConfig", "ConfigError", "resolve", "parse_assignment", "parse_value",
            "field_kind", "to_dict",
            "from_dict", "to_toml"]
@@ -54,6 +56,11 @@ class CommonConfig:
     lipschitz_samples : int, default 500
         Samples of the Lipschitz estimate (``GPResidualModel.estimate_lipschitz``).
     lipschitz_safety_factor : float, default 2.0
+    lipschitz_metric : {"euclidean", "kernel"}, default "euclidean"
+        The norm the Lipschitz constants are stated and estimated in: Euclidean (as in the
+        method's source) or the GP's kernel metric (``GPResidualModel.kernel_metric``),
+        in which inputs with long lengthscales, e.g. the input amplified by the
+        feedback gain, widen the tube far less.
     kernel : str, default "matern52"
         Stationary kernel (with a linear kernel added).
     """
@@ -68,6 +75,7 @@ class CommonConfig:
     hyper_iterations: int = 100
     lipschitz_samples: int = 500
     lipschitz_safety_factor: float = 2.0
+    lipschitz_metric: str = "euclidean"
     kernel: str = "matern52"
 
     def __post_init__(self) -> None:
@@ -84,6 +92,9 @@ class CommonConfig:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not self.beta > 0 or self.lipschitz_safety_factor < 1:
             raise ConfigError("beta must be > 0 and lipschitz_safety_factor >= 1")
+        if self.lipschitz_metric not in sm.LIPSCHITZ_METRICS:
+            raise ConfigError(f"lipschitz_metric must be one of {sm.LIPSCHITZ_METRICS}, "
+                              f"got {self.lipschitz_metric!r}")
 
 
 def to_dict(config: Any) -> dict[str, Any]:

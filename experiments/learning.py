@@ -35,7 +35,7 @@ def prepare_setup(plant: Any, seed: int, config: Any, region: NDArray[np.float64
     seed : int
     config : CommonConfig
         Reads ``n_hyper``, ``hyper_iterations``, ``n_initial``, ``kernel``,
-        ``lipschitz_samples``, ``lipschitz_safety_factor``.
+        ``lipschitz_samples``, ``lipschitz_safety_factor``, ``lipschitz_metric``.
     region : ndarray, shape (n_x + n_u,)
         Half-widths of the box of ``z = (x, u)`` for the fit data and the Lipschitz
         estimate.
@@ -47,7 +47,8 @@ def prepare_setup(plant: Any, seed: int, config: Any, region: NDArray[np.float64
     Returns
     -------
     dict of ndarray
-        ``hyp_<field>``, ``Z0``, ``Y0``, ``lip_std``, ``lip_mean_gradient``, ``region``.
+        ``hyp_<field>``, ``Z0``, ``Y0``, ``lip_std``, ``lip_mean_gradient``, ``region``,
+        and ``lip_metric`` (shape (n_x, n_z, n_z)) for the kernel metric.
     """
     rng = np.random.default_rng([int(seed), 0])
     backup = sm.LQRBackup.for_plant(plant)
@@ -64,9 +65,12 @@ def prepare_setup(plant: Any, seed: int, config: Any, region: NDArray[np.float64
     gp = initial_gp(setup, config, input_map, max_points=max(config.max_points,
                                                              config.n_initial))
     lipschitz = gp.estimate_lipschitz(-region, region, n_samples=config.lipschitz_samples,
-                                      safety_factor=config.lipschitz_safety_factor, rng=rng)
+                                      safety_factor=config.lipschitz_safety_factor, rng=rng,
+                                      metric=config.lipschitz_metric)
     setup.update(lip_std=np.asarray(lipschitz.std),
                  lip_mean_gradient=np.asarray(lipschitz.mean_gradient))
+    if lipschitz.metric is not None:
+        setup.update(lip_metric=np.asarray(lipschitz.metric))
     return setup
 
 
@@ -78,8 +82,9 @@ def hyperparameters_from(setup: Mapping[str, np.ndarray]) -> sm.GPHyperparameter
 
 def lipschitz_from(setup: Mapping[str, np.ndarray]) -> sm.LipschitzConstants:
     """The Lipschitz constants stored in a setup."""
+    metric = np.array(setup["lip_metric"]) if "lip_metric" in setup else None
     return sm.LipschitzConstants(np.array(setup["lip_std"]),
-                                 np.array(setup["lip_mean_gradient"]))
+                                 np.array(setup["lip_mean_gradient"]), metric)
 
 
 def initial_gp(setup: Mapping[str, np.ndarray], config: Any,

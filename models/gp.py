@@ -24,10 +24,18 @@ from models.kernels import (KERNELS, GPHyperparameters, kernel_columns,
 from models.residual import LipschitzConstants
 from models.selection import greedy_max_variance
 
-__all__ = ["GPResidualModel", "GPHyperparameters", "residual_data"]
+__all__ = ["GPResidualModel", "GPHyperparameters", "residual_data", "LIPSCHITZ_METRICS"]
 
 MIN_POINTS = 2
 """Fewest training points ``fit`` accepts (the target standardisation needs two)."""
+
+LIPSCHITZ_METRICS: tuple[str, ...] = ("euclidean", "kernel")
+"""The norms Lipschitz constants can be stated in (see ``GPResidualModel.kernel_metric``)."""
+
+
+def _check_metric_name(metric: str) -> None:
+    if metric not in LIPSCHITZ_METRICS:
+        raise ParameterError(f"metric must be one of {LIPSCHITZ_METRICS}, got {metric!r}")
 
 
 def residual_data(states: ArrayLike, inputs: ArrayLike, next_states: ArrayLike,
@@ -272,7 +280,34 @@ class GPResidualModel:
         """``(z, theta) -> (mean (n_outputs,1), variance (n_outputs,1))``, for checks."""
         return self._export()[2]
 
-    def std_lipschitz_bound(self) -> NDArray[np.float64]:
+    def kernel_metric(self) -> NDArray[np.float64]:
+        """The kernel's own metric ``M_j`` per output, in which the std is 1-Lipschitz.
+
+        ``M_j = c_j^2 P^T diag(kappa s_j^2 / l_j^2 + v_j) P`` with the target scale ``c_j``,
+        signal and linear variances ``s_j^2``, ``v_j``, lengthscales ``l_j``, input map ``P``
+        and ``kappa = 1`` (RBF) or ``5/3`` (Matern-5/2). Long lengthscales make a direction
+        cheap: the feedback gain's amplification of the input then hardly widens the tube.
+
+        Returns
+        -------
+        ndarray, shape (n_outputs, n_inputs, n_inputs)
+        """
+        factors = self._metric_factors()
+        return np.einsum("jdi,jdk->jik", factors, factors)
+
+    def _metric_factors(self) -> NDArray[np.float64]:
+        """``R_j = c_j diag(sqrt(kappa s_j^2 / l_j^2 + v_j)) P``, ``M_j = R_j^T R_j``."""
+        self._require_fitted()
+        hyp = self.hyperparameters_
+        curvature = 1.0 if self.kernel == "rbf" else 5.0 / 3.0
+        rows = []
+        for j in range(self.n_outputs):
+            lengthscales, signal, linear, _ = hyp.output(j)
+            rate = signal * curvature / np.asarray(lengthscales) ** 2 + linear
+            rows.append(hyp.target_scale[j] * np.sqrt(rate)[:, None] * self._map)
+        return np.array(rows)
+
+    def std_lipschitz_bound(self, metric: str = "euclidean") -> NDArray[np.float64]:
         """A guaranteed Lipschitz constant of the posterior std, per output, for ANY data.
 
         The posterior std is ``sigma(z) = ||A^(1/2) phi(z)||`` with ``0 <= A <= I`` in the
@@ -280,16 +315,26 @@ class GPResidualModel:
         metric ``d_k^2 = k(z,z) + k(z',z') - 2 k(z,z')``. For ``s^2 rho(delta) + v z^T z'``,
         Bochner's theorem gives ``1 - rho(delta) <= delta^T Lambda delta / 2`` with
         ``Lambda = -Hess rho(0)`` (``diag(1/l^2)`` for RBF, ``5/3 diag(1/l^2)`` for
-        Matern-5/2), hence ``d_k <= sqrt(s^2 lambda_max(Lambda) + v) ||P|| ||z - z'||``.
-        Times the target scale; the exported std (smooth clamp plus eps) is no steeper.
-        Unlike :meth:`estimate_lipschitz` this is a bound, independent of the data and of
-        any region, and it is loose where the data make the std flat.
+        Matern-5/2), hence ``d_k(z, z') <= ||z - z'||_M`` in the metric of
+        :meth:`kernel_metric` (target units), and in the Euclidean norm
+        ``d_k <= sqrt(s^2 lambda_max(Lambda) + v) ||P|| ||z - z'||``. The exported std
+        (smooth clamp plus eps) is no steeper. Unlike :meth:`estimate_lipschitz` this is a
+        bound, independent of the data and of any region, and it is loose where the data
+        make the std flat.
+
+        Parameters
+        ----------
+        metric : {"euclidean", "kernel"}, default "euclidean"
+            The norm of ``z - z'``. In the kernel metric the bound is 1 for every output.
 
         Returns
         -------
         ndarray, shape (n_outputs,)
         """
         self._require_fitted()
+        _check_metric_name(metric)
+        if metric == "kernel":
+            return np.ones(self.n_outputs)
         hyp = self.hyperparameters_
         curvature = 1.0 if self.kernel == "rbf" else 5.0 / 3.0
         map_norm = float(np.linalg.norm(self._map, 2))
@@ -302,14 +347,18 @@ class GPResidualModel:
 
     def estimate_lipschitz(self, lower: ArrayLike, upper: ArrayLike, n_samples: int = 1000,
                            safety_factor: float = 1.5,
-                           rng: Optional[np.random.Generator] = None) -> LipschitzConstants:
+                           rng: Optional[np.random.Generator] = None,
+                           metric: str = "euclidean") -> LipschitzConstants:
         """Sampled ESTIMATE of the Lipschitz constants of the std and of the mean's gradient.
 
-        This is not a bound: the maxima over ``n_samples`` uniform samples of the box (plus
-        the kept training inputs inside it) of ``||d std_j / dz||`` and of the spectral
-        norm of the Hessian of ``mean_j`` (from the exported function), multiplied by
-        ``safety_factor``. The true constants can be larger; choosing the factor, and
-        whether the estimate is good enough for the guarantee, is the user's decision.
+        The mean's constant is not a bound: the maximum over ``n_samples`` uniform samples
+        of the box (plus the kept training inputs inside it) of the spectral norm of the
+        Hessian of ``mean_j`` (from the exported function, relative to the metric),
+        multiplied by ``safety_factor``. The true constant can be larger; choosing the
+        factor, and whether the estimate is good enough for the guarantee, is the user's
+        decision. The std's constant is the same sampled maximum of ``||d std_j / dz||``
+        (dual norm) times the factor, but never more than the guaranteed
+        :meth:`std_lipschitz_bound`, which caps it.
 
         Parameters
         ----------
@@ -320,12 +369,17 @@ class GPResidualModel:
             Must be >= 1.
         rng : numpy.random.Generator, optional
             Default ``np.random.default_rng(0)``.
+        metric : {"euclidean", "kernel"}, default "euclidean"
+            The norm the constants hold in: Euclidean, or per output the metric of
+            :meth:`kernel_metric` (stored in the result), much tighter when the
+            lengthscales differ.
 
         Returns
         -------
         LipschitzConstants
         """
         self._require_fitted()
+        _check_metric_name(metric)
         lo = as_array(lower, "lower", shape=(self.n_inputs,))
         hi = as_array(upper, "upper", shape=(self.n_inputs,))
         if np.any(hi < lo):
@@ -338,9 +392,12 @@ class GPResidualModel:
         inside = np.all((self.Z_ >= lo) & (self.Z_ <= hi), axis=1)
         points = np.vstack([lo + (hi - lo) * rng.random((int(n_samples), self.n_inputs)),
                             self.Z_[inside]])
+        factors = self._metric_factors() if metric == "kernel" else None
         std_gradient, mean_hessian = lipschitz_maxima(self.casadi_function(), self._theta,
-                                                      points)
-        return LipschitzConstants(std_gradient * safety_factor, mean_hessian * safety_factor)
+                                                      points, factors)
+        std = np.minimum(std_gradient * safety_factor, self.std_lipschitz_bound(metric))
+        return LipschitzConstants(std, mean_hessian * safety_factor,
+                                  self.kernel_metric() if metric == "kernel" else None)
 
     def _check_settings(self) -> None:
         if self.kernel not in KERNELS:

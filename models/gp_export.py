@@ -30,6 +30,7 @@ smooth and strictly positive. ``L_j^{-1}`` is stored column by column (CasADi's 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Optional
 
 import casadi as ca
 import numpy as np
@@ -267,12 +268,17 @@ def build_functions(layout: ThetaLayout, kind: str, linear: bool,
 
 
 def lipschitz_maxima(gp: ca.Function, theta: NDArray[np.float64],
-                     points: NDArray[np.float64]
+                     points: NDArray[np.float64],
+                     factors: Optional[NDArray[np.float64]] = None
                      ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Per output, the maxima over ``points`` of ``||d std_j/dz||`` and ``||Hess mean_j||_2``.
 
     Both by AD of the exported function: the Hessian of ``mean_j`` is the Jacobian of row
-    ``j`` of the closed-form ``mean_jacobian``.
+    ``j`` of the closed-form ``mean_jacobian``. With metric factors ``R_j`` (the metric is
+    ``M_j = R_j^T R_j``) the norms are relative to it: the dual norm
+    ``||pinv(R_j^T) g||`` of a gradient ``g`` and the spectral norm of
+    ``pinv(R_j^T) H pinv(R_j)``, exact when ``g`` and ``H`` live in the row space of
+    ``R_j`` (as for a GP whose kernels see ``P z`` and ``R_j = D_j P``).
 
     Parameters
     ----------
@@ -280,6 +286,8 @@ def lipschitz_maxima(gp: ca.Function, theta: NDArray[np.float64],
         The fused export ``(z, theta) -> (mean, std, mean_jacobian)``.
     theta : ndarray, shape (n_parameters,)
     points : ndarray, shape (N, n_inputs)
+    factors : ndarray, shape (n_outputs, d, n_inputs), optional
+        ``R_j``; default: the Euclidean norm.
 
     Returns
     -------
@@ -296,6 +304,10 @@ def lipschitz_maxima(gp: ca.Function, theta: NDArray[np.float64],
     std_jac = np.asarray(std_jac).reshape(n_outputs, n_in, n, order="F")       # [j, c, k]
     hessians = np.asarray(hessians).reshape(n_in, n_outputs, n_in, n, order="F")
     hessians = np.transpose(hessians, (1, 3, 0, 2))                           # [j, k, a, c]
+    if factors is not None:
+        dual = np.linalg.pinv(np.transpose(factors, (0, 2, 1)))              # [j, d, n_in]
+        std_jac = np.einsum("jdc,jck->jdk", dual, std_jac)
+        hessians = np.einsum("jda,jkac,jec->jkde", dual, hessians, dual)
     std_norm = np.linalg.norm(std_jac, axis=1).max(axis=1)
     spectral = np.linalg.norm(hessians, ord=2, axis=(2, 3))
     return std_norm, spectral.max(axis=1)

@@ -7,14 +7,14 @@ tests can plug in a model whose error bound is known exactly.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import Optional, Protocol, runtime_checkable
 
 import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from models._validation import as_vector
-from models.exceptions import ParameterError
+from models._validation import as_array, as_vector, check_symmetric_psd
+from models.exceptions import DimensionError, ParameterError
 
 __all__ = ["ResidualModel", "LipschitzConstants"]
 
@@ -57,16 +57,36 @@ class ResidualModel(Protocol):
 class LipschitzConstants:
     """Lipschitz constants of a residual model, per output, over its operating region.
 
+    The constants hold in a (semi)norm ``||delta||_j``: the Euclidean norm by default, or
+    ``||delta||_j = sqrt(delta^T M_j delta)`` for given PSD metric matrices ``M_j``. A
+    metric adapted to the model (for a GP, its lengthscales) makes the tube far tighter
+    where the model is flat in some directions, e.g. along an input it barely depends on.
+
     Parameters
     ----------
     std : array_like, shape (n_outputs,)
-        ``|std_j(z) - std_j(z')| <= std[j] * ||z - z'||``.
+        ``|std_j(z) - std_j(z')| <= std[j] * ||z - z'||_j``.
     mean_gradient : array_like, shape (n_outputs,)
-        ``||grad mean_j(z) - grad mean_j(z')|| <= mean_gradient[j] * ||z - z'||``.
+        Bounds the curvature of the mean: ``|delta^T Hess mean_j(z) delta| <= mean_gradient[j]
+        * ||delta||_j^2`` for all ``z`` and ``delta`` (for the Euclidean norm, the Lipschitz
+        constant of the gradient), so the first-order Taylor remainder of ``mean_j`` over
+        ``delta`` is at most ``mean_gradient[j] / 2 * ||delta||_j^2``.
+    metric : array_like, shape (n_outputs, n_inputs, n_inputs), optional
+        Symmetric positive semi-definite ``M_j``; ``None`` (the default) is the Euclidean
+        norm. A direction in the null space of ``M_j`` is one that ``mean_j`` and
+        ``std_j`` do not depend on at all.
+
+    Raises
+    ------
+    DimensionError
+        Shapes disagree.
+    ParameterError
+        A negative constant; a non-symmetric, indefinite or non-finite metric.
     """
 
     std: NDArray[np.float64]
     mean_gradient: NDArray[np.float64]
+    metric: Optional[NDArray[np.float64]] = None
 
     def __post_init__(self) -> None:
         std = as_vector(self.std, "std")
@@ -74,15 +94,45 @@ class LipschitzConstants:
         for name, values in (("std", std), ("mean_gradient", grad)):
             if np.any(values < 0):
                 raise ParameterError(f"Lipschitz constants {name} must be non-negative")
+        metric = None
+        if self.metric is not None:
+            metric = as_array(self.metric, "metric", shape=(std.shape[0], None, None))
+            if metric.shape[1] != metric.shape[2]:
+                raise DimensionError(f"metric must have shape (n_outputs, n, n), got "
+                                     f"{metric.shape}")
+            metric = np.array([check_symmetric_psd(m, f"metric[{j}]")
+                               for j, m in enumerate(metric)]).reshape(metric.shape)
+            metric.setflags(write=False)
         std.setflags(write=False)
         grad.setflags(write=False)
         object.__setattr__(self, "std", std)
         object.__setattr__(self, "mean_gradient", grad)
+        object.__setattr__(self, "metric", metric)
 
     @property
     def n_outputs(self) -> int:
         """Number of outputs."""
         return int(self.std.shape[0])
+
+    @property
+    def is_euclidean(self) -> bool:
+        """Whether the constants hold in the Euclidean norm (no metric given)."""
+        return self.metric is None
+
+    def metric_matrices(self, n_inputs: int) -> NDArray[np.float64]:
+        """The metric matrices, shape (n_outputs, n_inputs, n_inputs) (identities if none).
+
+        Raises
+        ------
+        DimensionError
+            The metric is for a different ``n_inputs``.
+        """
+        if self.metric is None:
+            return np.repeat(np.eye(n_inputs)[None], self.n_outputs, axis=0)
+        if self.metric.shape[1] != n_inputs:
+            raise DimensionError(f"lipschitz.metric is for {self.metric.shape[1]} inputs, "
+                                 f"the model has {n_inputs}")
+        return np.array(self.metric)
 
     @classmethod
     def zeros(cls, n_outputs: int) -> "LipschitzConstants":
@@ -90,7 +140,5 @@ class LipschitzConstants:
         return cls(np.zeros(n_outputs), np.zeros(n_outputs))
 
     def scaled(self, factor: float) -> "LipschitzConstants":
-        """Both constants multiplied by a safety factor >= 1."""
-        return LipschitzConstants(self.std * factor, self.mean_gradient * factor)
-
-
+        """Both constants multiplied by a safety factor >= 1 (the metric is kept)."""
+        return LipschitzConstants(self.std * factor, self.mean_gradient * factor, self.metric)

@@ -11,7 +11,7 @@ from importlib.metadata import PackageNotFoundError, version
 
 from models.cartpole import CartPole, CartPoleParameters
 from models.dynamics import LinearModel, NonlinearModel, PriorModel
-from models.gp import GPHyperparameters, GPResidualModel, residual_data
+from models.gp import LIPSCHITZ_METRICS, GPHyperparameters, GPResidualModel, residual_data
 from models.pendulum import InvertedPendulum, PendulumParameters
 from models.residual import LipschitzConstants, ResidualModel
 from models.transitions import policy_transitions, random_transitions
@@ -49,7 +49,8 @@ __all__ = [
     # plants, priors, residual model
     "InvertedPendulum", "PendulumParameters", "CartPole", "CartPoleParameters",
     "PriorModel", "LinearModel", "NonlinearModel",
-    "GPResidualModel", "GPHyperparameters", "residual_data", "random_transitions",
+    "GPResidualModel", "GPHyperparameters", "residual_data", "LIPSCHITZ_METRICS",
+    "random_transitions",
     "policy_transitions",
     "ResidualModel", "LipschitzConstants",
     # controllers

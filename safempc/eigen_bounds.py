@@ -1,4 +1,5 @@
-"""Smooth, guaranteed upper bounds of the largest eigenvalue of ``M = Q (I + K^T K)``.
+"""Smooth, guaranteed upper bounds of the largest eigenvalue of ``M = Q (I + K^T K)``
+(or, with a metric ``W``, of ``M = Q S^T W S``, ``S = [I; K]``).
 
 The ellipsoidal predictor needs the reach radius
 ``l^2 = max_{x in E(p, Q)} ||(x - p, K (x - p))||^2 = lambda_max(Q (I + K^T K))``. The
@@ -99,11 +100,23 @@ def check_bound_name(name: str) -> int:
     return EIGENVALUE_BOUNDS[name]
 
 
-def _product_matrix(Q: Matrix, K: Matrix | None) -> Matrix:
-    """``M = Q (I + K^T K) = Q + (Q K^T) K``; ``K = None`` means ``M = Q``."""
+def _product_matrix(Q: Matrix, K: Matrix | None, metric: Matrix | None = None) -> Matrix:
+    """``M = Q S^T W S`` with ``S = [I; K]`` (``S = I`` for ``K = None``).
+
+    ``W = None`` is the identity: ``M = Q (I + K^T K) = Q + (Q K^T) K``. Otherwise ``W`` is
+    PSD of shape (n + m, n + m) (or (n, n) without ``K``), split into blocks.
+    """
+    if metric is None:
+        if K is None:
+            return Q
+        return Q + ca.mtimes(ca.mtimes(Q, ca.transpose(K)), K)
     if K is None:
-        return Q
-    return Q + ca.mtimes(ca.mtimes(Q, ca.transpose(K)), K)
+        return ca.mtimes(Q, metric)
+    n = Q.shape[0]
+    W_xx, W_xu, W_uu = metric[:n, :n], metric[:n, n:], metric[n:, n:]
+    cross = ca.mtimes(W_xu, K)
+    W = W_xx + cross + ca.transpose(cross) + ca.mtimes(ca.mtimes(ca.transpose(K), W_uu), K)
+    return ca.mtimes(Q, W)
 
 
 def trace_bound(M: Matrix) -> Matrix:
@@ -143,22 +156,29 @@ def schatten_bound(M: Matrix, k: int) -> Matrix:
 
 
 def lambda_max_upper_bound(Q: Matrix, K: Matrix | None = None,
-                           method: str = DEFAULT_EIGENVALUE_BOUND) -> Matrix:
-    """A smooth guaranteed upper bound of ``lambda_max(Q (I + K^T K))``.
+                           method: str = DEFAULT_EIGENVALUE_BOUND,
+                           metric: Matrix | None = None) -> Matrix:
+    """A smooth guaranteed upper bound of ``lambda_max(Q S^T W S)``, ``S = [I; K]``.
+
+    With the default ``W = I`` this is ``lambda_max(Q (I + K^T K))``, the squared Euclidean
+    reach radius ``max ||(x - p, K (x - p))||^2`` over ``E(p, Q)``; with a metric ``W`` it is
+    the same maximum of ``||(x - p, K (x - p))||_W^2``. ``Q S^T W S`` is similar to a PSD
+    matrix for every PSD ``W``, so the Schatten bounds apply unchanged.
 
     Parameters
     ----------
     Q : matrix, shape (n, n)
         Symmetric positive semi-definite shape matrix (NumPy, DM, SX or MX).
     K : matrix, shape (m, n), optional
-        Feedback gain; ``None`` bounds ``lambda_max(Q)``.
+        Feedback gain; ``None`` means ``S = I``.
     method : str, default ``"schatten8"``
         One of :data:`EIGENVALUE_BOUNDS`.
+    metric : matrix, shape (n + m, n + m) (or (n, n) without ``K``), optional
+        Symmetric PSD ``W`` (not checked here); default identity.
 
     Returns
     -------
     scalar (1 x 1 CasADi matrix; DM for numeric input)
     """
     k = check_bound_name(method)
-    return schatten_bound(_product_matrix(Q, K), k)
-
+    return schatten_bound(_product_matrix(Q, K, metric), k)

@@ -12,6 +12,12 @@ From ``R = E(p, Q)`` under ``u = K (x - p) + k``, linearised at ``a = (p, k)``::
     d_j = (L_dh_j + L_dmu_j) / 2 * l^2 + beta (sigma_j(a) + L_sigma_j l)
     R+  = E(p+, G Q G^T) (+) E(0, n diag(d^2))   [(+) noise]
 
+When the Lipschitz constants hold in metrics ``||.||_j`` (``M_j``, see
+:class:`models.residual.LipschitzConstants`), output ``j`` uses its own reach radius
+``l_j = sqrt(lambda_max_bound(Q S^T M_j S))``, ``S = [I; K]``, in the mean and std terms::
+
+    d_j = L_dh_j / 2 * l^2 + L_dmu_j / 2 * l_j^2 + beta (sigma_j(a) + L_sigma_j l_j)
+
 with ``(+)`` the trace-optimal outer Minkowski sum. The pieces are module-level functions
 (:func:`remainder_half_widths`, and the imported :func:`lambda_max_upper_bound` and
 :func:`box_to_ellipsoid_shape`) looked up at graph-build time, so tests can replace them.
@@ -48,8 +54,8 @@ def remainder_half_widths(radius: Expr, sigma: Expr, curvature: Expr, std_lipsch
 
     Parameters
     ----------
-    radius : scalar
-        The reach radius ``l``.
+    radius : scalar or shape (n_x, 1)
+        The reach radius ``l`` (one per output when the constants have a metric).
     sigma : shape (n_x, 1)
         Standard deviation at the linearisation point.
     curvature : shape (n_x, 1)
@@ -189,8 +195,19 @@ class EllipsoidalPredictor:
         self._model = model
         self._residual = function
         self._n_x, self._n_u, self._n_p = n_x, n_u, n_p
-        self._curvature = ca.DM(np.asarray(prior.gradient_lipschitz)
-                                + np.asarray(lipschitz.mean_gradient))
+        prior_curvature = np.asarray(prior.gradient_lipschitz, dtype=float)
+        mean_curvature = np.asarray(lipschitz.mean_gradient, dtype=float)
+        self._metric: list[ca.DM | None] | None = None
+        if lipschitz.is_euclidean:
+            self._curvature = ca.DM(prior_curvature + mean_curvature)
+        else:
+            metric = lipschitz.metric_matrices(n_x + n_u)
+            # An output with no Lipschitz terms needs no reach radius of its own.
+            self._metric = [ca.DM(metric[j]) if lipschitz.std[j] > 0 or mean_curvature[j] > 0
+                            else None for j in range(n_x)]
+            self._curvature = ca.DM(mean_curvature)
+            self._prior_curvature = ca.DM(prior_curvature) if np.any(prior_curvature > 0) \
+                else None
         self._std_lipschitz = ca.DM(np.asarray(lipschitz.std))
         self._h = prior.casadi_function()
         self._rollouts: dict[int, ca.Function] = {}
@@ -292,12 +309,32 @@ class EllipsoidalPredictor:
         G = (A_h + jac[:, :n_x]) + ca.mtimes(B_h + jac[:, n_x:], K)
         linear = ca.mtimes(ca.mtimes(G, Q), ca.transpose(G))
         linear = 0.5 * (linear + ca.transpose(linear))
-        bound = lambda_max_upper_bound(Q, K, self._eigenvalue_bound)
-        radius = ca.sqrt(bound + EPS_RADIUS)
-        d = remainder_half_widths(radius, std, self._curvature, self._std_lipschitz,
-                                  self._beta)
+        d = self._remainder(Q, K, std)
         Q_next = minkowski_shape(linear, box_to_ellipsoid_shape(d))
         return p_next, self._add_noise(Q_next), std
+
+    def _radius(self, Q: Expr, K: Expr, metric: Expr | None = None) -> Expr:
+        bound = lambda_max_upper_bound(Q, K, self._eigenvalue_bound, metric=metric)
+        return ca.sqrt(bound + EPS_RADIUS)
+
+    def _remainder(self, Q: Expr, K: Expr, std: Expr) -> Expr:
+        """Half-widths of the remainder box, shape (n_x, 1).
+
+        Euclidean constants share one reach radius ``l``. With a metric, output ``j`` has
+        its own ``l_j = sqrt(lambda_max(Q S^T M_j S))``, the reach in ``||.||_j``, and the
+        prior's curvature (Euclidean) keeps the Euclidean ``l``.
+        """
+        if self._metric is None:
+            return remainder_half_widths(self._radius(Q, K), std, self._curvature,
+                                         self._std_lipschitz, self._beta)
+        zero = ca.DM.zeros(1, 1)
+        radii = ca.vertcat(*(zero if metric is None else self._radius(Q, K, metric)
+                             for metric in self._metric))
+        d = remainder_half_widths(radii, std, self._curvature, self._std_lipschitz,
+                                  self._beta)
+        if self._prior_curvature is not None:
+            d = d + 0.5 * self._prior_curvature * self._radius(Q, K) ** 2
+        return d
 
     def rollout(self, x0: Expr, k: Expr, K: Sequence[Expr],
                 theta: Expr) -> tuple[list[Expr], list[Expr]]:

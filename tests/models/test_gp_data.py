@@ -175,7 +175,9 @@ def test_lipschitz_estimate_matches_finite_differences_on_the_samples() -> None:
     np.testing.assert_allclose(estimate.mean_gradient, hess_norm.max(axis=1), rtol=1e-4)
     doubled = gp.estimate_lipschitz(lower, upper, n_samples=50, safety_factor=2.0,
                                     rng=np.random.default_rng(7))
-    np.testing.assert_allclose(doubled.std, 2.0 * estimate.std)
+    np.testing.assert_allclose(doubled.std, np.minimum(2.0 * estimate.std,
+                                                       gp.std_lipschitz_bound()))
+    np.testing.assert_allclose(doubled.mean_gradient, 2.0 * estimate.mean_gradient)
 
 
 def test_residual_data_from_transitions() -> None:
@@ -226,6 +228,56 @@ def test_std_lipschitz_bound_holds_on_random_pairs(kernel: str, linear: bool) ->
     quotient = np.abs(np.sqrt(va) - np.sqrt(vb)) / np.linalg.norm(a - b, axis=1)[:, None]
     assert np.all(quotient <= bound * (1 + 1e-9))
     assert np.all(quotient.max(axis=0) > 0.4 * bound)
+    # In the kernel metric the bound is 1 for every output, and just as tight.
+    np.testing.assert_array_equal(gp.std_lipschitz_bound("kernel"), np.ones(2))
+    metric = gp.kernel_metric()
+    delta = a - b
+    norms = np.sqrt(np.einsum("ni,jik,nk->nj", delta, metric, delta))
+    quotient = np.abs(np.sqrt(va) - np.sqrt(vb)) / norms
+    assert np.all(quotient <= 1 + 1e-9)
+    assert np.all(quotient.max(axis=0) > 0.4)
+
+
+def test_kernel_metric_estimate_matches_finite_differences_with_an_input_map() -> None:
+    """With the input map dropping z_0, the metric is singular along z_0 and the sampled
+    constants are the dual-norm maxima of finite-difference gradients and Hessians."""
+    Z, Y = _data(25, width=4)
+    P = np.eye(4)[1:]
+    hyp = GPHyperparameters([[0.6, 0.8, 1.0], [1.0, 0.7, 0.5]], [1.0, 0.5], [1e-3, 1e-2],
+                            [0.2, 0.1])
+    gp = GPResidualModel("matern52", True, hyperparameters=hyp, input_map=P).fit(Z, Y)
+    metric = gp.kernel_metric()
+    assert metric.shape == (2, 4, 4)
+    np.testing.assert_array_equal(metric[:, 0, :], 0.0)
+    scale2 = gp.hyperparameters_.target_scale ** 2
+    expected = scale2[:, None] * (5.0 / 3.0 * hyp.signal_variance[:, None]
+                                  / hyp.lengthscales ** 2 + hyp.linear_variance[:, None])
+    np.testing.assert_allclose(np.diagonal(metric, axis1=1, axis2=2)[:, 1:], expected)
+    lower, upper = -np.ones(4), np.ones(4)
+    estimate = gp.estimate_lipschitz(lower, upper, n_samples=30, safety_factor=1.0,
+                                     rng=np.random.default_rng(2), metric="kernel")
+    np.testing.assert_array_equal(estimate.metric, metric)
+    points = np.vstack([lower + 2.0 * np.random.default_rng(2).random((30, 4)), gp.Z_])
+    function, theta, step = gp.casadi_function(), gp.parameter_vector(), 1e-5
+    roots = np.sqrt(np.diagonal(metric, axis1=1, axis2=2)[:, 1:])     # R_j = diag(roots) P
+    std_dual, hess_dual = np.zeros((2, len(points))), np.zeros((2, len(points)))
+    for k, point in enumerate(points):
+        grads, hessians = np.zeros((2, 4)), np.zeros((2, 4, 4))
+        for i in range(4):
+            e = np.zeros(4)
+            e[i] = step
+            plus, minus = function(point + e, theta), function(point - e, theta)
+            grads[:, i] = np.ravel(np.asarray(plus[1]) - np.asarray(minus[1])) / (2 * step)
+            hessians[:, :, i] = (np.asarray(plus[2]) - np.asarray(minus[2])) / (2 * step)
+        assert np.all(np.abs(grads[:, 0]) < 1e-8)            # flat along the dropped input
+        for j in range(2):
+            std_dual[j, k] = np.linalg.norm(grads[j, 1:] / roots[j])
+            scaled = hessians[j, 1:, 1:] / np.outer(roots[j], roots[j])
+            hess_dual[j, k] = np.linalg.norm(scaled, 2)
+    np.testing.assert_allclose(estimate.std, np.minimum(std_dual.max(axis=1), 1.0), rtol=1e-4)
+    np.testing.assert_allclose(estimate.mean_gradient, hess_dual.max(axis=1), rtol=1e-4)
+    with pytest.raises(ValueError, match="metric"):
+        gp.estimate_lipschitz(lower, upper, metric="mahalanobis")
 
 
 def test_information_gain_of_given_inputs() -> None:

@@ -51,6 +51,8 @@ class SyntheticResidual:
         self.s0 = s0 * rng.uniform(0.5, 1.5, n_x)
         self.s1 = s1 * rng.uniform(0.5, 1.5, n_x)
         self.V = std_frequency * rng.standard_normal((n_x, n_z)) / np.sqrt(n_z)
+        #: Metrics the tests state the constants in (used to aim the adversarial samples).
+        self.lipschitz_metric: NDArray | None = None
         self.build()
 
     def build(self) -> None:
@@ -88,11 +90,27 @@ class SyntheticResidual:
         return self.a.copy()
 
     # exact constants and NumPy evaluation ------------------------------------------------
-    def lipschitz(self) -> LipschitzConstants:
-        """Exact global Lipschitz constants of std and grad mean."""
+    def lipschitz(self, metric: NDArray | None = None) -> LipschitzConstants:
+        """Exact global Lipschitz constants of std and grad mean.
+
+        In the Euclidean norm by default; with positive definite metrics ``M_j`` (shape
+        (n_x, n_z, n_z)) in ``||.||_j``: the dual norm ``s1_j ||v_j||_{M_j^-1}`` of the std
+        gradient, and for the Hessian the supremum of ``|delta^T H delta| / delta^T M_j delta``,
+        ``|a_j| w_j^T M_j^-1 w_j + |q_j| lambda_max(M_j^-1)``.
+        """
+        if metric is None:
+            return LipschitzConstants(
+                std=self.s1 * np.linalg.norm(self.V, axis=1),
+                mean_gradient=np.abs(self.q) + np.abs(self.a) * np.sum(self.W ** 2, axis=1))
+        inverse = np.linalg.inv(metric)
+        dual = lambda j, v: float(np.sqrt(v @ inverse[j] @ v))  # noqa: E731
+        n_x = self._n_x
         return LipschitzConstants(
-            std=self.s1 * np.linalg.norm(self.V, axis=1),
-            mean_gradient=np.abs(self.q) + np.abs(self.a) * np.sum(self.W ** 2, axis=1))
+            std=np.array([self.s1[j] * dual(j, self.V[j]) for j in range(n_x)]),
+            mean_gradient=np.array([abs(self.a[j]) * dual(j, self.W[j]) ** 2
+                                    + abs(self.q[j]) * np.linalg.eigvalsh(inverse[j]).max()
+                                    for j in range(n_x)]),
+            metric=metric)
 
     def mean(self, Z: NDArray) -> NDArray:
         """Mean at points Z, shape (N, n_z) -> (N, n_x)."""

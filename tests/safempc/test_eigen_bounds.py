@@ -141,3 +141,30 @@ def test_power_iteration_would_underestimate() -> None:
         v = Q @ v / np.linalg.norm(Q @ v)
     assert np.linalg.norm(Q @ v) < 0.5 * _true_lambda_max(Q, np.zeros((1, 2)))
     assert float(lambda_max_upper_bound(Q, None)) >= 1.0
+
+
+@pytest.mark.parametrize("n,m", [(2, 1), (3, 2), (4, 1)])
+@pytest.mark.parametrize("name", ORDER)
+def test_metric_bound_is_an_upper_bound_of_the_metric_reach(n: int, m: int, name: str) -> None:
+    """``lambda_max(Q S^T W S)`` with ``S = [I; K]`` and a random PSD (possibly singular) W
+    is the squared reach ``max ||(x - p, K (x - p))||_W^2`` over E(p, Q): bound >= it."""
+    rng = np.random.default_rng(n * 10 + m)
+    for _ in range(60):
+        Q, K = _random_pair(n, m, rng)
+        F = rng.standard_normal((rng.integers(1, n + m + 1), n + m))
+        W = F.T @ F * 10.0 ** rng.uniform(-3, 2)
+        S = np.vstack([np.eye(n), K])
+        w, V = np.linalg.eigh(Q)
+        root = V @ np.diag(np.sqrt(np.maximum(w, 0.0))) @ V.T
+        truth = float(np.linalg.eigvalsh(root @ S.T @ W @ S @ root).max())
+        assert float(lambda_max_upper_bound(Q, K, name, metric=W)) >= truth * (1.0 - 1e-12)
+
+
+def test_identity_metric_equals_the_euclidean_bound() -> None:
+    rng = np.random.default_rng(1)
+    Q, K = _random_pair(3, 2, rng)
+    for name in ORDER:
+        assert float(lambda_max_upper_bound(Q, K, name, metric=np.eye(5))) == pytest.approx(
+            float(lambda_max_upper_bound(Q, K, name)), rel=1e-12)
+        assert float(lambda_max_upper_bound(Q, None, name, metric=np.eye(3))) == \
+            pytest.approx(float(lambda_max_upper_bound(Q, None, name)), rel=1e-12)

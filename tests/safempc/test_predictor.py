@@ -93,6 +93,43 @@ def test_remainder_matches_the_formula() -> None:
     np.testing.assert_allclose(Q_next, (1 + 1 / c) * Q1 + (1 + c) * Q2, rtol=1e-7)
 
 
+def test_metric_remainder_matches_the_formula() -> None:
+    """With per-output metrics the remainder uses l_j^2 = lambda_max(Q S^T M_j S) for the
+    model terms and the Euclidean l^2 for the prior's curvature (sine prior, L_dh > 0)."""
+    rng = np.random.default_rng(4)
+    system = sine_system(2, 1, rng, prior_amplitude=0.5)
+    r = system.residual
+    metric = np.stack([np.diag([2.0, 0.5, 0.1]), np.diag([0.3, 1.0, 4.0])])
+    L = r.lipschitz(metric)
+    predictor = EllipsoidalPredictor(system.prior, r, L, 2.0)
+    p, Q = np.array([0.1, -0.3]), np.array([[0.2, 0.05], [0.05, 0.1]])
+    K, k = np.array([[0.4, -0.7]]), np.array([0.2])
+    _, Q_next = predictor.propagate(p, Q, K, k)
+    z = np.concatenate([p, k])[None]
+    A, B = system.prior.jacobians(p, k)
+    J = np.asarray(r.casadi_function()(z.T, r.parameter_vector())[2])
+    G = A + J[:, :2] + (B + J[:, 2:]) @ K
+    S = np.vstack([np.eye(2), K])
+
+    def schatten8(W: np.ndarray) -> float:
+        return float(np.sum(np.linalg.eigvals(Q @ S.T @ W @ S).real ** 8) ** (1 / 8))
+
+    l2 = np.array([schatten8(metric[j]) for j in range(2)])
+    prior_l2 = schatten8(np.eye(3))
+    d = (np.asarray(system.prior.gradient_lipschitz) / 2 * prior_l2
+         + L.mean_gradient / 2 * l2 + 2.0 * (r.std(z)[0] + L.std * np.sqrt(l2)))
+    Q1, Q2 = G @ Q @ G.T, 2 * np.diag(d ** 2)
+    c = np.sqrt(np.trace(Q1) / np.trace(Q2))
+    np.testing.assert_allclose(Q_next, (1 + 1 / c) * Q1 + (1 + c) * Q2, rtol=1e-7)
+    # The identity metric reproduces the Euclidean predictor.
+    identity = np.repeat(np.eye(3)[None], 2, axis=0)
+    euclidean = EllipsoidalPredictor(system.prior, r, r.lipschitz(), 2.0)
+    same = EllipsoidalPredictor(system.prior, r, LipschitzConstants(
+        r.lipschitz().std, r.lipschitz().mean_gradient, identity), 2.0)
+    np.testing.assert_allclose(same.propagate(p, Q, K, k)[1],
+                               euclidean.propagate(p, Q, K, k)[1], rtol=1e-12)
+
+
 def test_rollout_list_function_and_predict_agree() -> None:
     rng = np.random.default_rng(2)
     system = sine_system(3, 1, rng)
@@ -194,6 +231,15 @@ def test_bad_input_raises_typed_errors() -> None:
         EllipsoidalPredictor(system.prior, r, LipschitzConstants.zeros(3), 2.0)
     with pytest.raises(ParameterError, match="non-negative"):
         LipschitzConstants([0.1, -0.1], [0.0, 0.0])
+    with pytest.raises(ParameterError, match=r"metric\[1\]"):
+        LipschitzConstants([0.1, 0.1], [0.0, 0.0], np.stack([np.eye(3), -np.eye(3)]))
+    with pytest.raises(DimensionError, match="metric"):
+        LipschitzConstants([0.1, 0.1], [0.0, 0.0], np.ones((2, 3, 2)))
+    with pytest.raises(DimensionError, match="metric"):
+        LipschitzConstants([0.1, 0.1], [0.0, 0.0], np.ones((3, 3, 3)))
+    with pytest.raises(DimensionError, match="metric is for 2 inputs"):
+        EllipsoidalPredictor(system.prior, r, LipschitzConstants(
+            L.std, L.mean_gradient, np.repeat(np.eye(2)[None], 2, axis=0)), 2.0)
     with pytest.raises(DimensionError, match="n_inputs"):
         EllipsoidalPredictor(LinearModel(np.eye(2), np.ones((2, 2))), r, L, 2.0)
     with pytest.raises(DimensionError, match="n_outputs"):

@@ -52,9 +52,20 @@ TRAJECTORY_SYSTEMS = {
 }
 
 
-def _predictor(system: System, **options: object) -> EllipsoidalPredictor:
+def _predictor(system: System, metric: np.ndarray | None = None,
+               **options: object) -> EllipsoidalPredictor:
     r = system.residual
-    return EllipsoidalPredictor(system.prior, r, r.lipschitz(), system.beta, **options)
+    return EllipsoidalPredictor(system.prior, r, r.lipschitz(metric), system.beta, **options)
+
+
+def _anisotropic_metrics(system: System, rng: np.random.Generator) -> np.ndarray:
+    """Per output a random positive definite metric with eigenvalues spread over 1e-2..1e2."""
+    n_z = system.n_x + system.n_u
+    metrics = []
+    for _ in range(system.n_x):
+        basis = np.linalg.qr(rng.standard_normal((n_z, n_z)))[0]
+        metrics.append(basis @ np.diag(10.0 ** rng.uniform(-2, 2, n_z)) @ basis.T)
+    return np.array(metrics)
 
 
 def _linearisation(system: System, p: np.ndarray, K: np.ndarray, k: np.ndarray) -> np.ndarray:
@@ -73,11 +84,14 @@ def _worst_points(system: System, p: np.ndarray, Q: np.ndarray, K: np.ndarray,
     their combination, and small caps of random points around them."""
     values, vectors = np.linalg.eigh(Q)
     root = vectors * np.sqrt(np.maximum(values, 0.0))
-    S = np.eye(system.n_x) + K.T @ K
+    S = np.vstack([np.eye(system.n_x), K])
     G = _linearisation(system, p, K, k)
     directions = []
-    for M in (root.T @ S @ root, root.T @ G.T @ np.linalg.inv(Q_next) @ G @ root):
+    for M in (root.T @ S.T @ S @ root, root.T @ G.T @ np.linalg.inv(Q_next) @ G @ root):
         directions.append(np.linalg.eigh(M)[1][:, -1])
+    metric = system.residual.lipschitz_metric
+    for W in ([] if metric is None else metric):  # the reach directions of every output
+        directions.append(np.linalg.eigh(root.T @ S.T @ W @ S @ root)[1][:, -1])
     directions.append(directions[0] + directions[1])
     directions.append(directions[0] - directions[1])
     D = np.array(directions)
@@ -161,6 +175,48 @@ def test_one_step_contains_adversarial_images(name: str, bound: str, long_run: b
             escapes, total, worst = escapes + found, total + tried, max(worst, dist)
     print(f"one-step {name} {bound}: {escapes} escapes / {total} samples, max dist {worst:.4f}")
     assert escapes == 0
+
+
+@pytest.mark.parametrize("name", sorted(SYSTEMS))
+def test_one_step_with_metric_constants_contains_adversarial_images(name: str,
+                                                                    long_run: bool) -> None:
+    """Constants stated in anisotropic metrics (exact for the synthetic residual, so the
+    remainder is as small as the math allows): no image leaves R+."""
+    rng = np.random.default_rng(zlib.crc32(f"metric/{name}".encode()))
+    system = SYSTEMS[name](rng)
+    metric = _anisotropic_metrics(system, rng)
+    system.residual.lipschitz_metric = metric
+    predictor = _predictor(system, metric)
+    n_samples = 6000 if long_run else 1200
+    total = escapes = 0
+    for scale in (0.01, 0.3, 1.5):
+        p, Q = _random_region(system.n_x, scale, rng)
+        k = rng.standard_normal(system.n_u)
+        for K in (0.5 * rng.standard_normal((system.n_u, system.n_x)),
+                  _lqr_gain(system, p, k), np.zeros((system.n_u, system.n_x))):
+            found, tried, _ = one_step_escapes(system, predictor, p, Q, K, k, n_samples, rng)
+            escapes, total = escapes + found, total + tried
+    print(f"one-step metric {name}: {escapes} escapes / {total} samples")
+    assert escapes == 0
+
+
+def test_metric_constants_tighten_the_tube() -> None:
+    """A metric that is small along an input the model barely depends on gives a smaller
+    tube than the Euclidean constants of the same model (under a large feedback gain)."""
+    rng = np.random.default_rng(3)
+    system = SYSTEMS["linear-2x1"](rng)
+    r = system.residual
+    r.W[:, -1] *= 0.01   # mean and std almost flat along the input, no quadratic term
+    r.V[:, -1] *= 0.01
+    r.q[:] = 0.0
+    r.build()
+    metric = np.repeat(np.diag([1.0, 1.0, 1e-3])[None], 2, axis=0)
+    p, Q, K, k = np.zeros(2), 0.01 * np.eye(2), np.array([[20.0, 5.0]]), np.zeros(1)
+    euclidean = EllipsoidalPredictor(system.prior, r, r.lipschitz(), system.beta)
+    anisotropic = EllipsoidalPredictor(system.prior, r, r.lipschitz(metric), system.beta)
+    _, Q_e = euclidean.propagate(p, Q, K, k)
+    _, Q_m = anisotropic.propagate(p, Q, K, k)
+    assert np.trace(Q_m) < 0.5 * np.trace(Q_e)
 
 
 @pytest.mark.parametrize("name", ["linear-2x1", "sine-3x1"])
@@ -294,11 +350,12 @@ def _no_remainder(radius, sigma, curvature, std_lipschitz, beta):  # type: ignor
     return beta * sigma
 
 
-def _half_eigenvalue(Q, K, method):  # type: ignore[no-untyped-def]
-    return 0.5 * lambda_max_upper_bound(Q, K, "schatten16")
+def _half_eigenvalue(Q, K, method, metric=None):  # type: ignore[no-untyped-def]
+    return 0.5 * lambda_max_upper_bound(Q, K, "schatten16", metric=metric)
 
 
-def _power_iteration(Q, K, method):  # type: ignore[no-untyped-def]
+def _power_iteration(Q, K, method, metric=None):  # type: ignore[no-untyped-def]
+    assert metric is None
     M = Q + ca.mtimes(ca.mtimes(Q, ca.transpose(K)), K)
     v = ca.DM.ones(M.shape[0], 1)
     for _ in range(2):
