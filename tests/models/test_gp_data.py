@@ -152,6 +152,22 @@ def test_fitting_improves_the_marginal_likelihood(optimizer: str) -> None:
     np.testing.assert_array_equal(again.parameter_vector(), trained.parameter_vector())
 
 
+def _std_and_mean_derivatives(gp: GPResidualModel, point: np.ndarray, step: float = 1e-5
+                              ) -> tuple[np.ndarray, np.ndarray]:
+    """Central differences at ``point``: the std gradients, shape (n_out, n_in), and the
+    mean Hessians (differences of the exported mean Jacobian), shape (n_out, n_in, n_in)."""
+    function, theta = gp.casadi_function(), gp.parameter_vector()
+    n_in, n_out = gp.n_inputs, gp.n_outputs
+    grads, hessians = np.zeros((n_out, n_in)), np.zeros((n_out, n_in, n_in))
+    for i in range(n_in):
+        e = np.zeros(n_in)
+        e[i] = step
+        plus, minus = function(point + e, theta), function(point - e, theta)
+        grads[:, i] = np.ravel(np.asarray(plus[1]) - np.asarray(minus[1])) / (2 * step)
+        hessians[:, :, i] = (np.asarray(plus[2]) - np.asarray(minus[2])) / (2 * step)
+    return grads, hessians
+
+
 def test_lipschitz_estimate_matches_finite_differences_on_the_samples() -> None:
     Z, Y = _data(25)
     gp = GPResidualModel("matern52", True, hyperparameters=HYP).fit(Z, Y)
@@ -159,16 +175,9 @@ def test_lipschitz_estimate_matches_finite_differences_on_the_samples() -> None:
     estimate = gp.estimate_lipschitz(lower, upper, n_samples=50, safety_factor=1.0,
                                      rng=np.random.default_rng(7))
     points = np.vstack([lower + 2.0 * np.random.default_rng(7).random((50, 3)), gp.Z_])
-    step, function, theta = 1e-5, gp.casadi_function(), gp.parameter_vector()
     std_norm, hess_norm = np.zeros((2, len(points))), np.zeros((2, len(points)))
     for k, point in enumerate(points):
-        grads, hessians = np.zeros((2, 3)), np.zeros((2, 3, 3))
-        for i in range(3):
-            e = np.zeros(3)
-            e[i] = step
-            plus, minus = function(point + e, theta), function(point - e, theta)
-            grads[:, i] = np.ravel(np.asarray(plus[1]) - np.asarray(minus[1])) / (2 * step)
-            hessians[:, :, i] = (np.asarray(plus[2]) - np.asarray(minus[2])) / (2 * step)
+        grads, hessians = _std_and_mean_derivatives(gp, point)
         std_norm[:, k] = np.linalg.norm(grads, axis=1)
         hess_norm[:, k] = [np.linalg.norm(hessians[j], 2) for j in range(2)]
     np.testing.assert_allclose(estimate.std, std_norm.max(axis=1), rtol=1e-4)
@@ -258,17 +267,10 @@ def test_kernel_metric_estimate_matches_finite_differences_with_an_input_map() -
                                      rng=np.random.default_rng(2), metric="kernel")
     np.testing.assert_array_equal(estimate.metric, metric)
     points = np.vstack([lower + 2.0 * np.random.default_rng(2).random((30, 4)), gp.Z_])
-    function, theta, step = gp.casadi_function(), gp.parameter_vector(), 1e-5
     roots = np.sqrt(np.diagonal(metric, axis1=1, axis2=2)[:, 1:])     # R_j = diag(roots) P
     std_dual, hess_dual = np.zeros((2, len(points))), np.zeros((2, len(points)))
     for k, point in enumerate(points):
-        grads, hessians = np.zeros((2, 4)), np.zeros((2, 4, 4))
-        for i in range(4):
-            e = np.zeros(4)
-            e[i] = step
-            plus, minus = function(point + e, theta), function(point - e, theta)
-            grads[:, i] = np.ravel(np.asarray(plus[1]) - np.asarray(minus[1])) / (2 * step)
-            hessians[:, :, i] = (np.asarray(plus[2]) - np.asarray(minus[2])) / (2 * step)
+        grads, hessians = _std_and_mean_derivatives(gp, point)
         assert np.all(np.abs(grads[:, 0]) < 1e-8)            # flat along the dropped input
         for j in range(2):
             std_dual[j, k] = np.linalg.norm(grads[j, 1:] / roots[j])
