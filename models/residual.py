@@ -53,6 +53,15 @@ class ResidualModel(Protocol):
         """The current numeric value of ``theta``, shape (n_parameters,)."""
 
 
+def _psd_part(matrix: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``matrix`` if its eigenvalues are all >= 0, else ``V max(w, 0) V^T`` (>= matrix)."""
+    symmetric = 0.5 * (matrix + matrix.T)
+    values, vectors = np.linalg.eigh(symmetric)
+    if values.min() >= 0.0:
+        return matrix
+    return (vectors * np.maximum(values, 0.0)) @ vectors.T
+
+
 @dataclass(frozen=True)
 class LipschitzConstants:
     """Lipschitz constants of a residual model, per output, over its operating region.
@@ -73,8 +82,10 @@ class LipschitzConstants:
         ``delta`` is at most ``mean_gradient[j] / 2 * ||delta||_j^2``.
     metric : array_like, shape (n_outputs, n_inputs, n_inputs), optional
         Symmetric positive semi-definite ``M_j``; ``None`` (the default) is the Euclidean
-        norm. A direction in the null space of ``M_j`` is one that ``mean_j`` and
-        ``std_j`` do not depend on at all.
+        norm. Along a direction in the null space of ``M_j`` the std must be constant and
+        the mean affine. A metric that passes the PSD check with a tiny negative
+        eigenvalue (rounding) is replaced by its PSD part ``V max(w, 0) V^T``, which is
+        larger, so the constants still hold in it and every eigenvalue bound stays valid.
 
     Raises
     ------
@@ -100,7 +111,7 @@ class LipschitzConstants:
             if metric.shape[1] != metric.shape[2]:
                 raise DimensionError(f"metric must have shape (n_outputs, n, n), got "
                                      f"{metric.shape}")
-            metric = np.array([check_symmetric_psd(m, f"metric[{j}]")
+            metric = np.array([_psd_part(check_symmetric_psd(m, f"metric[{j}]"))
                                for j, m in enumerate(metric)]).reshape(metric.shape)
             metric.setflags(write=False)
         std.setflags(write=False)

@@ -237,6 +237,12 @@ def test_bad_input_raises_typed_errors() -> None:
         LipschitzConstants([0.1, 0.1], [0.0, 0.0], np.ones((2, 3, 2)))
     with pytest.raises(DimensionError, match="metric"):
         LipschitzConstants([0.1, 0.1], [0.0, 0.0], np.ones((3, 3, 3)))
+    # Rounding-level negative eigenvalues pass the check; the stored metric is PSD and
+    # dominates the given one, so the trace bound can neither under-estimate nor go NaN.
+    rounded = np.diag([1.0, -1e-10, 0.0])
+    stored = LipschitzConstants([0.1, 0.1], [0.0, 0.0], np.stack([rounded, rounded])).metric
+    assert np.linalg.eigvalsh(stored[0]).min() >= 0.0
+    assert np.linalg.eigvalsh(stored[0] - rounded).min() >= -1e-15
     with pytest.raises(DimensionError, match="metric is for 2 inputs"):
         EllipsoidalPredictor(system.prior, r, LipschitzConstants(
             L.std, L.mean_gradient, np.repeat(np.eye(2)[None], 2, axis=0)), 2.0)
