@@ -177,17 +177,14 @@ def test_one_step_contains_adversarial_images(name: str, bound: str, long_run: b
     assert escapes == 0
 
 
-@pytest.mark.parametrize("name", sorted(SYSTEMS))
-def test_one_step_with_metric_constants_contains_adversarial_images(name: str,
-                                                                    long_run: bool) -> None:
-    """Constants stated in anisotropic metrics (exact for the synthetic residual, so the
-    remainder is as small as the math allows): no image leaves R+."""
+def _metric_escapes(name: str, n_samples: int) -> tuple[int, int]:
+    """One-step escapes with constants stated in anisotropic metrics (exact for the
+    synthetic residual), over small to large regions and random, LQR and zero gains."""
     rng = np.random.default_rng(zlib.crc32(f"metric/{name}".encode()))
     system = SYSTEMS[name](rng)
     metric = _anisotropic_metrics(system, rng)
     system.residual.lipschitz_metric = metric
     predictor = _predictor(system, metric)
-    n_samples = 6000 if long_run else 1200
     total = escapes = 0
     for scale in (0.01, 0.3, 1.5):
         p, Q = _random_region(system.n_x, scale, rng)
@@ -196,8 +193,36 @@ def test_one_step_with_metric_constants_contains_adversarial_images(name: str,
                   _lqr_gain(system, p, k), np.zeros((system.n_u, system.n_x))):
             found, tried, _ = one_step_escapes(system, predictor, p, Q, K, k, n_samples, rng)
             escapes, total = escapes + found, total + tried
+    return escapes, total
+
+
+@pytest.mark.parametrize("name", sorted(SYSTEMS))
+def test_one_step_with_metric_constants_contains_adversarial_images(name: str,
+                                                                    long_run: bool) -> None:
+    """Exact constants in anisotropic metrics (the remainder as small as the math
+    allows): no image leaves R+."""
+    escapes, total = _metric_escapes(name, 6000 if long_run else 1200)
     print(f"one-step metric {name}: {escapes} escapes / {total} samples")
     assert escapes == 0
+
+
+def _metric_ignored(Q, K, method, metric=None):  # type: ignore[no-untyped-def]
+    return lambda_max_upper_bound(Q, K, method)
+
+
+def test_metric_tight_case_is_sound_and_its_mutant_caught(monkeypatch: pytest.MonkeyPatch,
+                                                         long_run: bool) -> None:
+    """The tight case with the constants stated in the metric 4 I (the curvature constant
+    becomes q / 4, the squared radius 4 l^2: the same remainder, still attained). Radii
+    taken in the Euclidean norm instead (the metric silently dropped) let images escape."""
+    escapes, total, worst = _tight_escapes(long_run, metric_scale=4.0)
+    print(f"metric tight case: {escapes} escapes / {total} samples, max dist {worst:.4f}")
+    assert escapes == 0
+    assert worst > 0.8
+    monkeypatch.setattr(predictor_module, "lambda_max_upper_bound", _metric_ignored)
+    escapes, total, _ = _tight_escapes(long_run, metric_scale=4.0)
+    print(f"mutant metric-ignored: {escapes} escapes / {total} samples")
+    assert escapes > 0
 
 
 def test_metric_constants_tighten_the_tube() -> None:
@@ -377,14 +402,22 @@ MUTANTS = {
 }
 
 
-def _tight_escapes(long_run: bool) -> tuple[int, int, float]:
+def _tight_escapes(long_run: bool, metric_scale: float | None = None
+                   ) -> tuple[int, int, float]:
+    """Escapes on the tight cases; with ``metric_scale`` the constants are stated in the
+    metric ``metric_scale * I`` of every output."""
     rng = np.random.default_rng(3)
     n_samples = 6000 if long_run else 1500
     escapes = total = 0
     worst = 0.0
     for system, p, Q, K, k in _tight_cases():
-        found, tried, dist = one_step_escapes(system, _predictor(system), p, Q, K, k,
-                                              n_samples, rng)
+        metric = None
+        if metric_scale is not None:
+            n_z = system.n_x + system.n_u
+            metric = np.repeat(metric_scale * np.eye(n_z)[None], system.n_x, axis=0)
+            system.residual.lipschitz_metric = metric
+        found, tried, dist = one_step_escapes(system, _predictor(system, metric), p, Q, K,
+                                              k, n_samples, rng)
         escapes, total, worst = escapes + found, total + tried, max(worst, dist)
     return escapes, total, worst
 
