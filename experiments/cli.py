@@ -29,6 +29,8 @@ __all__ = ["main", "build_parser", "resolve_config"]
 
 #: Exit code of a run stopped by ``--stop-after`` (resumable with ``--resume``).
 EXIT_INTERRUPTED = 3
+#: Exit code after Ctrl-C (128 + SIGINT, as a shell reports it).
+EXIT_CTRL_C = 130
 
 
 def _config_options(parser: argparse.ArgumentParser) -> None:
@@ -107,6 +109,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
     start = time.perf_counter()
+    target: RunDir | None = None   # the run or sweep that a Ctrl-C leaves to resume
     try:
         if args.command == "plot":
             runs = _expand(args.runs)
@@ -121,6 +124,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 config = resolve_config(args.name, args)
                 grid = [parse_assignment(text) for text in args.grid]
                 sweep, _ = start_sweep(args.name, config, grid, args.out, argv)
+            target = sweep
             rows = run_sweep(sweep, workers=args.workers, quiet=args.quiet)
             print(format_table(rows))
             print(f"sweep: {sweep.path} ({time.perf_counter() - start:.1f} s)")
@@ -131,10 +135,15 @@ def main(argv: Sequence[str] | None = None) -> int:
                 raise ConfigError(f"{run.path} is a {run.meta['experiment']!r} run")
         else:
             run = start_run(args.command, resolve_config(args.command, args), args.out, argv)
+        target = run
         execute([run], workers=args.workers, quiet=args.quiet, stop_after=args.stop_after)
     except Interrupted as stop:
         print(f"interrupted ({stop}); resume with --resume {run.path}")
         return EXIT_INTERRUPTED
+    except KeyboardInterrupt:
+        where = f"; resume with --resume {target.path}" if target is not None else ""
+        print(f"interrupted (Ctrl-C){where}", file=sys.stderr)
+        return EXIT_CTRL_C
     except (ConfigError, FileNotFoundError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2

@@ -9,9 +9,9 @@ the "spawn" method and use one torch thread each.
 
 from __future__ import annotations
 
-import concurrent.futures as cf
 import importlib
 import multiprocessing
+import signal
 import subprocess
 import sys
 import time
@@ -145,9 +145,16 @@ def _run_one(run_path: str, unit: dict[str, Any], quiet: bool = True,
     return unit["key"]
 
 
+def _run_job(job: tuple[str, dict[str, Any]]) -> str:
+    return _run_one(*job)
+
+
 def _init_worker() -> None:
     import torch
 
+    # Ctrl-C reaches the whole process group; only the parent acts on it (it terminates
+    # the workers, whose checkpoints are atomic), so no worker dies half-way on its own.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     torch.set_num_threads(1)
 
 
@@ -159,8 +166,9 @@ def execute(runs: Iterable[RunDir], workers: int = 1, quiet: bool = False,
     ----------
     runs : iterable of RunDir
     workers : int, default 1
-        1 runs in this process (with per-unit progress bars); more uses a
-        ``ProcessPoolExecutor`` over all units of all runs.
+        1 runs in this process (with per-unit progress bars); more uses a pool of
+        spawned worker processes over all units of all runs. Ctrl-C (or a failing unit)
+        terminates the workers; ``--resume`` continues from the checkpoints.
     quiet : bool, default False
     stop_after : int, optional
         See :class:`Progress` (in-process only).
@@ -175,13 +183,15 @@ def execute(runs: Iterable[RunDir], workers: int = 1, quiet: bool = False,
         if stop_after is not None:
             raise ValueError("stop_after needs workers=1")
         context = multiprocessing.get_context("spawn")
-        with cf.ProcessPoolExecutor(max_workers=workers, mp_context=context,
-                                    initializer=_init_worker) as pool:
-            futures = [pool.submit(_run_one, str(run.path), unit) for run, unit in jobs]
-            with tqdm(total=len(futures), desc="units", disable=quiet) as bar:
-                for future in cf.as_completed(futures):
-                    bar.set_postfix_str(future.result(), refresh=False)
-                    bar.update(1)
+        # A multiprocessing pool, not concurrent.futures: leaving the ``with`` block on an
+        # exception (Ctrl-C, a failed unit) terminates the workers at once, where an
+        # executor waits for every queued unit (measured: a sweep hung on Ctrl-C).
+        with context.Pool(workers, initializer=_init_worker) as pool, \
+                tqdm(total=len(jobs), desc="units", disable=quiet) as bar:
+            for key in pool.imap_unordered(_run_job, [(str(run.path), unit)
+                                                      for run, unit in jobs]):
+                bar.set_postfix_str(key, refresh=False)
+                bar.update(1)
     for run in runs:
         finalize(run)
 

@@ -2,7 +2,7 @@
 
 Each combination of the ``--grid`` settings becomes one child run (a normal run
 directory) inside the sweep directory; the units of all children are scheduled on one
-``ProcessPoolExecutor``. When all are done, the per-unit summary rows of every child, with
+pool of worker processes. When all are done, the per-unit summary rows of every child, with
 the grid values as extra columns, form one table (``table.csv``, ``table.json``).
 """
 

@@ -4,6 +4,11 @@ from __future__ import annotations
 
 import csv
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 from experiments.cli import main
@@ -37,3 +42,42 @@ def test_sweep_runs_the_grid_in_two_workers(tmp_path: Path) -> None:
     assert meta["status"] == "complete" and len(meta["children"]) == 2
     for child in meta["children"]:
         assert (sweep / child / "static_information_gain.png").is_file()
+
+
+def test_ctrl_c_stops_a_parallel_sweep_at_once_and_it_resumes(tmp_path: Path) -> None:
+    """Ctrl-C ends a 2-worker sweep promptly with exit code 130, its workers stopped
+    rather than left to finish the queue, and the sweep then resumes to completion.
+
+    A worker that is inside Ipopt survives a SIGINT (CasADi turns it into a failed
+    solve), which is how a real sweep hung: the parent, in a concurrent.futures
+    executor, waited for every queued unit. The test reproduces that deterministically by
+    sending SIGINT to the parent only."""
+    root = Path(__file__).resolve().parents[2]
+    command = [sys.executable, "-m", "experiments", "sweep", "cartpole", "--quick",
+               "--seeds", "0,1", "--iterations", "6", "--workers", "2",
+               "--out", str(tmp_path), "--quiet"]
+    process = subprocess.Popen(command, cwd=root, start_new_session=True,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while not list(tmp_path.glob("*/*/checkpoints/*.npz")) and time.monotonic() < deadline:
+        if process.poll() is not None:
+            break
+        time.sleep(0.2)
+    assert process.poll() is None, "the sweep ended before it could be interrupted"
+    os.kill(process.pid, signal.SIGINT)
+    try:
+        _, err = process.communicate(timeout=30)
+    except subprocess.TimeoutExpired:
+        os.killpg(process.pid, signal.SIGKILL)
+        raise AssertionError("the sweep did not stop within 30 s of Ctrl-C")
+    assert process.returncode == 130, err
+    (sweep,) = tmp_path.iterdir()
+    # The workers were stopped, not left to finish the queue (that would complete all 4).
+    assert len(list(sweep.glob("*/units/*.npz"))) < 4
+    assert f"--resume {sweep}" in err
+    assert json.loads((sweep / "meta.json").read_text())["status"] != "complete"
+    assert main(["sweep", "cartpole", "--resume", str(sweep), "--quiet"]) == 0
+    assert json.loads((sweep / "meta.json").read_text())["status"] == "complete"
+    rows = json.loads((sweep / "table.json").read_text())
+    assert {(r["controller"], r["seed"]) for r in rows} == {
+        (c, s) for c in ("safempc", "cautious") for s in (0, 1)}
