@@ -20,13 +20,17 @@ import numpy as np  # noqa: E402
 import safempc as sm  # noqa: E402
 from experiments.results import RunDir, atomic_write_bytes, load_npz  # noqa: E402
 
-__all__ = ["plot_run", "overlay"]
+__all__ = ["plot_run", "overlay", "finished_controllers"]
 
 _DPI = 110
 
 
 def plot_run(run: RunDir) -> list[Path]:
-    """Draw the figures of a finished run into its directory; returns their paths."""
+    """Draw the figures of a run into its directory; returns their paths.
+
+    A cart-pole run may be unfinished: the figures then show the controllers whose
+    seeds have all finished and say so in their titles. Static and dynamic runs must be
+    complete."""
     kind = run.meta["experiment"]
     config = run.read_json("config.json")
     drawers = {"static": (_static_samples, _static_gain),
@@ -176,8 +180,22 @@ def _controllers(config: dict[str, Any]) -> list[tuple[str, str]]:
     return out
 
 
+def finished_controllers(run: RunDir, config: dict[str, Any]) -> list[tuple[str, str]]:
+    """The controllers of a cart-pole run whose units have finished for every seed.
+
+    All of them once the run is complete; while a long sweep is still running (or was
+    interrupted), ``python -m experiments plot`` draws these."""
+    return [(name, prefix) for name, prefix in _controllers(config)
+            if all(run.unit_done(f"{prefix}-s{s}") for s in config["seeds"])]
+
+
+def _partial_note(run: RunDir, config: dict[str, Any]) -> str:
+    done, total = len(finished_controllers(run, config)), len(_controllers(config))
+    return "" if done == total else f" ({done} of {total} controllers finished)"
+
+
 def _cartpole_curves(ax: Any, run: RunDir, config: dict[str, Any], label: str = "") -> None:
-    for name, prefix in _controllers(config):
+    for name, prefix in finished_controllers(run, config):
         costs = np.array([run.load_unit(f"{prefix}-s{s}")["cost"] for s in config["seeds"]])
         episodes = np.arange(1, costs.shape[1] + 1)
         ax.plot(episodes, costs.mean(0), "o-", ms=3, label=f"{label} {name}".strip())
@@ -188,14 +206,14 @@ def _cartpole_curves(ax: Any, run: RunDir, config: dict[str, Any], label: str = 
 def _cartpole_cost(run: RunDir, config: dict[str, Any]) -> tuple[Any, str]:
     fig, ax = plt.subplots(figsize=(7, 4.5))
     _cartpole_curves(ax, run, config)
-    ax.set_title("Cart-pole: cost per episode (mean over seeds)")
+    ax.set_title("Cart-pole: cost per episode (mean over seeds)" + _partial_note(run, config))
     ax.legend(fontsize=7)
     return fig, "cartpole_cost"
 
 
 def _cartpole_failures(run: RunDir, config: dict[str, Any]) -> tuple[Any, str]:
     names, failed, total = [], [], []
-    for name, prefix in _controllers(config):
+    for name, prefix in finished_controllers(run, config):
         units = [run.load_unit(f"{prefix}-s{s}") for s in config["seeds"]]
         names.append(name)
         failed.append(sum(int(u["failure"].sum()) for u in units))
@@ -204,7 +222,7 @@ def _cartpole_failures(run: RunDir, config: dict[str, Any]) -> tuple[Any, str]:
     ax.bar(np.arange(len(names)), failed, color="tab:red")
     ax.set_xticks(np.arange(len(names)), names, rotation=45, ha="right", fontsize=7)
     ax.set_ylabel(f"episodes with a failure (of {total[0] if total else 0})")
-    ax.set_title("Cart-pole: safety failures")
+    ax.set_title("Cart-pole: safety failures" + _partial_note(run, config))
     return fig, "cartpole_failures"
 
 

@@ -5,13 +5,16 @@ from __future__ import annotations
 import csv
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+from experiments import plots
 from experiments.cli import main
+from experiments.results import RunDir
 
 
 def test_plot_redraws_and_overlays(quick_run, cli, tmp_path) -> None:
@@ -24,6 +27,26 @@ def test_plot_redraws_and_overlays(quick_run, cli, tmp_path) -> None:
     assert (first / "static_information_gain.png").is_file()
     assert (first / "static_samples.png").is_file()
     assert (out / "overlay-static.png").stat().st_size > 1000
+
+
+def test_plot_draws_the_finished_controllers_of_an_unfinished_cartpole_run(quick_run,
+                                                                         tmp_path) -> None:
+    """A copy of a finished quick run with the cautious unit removed stands for a sweep
+    still running: only SafeMPC is drawn, and the titles say 1 of 2."""
+    run_path = tmp_path / "partial"
+    shutil.copytree(quick_run("cartpole"), run_path)
+    for png in run_path.glob("*.png"):
+        png.unlink()
+    (unit,) = run_path.glob("units/cautious-*.npz")
+    unit.unlink()
+    run = RunDir(run_path)
+    config = run.read_json("config.json")
+    assert [name for name, _ in plots.finished_controllers(run, config)] == [
+        "SafeMPC T=1 H=0"]
+    assert main(["plot", str(run_path)]) == 0
+    for name in ("cartpole_cost", "cartpole_failures"):
+        assert (run_path / f"{name}.png").stat().st_size > 1000
+    assert plots._partial_note(run, config) == " (1 of 2 controllers finished)"
 
 
 def test_sweep_runs_the_grid_in_two_workers(tmp_path: Path) -> None:
