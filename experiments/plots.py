@@ -194,11 +194,26 @@ def _partial_note(run: RunDir, config: dict[str, Any]) -> str:
     return "" if done == total else f" ({done} of {total} controllers finished)"
 
 
+def _controller_style(config: dict[str, Any], prefix: str) -> dict[str, Any]:
+    """Colour by safety horizon, line style by performance horizon; cautious MPC in
+    shades of grey with square markers (24 curves stay tellable apart)."""
+    styles = ("-", "--", ":", "-.")
+    if prefix.startswith("cautious"):
+        T = int(prefix.split("-T")[1])
+        shade = 0.15 + 0.55 * config["cautious_horizons"].index(T) / max(
+            1, len(config["cautious_horizons"]) - 1)
+        return {"color": str(shade), "marker": "s", "linestyle": "-"}
+    T, H = (int(part[1:]) for part in prefix.split("-")[1:3])
+    return {"color": f"C{config['horizons'].index(T) % 10}", "marker": "o",
+            "linestyle": styles[config["perf_horizons"].index(H) % len(styles)]}
+
+
 def _cartpole_curves(ax: Any, run: RunDir, config: dict[str, Any], label: str = "") -> None:
     for name, prefix in finished_controllers(run, config):
         costs = np.array([run.load_unit(f"{prefix}-s{s}")["cost"] for s in config["seeds"]])
         episodes = np.arange(1, costs.shape[1] + 1)
-        ax.plot(episodes, costs.mean(0), "o-", ms=3, label=f"{label} {name}".strip())
+        ax.plot(episodes, costs.mean(0), ms=3, label=f"{label} {name}".strip(),
+                **_controller_style(config, prefix))
     ax.set_xlabel("episode")
     ax.set_ylabel("cost")
 
