@@ -15,6 +15,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
 import numpy as np  # noqa: E402
 
 import safempc as sm  # noqa: E402
@@ -215,6 +216,7 @@ def _cartpole_curves(ax: Any, run: RunDir, config: dict[str, Any], label: str = 
         ax.plot(episodes, costs.mean(0), ms=3, label=f"{label} {name}".strip(),
                 **_controller_style(config, prefix))
     ax.set_xlabel("episode")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_ylabel("cost")
 
 
