@@ -33,6 +33,11 @@ LIPSCHITZ_METRICS: tuple[str, ...] = ("euclidean", "kernel")
 """The norms Lipschitz constants can be stated in (see ``GPResidualModel.kernel_metric``)."""
 
 
+def _gram(factors: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``R_j^T R_j`` for factors of shape (n_outputs, d, n_inputs)."""
+    return np.einsum("jdi,jdk->jik", factors, factors)
+
+
 def _check_metric_name(metric: str) -> None:
     if metric not in LIPSCHITZ_METRICS:
         raise ParameterError(f"metric must be one of {LIPSCHITZ_METRICS}, got {metric!r}")
@@ -292,20 +297,22 @@ class GPResidualModel:
         -------
         ndarray, shape (n_outputs, n_inputs, n_inputs)
         """
-        factors = self._metric_factors()
-        return np.einsum("jdi,jdk->jik", factors, factors)
+        return _gram(self._metric_factors())
+
+    def _kernel_rates(self) -> NDArray[np.float64]:
+        """``kappa s_j^2 / l_j^2 + v_j`` per output and mapped input, shape (n_outputs, d):
+        the kernel metric's weights on the standardised scale (see
+        :meth:`std_lipschitz_bound`)."""
+        self._require_fitted()
+        hyp = self.hyperparameters_
+        kappa = 1.0 if self.kernel == "rbf" else 5.0 / 3.0
+        return (kappa * hyp.signal_variance[:, None] / hyp.lengthscales ** 2
+                + hyp.linear_variance[:, None])
 
     def _metric_factors(self) -> NDArray[np.float64]:
         """``R_j = c_j diag(sqrt(kappa s_j^2 / l_j^2 + v_j)) P``, ``M_j = R_j^T R_j``."""
-        self._require_fitted()
-        hyp = self.hyperparameters_
-        curvature = 1.0 if self.kernel == "rbf" else 5.0 / 3.0
-        rows = []
-        for j in range(self.n_outputs):
-            lengthscales, signal, linear, _ = hyp.output(j)
-            rate = signal * curvature / np.asarray(lengthscales) ** 2 + linear
-            rows.append(hyp.target_scale[j] * np.sqrt(rate)[:, None] * self._map)
-        return np.array(rows)
+        roots = self.hyperparameters_.target_scale[:, None] * np.sqrt(self._kernel_rates())
+        return roots[:, :, None] * self._map[None]
 
     def std_lipschitz_bound(self, metric: str = "euclidean") -> NDArray[np.float64]:
         """A guaranteed Lipschitz constant of the posterior std, per output, for ANY data.
@@ -335,15 +342,9 @@ class GPResidualModel:
         _check_metric_name(metric)
         if metric == "kernel":
             return np.ones(self.n_outputs)
-        hyp = self.hyperparameters_
-        curvature = 1.0 if self.kernel == "rbf" else 5.0 / 3.0
         map_norm = float(np.linalg.norm(self._map, 2))
-        bounds = np.empty(self.n_outputs)
-        for j in range(self.n_outputs):
-            lengthscales, signal, linear, _ = hyp.output(j)
-            rate = signal * curvature / float(np.min(lengthscales)) ** 2 + linear
-            bounds[j] = hyp.target_scale[j] * map_norm * np.sqrt(rate)
-        return bounds
+        return (self.hyperparameters_.target_scale * map_norm
+                * np.sqrt(self._kernel_rates().max(axis=1)))
 
     def estimate_lipschitz(self, lower: ArrayLike, upper: ArrayLike, n_samples: int = 1000,
                            safety_factor: float = 1.5,
@@ -397,7 +398,7 @@ class GPResidualModel:
                                                       points, factors)
         std = np.minimum(std_gradient * safety_factor, self.std_lipschitz_bound(metric))
         return LipschitzConstants(std, mean_hessian * safety_factor,
-                                  self.kernel_metric() if metric == "kernel" else None)
+                                  None if factors is None else _gram(factors))
 
     def _check_settings(self) -> None:
         if self.kernel not in KERNELS:
