@@ -145,11 +145,9 @@ def make_controller(config: Config, unit: dict[str, Any], plant: sm.CartPole,
                                target=np.array(config.target))
     performance = (sm.PerformanceTrajectory(H, shared_inputs=min(config.shared_inputs, H, T))
                    if H > 0 else None)
-    gains = None
-    if config.feedback_gain_scale != 1.0:  # else the controller's default: the prior's LQR
-        A, B = prior.jacobians(np.zeros(plant.n_x), np.zeros(plant.n_u))
-        lqr = sm.LQRBackup(A, B, backup.Q, backup.R, plant.input_lower, plant.input_upper)
-        gains = config.feedback_gain_scale * np.asarray(lqr.gain)
+    gains = None  # 1: the controller's default, the prior's LQR gain
+    if config.feedback_gain_scale != 1.0:
+        gains = config.feedback_gain_scale * sm.default_gain(prior, backup)
     mpc_config = sm.SafeMPCConfig.for_plant(plant, horizon=T, lipschitz=lipschitz,
                                             beta=config.beta, objective="tracking",
                                             tracking=tracking, performance=performance,
@@ -191,8 +189,9 @@ def run_unit(config: Config, unit: dict[str, Any], run: RunDir, progress: Progre
         m["failure"][e] = bool(record.state_violations.any())
         m["violating_steps"][e] = int(record.state_violations.sum())
         m["solve_times"][e], m["feasible"][e] = record.solve_times, record.feasible
+        counts = record.source_counts()
         for name in ("plan", "shifted", "backup"):
-            m[f"n_{name}"][e] = np.count_nonzero(record.sources == name)
+            m[f"n_{name}"][e] = counts.get(name, 0)
         gp.add(*_batch(record.states, record.inputs, prior))
         controller.refresh_model_parameters()
         run.save_checkpoint(key, {**m, "completed": e + 1, "rng": rng_state(rng)})

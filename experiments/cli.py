@@ -104,6 +104,11 @@ def _expand(paths: Sequence[str]) -> list[RunDir]:
     return runs
 
 
+def _interrupted(reason: str, target: RunDir | None) -> str:
+    where = f"; resume with --resume {target.path}" if target is not None else ""
+    return f"interrupted ({reason}){where}"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the exit code."""
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -138,11 +143,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         target = run
         execute([run], workers=args.workers, quiet=args.quiet, stop_after=args.stop_after)
     except Interrupted as stop:
-        print(f"interrupted ({stop}); resume with --resume {run.path}")
+        print(_interrupted(str(stop), target))
         return EXIT_INTERRUPTED
     except KeyboardInterrupt:
-        where = f"; resume with --resume {target.path}" if target is not None else ""
-        print(f"interrupted (Ctrl-C){where}", file=sys.stderr)
+        print(_interrupted("Ctrl-C", target), file=sys.stderr)
         return EXIT_CTRL_C
     except (ConfigError, FileNotFoundError) as error:
         print(f"error: {error}", file=sys.stderr)

@@ -24,7 +24,7 @@ from experiments.config import CommonConfig, ConfigError
 from experiments.learning import initial_gp, lipschitz_from, prepare_setup
 from experiments.results import RunDir, load_npz
 from experiments.runner import Progress
-from experiments.units import stack_units, unit_key
+from experiments.units import load_units, stack_units, unit_key
 
 __all__ = ["Config", "QUICK", "ITERATIONS_FIELD", "SETTINGS", "units", "prepare_seed",
            "run_unit", "collect"]
@@ -132,15 +132,12 @@ def run_unit(config: Config, unit: dict[str, Any], run: RunDir, progress: Progre
     record = sm.simulate(plant, controller, np.array(config.x0), config.iterations,
                          learn=True, rng=rng, callback=after_step,
                          metadata={"setting": setting, "horizon": T, "seed": seed})
-    run.file("records").mkdir(exist_ok=True)
     record.save(run.file("records", f"{key}.npz"))
-    sources = record.sources
+    counts = record.source_counts()
     run.save_unit(key, {
         "information_gain": np.array(gains), "states": record.states,
         "inputs": record.inputs, "feasible": record.feasible,
-        "n_plan": np.count_nonzero(sources == "plan"),
-        "n_shifted": np.count_nonzero(sources == "shifted"),
-        "n_backup": np.count_nonzero(sources == "backup"),
+        **{f"n_{name}": counts.get(name, 0) for name in ("plan", "shifted", "backup")},
         "violations": record.n_violations, "solve_times": record.solve_times,
         "safe_set_H": plant.safe_set[0], "safe_set_h": plant.safe_set[1]})
 
@@ -150,12 +147,12 @@ def collect(config: Config, run: RunDir) -> tuple[dict[str, np.ndarray], dict[st
     grid = (len(config.settings), len(config.horizons), len(config.seeds))
     names = ("information_gain", "states", "inputs", "feasible", "n_plan", "n_shifted",
              "n_backup", "violations", "solve_times")
-    metrics = stack_units(run, units(config), names, grid)
+    loaded = load_units(run, units(config))
+    metrics = stack_units(loaded, names, grid)
     metrics.update(horizons=np.array(config.horizons), seeds=np.array(config.seeds),
                    settings=np.array(config.settings))
     rows = []
-    for unit in units(config):
-        u = run.load_unit(unit["key"])
+    for unit, u in zip(units(config), loaded):
         gain, times = u["information_gain"], u["solve_times"] * 1e3
         rows.append({"setting": unit["setting"], "horizon": unit["horizon"],
                      "seed": unit["seed"],

@@ -27,7 +27,7 @@ from experiments.config import CommonConfig, ConfigError
 from experiments.learning import initial_gp, lipschitz_from, prepare_setup, replay
 from experiments.results import RunDir, load_npz, restore_rng, rng_state
 from experiments.runner import Progress
-from experiments.units import stack_units, unit_key
+from experiments.units import load_units, stack_units, unit_key
 
 __all__ = ["Config", "QUICK", "ITERATIONS_FIELD", "units", "prepare_seed", "run_unit",
            "collect"]
@@ -149,11 +149,11 @@ def collect(config: Config, run: RunDir) -> tuple[dict[str, np.ndarray], dict[st
     unit."""
     names = ("information_gain", "sampled", "n_feasible", "objective", "x0", "u0", "x_next",
              "solve_time")
-    metrics = stack_units(run, units(config), names, (len(config.horizons), len(config.seeds)))
+    loaded = load_units(run, units(config))
+    metrics = stack_units(loaded, names, (len(config.horizons), len(config.seeds)))
     metrics.update(horizons=np.array(config.horizons), seeds=np.array(config.seeds))
     rows = []
-    for unit in units(config):
-        u = run.load_unit(unit["key"])
+    for unit, u in zip(units(config), loaded):
         gain = u["information_gain"]
         rows.append({"horizon": unit["horizon"], "seed": unit["seed"],
                      "final_information_gain": float(gain[-1]),

@@ -8,7 +8,7 @@ import numpy as np
 
 from experiments.results import RunDir
 
-__all__ = ["unit_key", "stack_units"]
+__all__ = ["unit_key", "load_units", "stack_units"]
 
 
 def unit_key(prefix: str = "", **parts: Any) -> str:
@@ -17,22 +17,25 @@ def unit_key(prefix: str = "", **parts: Any) -> str:
     return f"{prefix}-{body}" if prefix else body
 
 
-def stack_units(run: RunDir, units: Sequence[dict[str, Any]], names: Sequence[str],
+def load_units(run: RunDir, units: Sequence[dict[str, Any]]) -> list[dict[str, np.ndarray]]:
+    """The metrics of every unit, in order (each file read once)."""
+    return [run.load_unit(unit["key"]) for unit in units]
+
+
+def stack_units(loaded: Sequence[dict[str, np.ndarray]], names: Sequence[str],
                 grid: tuple[int, ...]) -> dict[str, np.ndarray]:
     """Stack each metric of the units (in order) into an array of shape ``grid + shape``.
 
     Parameters
     ----------
-    run : RunDir
-    units : sequence of dict
-        In row-major order of ``grid``.
+    loaded : sequence of dict
+        The units' metrics (:func:`load_units`), in row-major order of ``grid``.
     names : sequence of str
         Metric names present in every unit file with a common shape.
     grid : tuple of int
         The grid shape; its product is ``len(units)``.
     """
-    if int(np.prod(grid)) != len(units):
-        raise ValueError(f"grid {grid} does not hold {len(units)} units")
-    loaded = [run.load_unit(unit["key"]) for unit in units]
+    if int(np.prod(grid)) != len(loaded):
+        raise ValueError(f"grid {grid} does not hold {len(loaded)} units")
     return {name: np.stack([u[name] for u in loaded]).reshape(grid + loaded[0][name].shape)
             for name in names}

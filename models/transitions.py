@@ -13,6 +13,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from models._validation import as_array, as_vector, check_nonnegative
 from models.exceptions import ParameterError
+from models.gp import residual_data
 
 __all__ = ["random_transitions", "policy_transitions"]
 
@@ -82,6 +83,4 @@ def policy_transitions(plant: Any, policy: Callable[[Array], Array], states: Arr
 
 def _residuals(plant: Any, X: Array, U: Array, rng: np.random.Generator,
                prior: Callable[[Array, Array], Array] | None) -> tuple[Array, Array]:
-    h = plant.prior() if prior is None else prior
-    X_next = plant.step(X, U, rng)
-    return np.hstack([X, U]), X_next - np.asarray(h(X, U), dtype=float)
+    return residual_data(X, U, plant.step(X, U, rng), plant.prior() if prior is None else prior)
