@@ -69,10 +69,6 @@ def _save(fig: Any, path: Path) -> Path:
     return atomic_write_bytes(path, buffer.getvalue())
 
 
-def _units(run: RunDir) -> list[str]:
-    return list(run.meta["units"])
-
-
 def _safe_polygon(ax: Any, H: np.ndarray, h: np.ndarray) -> None:
     sm.plot_polytope(ax, sm.Polytope(H, h), fill_alpha=0.15, color="tab:red", lw=1.2,
                      label=r"$X_{safe}$")

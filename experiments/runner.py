@@ -101,8 +101,7 @@ def start_run(name: str, config: Any, out: str, argv: Sequence[str] = (),
                     git=source_revision(), python=sys.version.split()[0], created=time.strftime("%Y-%m-%dT%H:%M:%S"),
                     status="running", units=[u["key"] for u in module.units(config)])
     for seed in config.seeds:
-        if not run.setup_path(seed).exists():
-            atomic_save_npz(run.setup_path(seed), module.prepare_seed(config, seed))
+        atomic_save_npz(run.setup_path(seed), module.prepare_seed(config, seed))
     return run
 
 
@@ -132,12 +131,11 @@ def _pending(run: RunDir) -> list[tuple[RunDir, dict[str, Any]]]:
     return [(run, unit) for unit in module.units(config) if not run.unit_done(unit["key"])]
 
 
-def _run_one(run_path: str, unit: dict[str, Any], quiet: bool = True,
-             progress: Progress | None = None) -> str:
+def _run_one(run_path: str, unit: dict[str, Any], progress: Progress | None = None) -> str:
     """Run one unit (in this process or a worker)."""
     run = RunDir(run_path)
     module, config = load_config(run)
-    progress = progress or Progress(quiet=quiet)
+    progress = progress or Progress(quiet=True)
     try:
         module.run_unit(config, unit, run, progress)
     finally:
