@@ -169,48 +169,56 @@ def _dynamic_overlay(ax: Any, run: RunDir, config: dict[str, Any], label: str) -
 
 
 # ---- cart-pole ---------------------------------------------------------------------------
-def _controllers(config: dict[str, Any]) -> list[tuple[str, str]]:
-    """(label, unit-key prefix without seed) of every controller."""
-    out = [(f"SafeMPC T={T} H={H}", f"safempc-T{T}-H{H}")
+def _controllers(config: dict[str, Any]) -> list[dict[str, Any]]:
+    """Every controller: its label, unit-key prefix (without seed), kind and horizons."""
+    out = [{"label": f"SafeMPC T={T} H={H}", "prefix": f"safempc-T{T}-H{H}",
+            "cautious": False, "T": T, "H": H}
            for T in config["horizons"] for H in config["perf_horizons"]]
-    out += [(f"cautious T={T}", f"cautious-T{T}") for T in config["cautious_horizons"]]
+    out += [{"label": f"cautious T={T}", "prefix": f"cautious-T{T}", "cautious": True,
+             "T": T, "H": 0} for T in config["cautious_horizons"]]
     return out
 
 
+def _finished(run: RunDir, config: dict[str, Any]) -> list[dict[str, Any]]:
+    return [c for c in _controllers(config)
+            if all(run.unit_done(f"{c['prefix']}-s{s}") for s in config["seeds"])]
+
+
 def finished_controllers(run: RunDir, config: dict[str, Any]) -> list[tuple[str, str]]:
-    """The controllers of a cart-pole run whose units have finished for every seed.
+    """(label, unit-key prefix) of the controllers of a cart-pole run whose units have
+    finished for every seed.
 
     All of them once the run is complete; while a long sweep is still running (or was
     interrupted), ``python -m experiments plot`` draws these."""
-    return [(name, prefix) for name, prefix in _controllers(config)
-            if all(run.unit_done(f"{prefix}-s{s}") for s in config["seeds"])]
+    return [(c["label"], c["prefix"]) for c in _finished(run, config)]
 
 
-def _partial_note(run: RunDir, config: dict[str, Any]) -> str:
-    done, total = len(finished_controllers(run, config)), len(_controllers(config))
+def _partial_note(run: RunDir, config: dict[str, Any], done: int | None = None) -> str:
+    done = len(_finished(run, config)) if done is None else done
+    total = len(_controllers(config))
     return "" if done == total else f" ({done} of {total} controllers finished)"
 
 
-def _controller_style(config: dict[str, Any], prefix: str) -> dict[str, Any]:
+def _controller_style(config: dict[str, Any], controller: dict[str, Any]) -> dict[str, Any]:
     """Colour by safety horizon, line style by performance horizon; cautious MPC in
     shades of grey with square markers (24 curves stay tellable apart)."""
     styles = ("-", "--", ":", "-.")
-    if prefix.startswith("cautious"):
-        T = int(prefix.split("-T")[1])
-        shade = 0.15 + 0.55 * config["cautious_horizons"].index(T) / max(
+    if controller["cautious"]:
+        shade = 0.15 + 0.55 * config["cautious_horizons"].index(controller["T"]) / max(
             1, len(config["cautious_horizons"]) - 1)
         return {"color": str(shade), "marker": "s", "linestyle": "-"}
-    T, H = (int(part[1:]) for part in prefix.split("-")[1:3])
-    return {"color": f"C{config['horizons'].index(T) % 10}", "marker": "o",
-            "linestyle": styles[config["perf_horizons"].index(H) % len(styles)]}
+    return {"color": f"C{config['horizons'].index(controller['T']) % 10}", "marker": "o",
+            "linestyle": styles[config["perf_horizons"].index(controller["H"]) % len(styles)]}
 
 
-def _cartpole_curves(ax: Any, run: RunDir, config: dict[str, Any], label: str = "") -> None:
-    for name, prefix in finished_controllers(run, config):
-        costs = np.array([run.load_unit(f"{prefix}-s{s}")["cost"] for s in config["seeds"]])
+def _cartpole_curves(ax: Any, run: RunDir, config: dict[str, Any], label: str = "",
+                     controllers: list[dict[str, Any]] | None = None) -> None:
+    for c in _finished(run, config) if controllers is None else controllers:
+        costs = np.array([run.load_unit(f"{c['prefix']}-s{s}")["cost"]
+                          for s in config["seeds"]])
         episodes = np.arange(1, costs.shape[1] + 1)
-        ax.plot(episodes, costs.mean(0), ms=3, label=f"{label} {name}".strip(),
-                **_controller_style(config, prefix))
+        ax.plot(episodes, costs.mean(0), ms=3, label=f"{label} {c['label']}".strip(),
+                **_controller_style(config, c))
     ax.set_xlabel("episode")
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_ylabel("cost")
@@ -218,24 +226,27 @@ def _cartpole_curves(ax: Any, run: RunDir, config: dict[str, Any], label: str = 
 
 def _cartpole_cost(run: RunDir, config: dict[str, Any]) -> tuple[Any, str]:
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    _cartpole_curves(ax, run, config)
-    ax.set_title("Cart-pole: cost per episode (mean over seeds)" + _partial_note(run, config))
+    controllers = _finished(run, config)
+    _cartpole_curves(ax, run, config, controllers=controllers)
+    ax.set_title("Cart-pole: cost per episode (mean over seeds)"
+                 + _partial_note(run, config, len(controllers)))
     ax.legend(fontsize=7)
     return fig, "cartpole_cost"
 
 
 def _cartpole_failures(run: RunDir, config: dict[str, Any]) -> tuple[Any, str]:
     names, failed, total = [], [], []
-    for name, prefix in finished_controllers(run, config):
-        units = [run.load_unit(f"{prefix}-s{s}") for s in config["seeds"]]
-        names.append(name)
+    controllers = _finished(run, config)
+    for c in controllers:
+        units = [run.load_unit(f"{c['prefix']}-s{s}") for s in config["seeds"]]
+        names.append(c["label"])
         failed.append(sum(int(u["failure"].sum()) for u in units))
         total.append(sum(u["failure"].size for u in units))
     fig, ax = plt.subplots(figsize=(max(5, 0.9 * len(names)), 4))
     ax.bar(np.arange(len(names)), failed, color="tab:red")
     ax.set_xticks(np.arange(len(names)), names, rotation=45, ha="right", fontsize=7)
     ax.set_ylabel(f"episodes with a failure (of {total[0] if total else 0})")
-    ax.set_title("Cart-pole: safety failures" + _partial_note(run, config))
+    ax.set_title("Cart-pole: safety failures" + _partial_note(run, config, len(controllers)))
     return fig, "cartpole_failures"
 
 
