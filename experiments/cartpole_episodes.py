@@ -151,7 +151,8 @@ def make_controller(config: Config, unit: dict[str, Any], plant: sm.CartPole,
     mpc_config = sm.SafeMPCConfig.for_plant(plant, horizon=T, lipschitz=lipschitz,
                                             beta=config.beta, objective="tracking",
                                             tracking=tracking, performance=performance,
-                                            feedback_gains=gains)
+                                            feedback_gains=gains,
+                                            solver=config.solver_options())
     kind = sm.SafeMPC if unit["controller"] == "safempc" else sm.CautiousMPC
     return kind(mpc_config, prior, gp, backup)
 

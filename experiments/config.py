@@ -63,6 +63,14 @@ class CommonConfig:
         feedback gain, widen the tube far less.
     kernel : str, default "matern52"
         Stationary kernel (with a linear kernel added).
+    solver_max_iter : int, default 100
+        Ipopt's iteration cap per solve.
+    solver_max_cpu_time : float, default inf
+        Ipopt's CPU-time cap per solve, in seconds; ``inf`` (TOML ``inf``) is none. A solve
+        that reaches a CPU cap ends where the machine's load put it, so a finite cap makes
+        the numbers depend on that load: the experiments default to none, so the same
+        config and seed give the same numbers. The controller's own default is a 1 s cap,
+        for real-time use.
     """
 
     horizons: tuple[int, ...] = (1, 2, 3, 4, 5)
@@ -77,6 +85,8 @@ class CommonConfig:
     lipschitz_safety_factor: float = 2.0
     lipschitz_metric: str = "euclidean"
     kernel: str = "matern52"
+    solver_max_iter: int = 100
+    solver_max_cpu_time: float = math.inf
 
     def __post_init__(self) -> None:
         for name, value in to_dict(self).items():
@@ -87,7 +97,7 @@ class CommonConfig:
         if not self.seeds:
             raise ConfigError("seeds must not be empty")
         for name in ("max_points", "n_initial", "n_hyper", "hyper_iterations",
-                     "lipschitz_samples"):
+                     "lipschitz_samples", "solver_max_iter"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         if not self.beta > 0 or self.lipschitz_safety_factor < 1:
@@ -95,6 +105,14 @@ class CommonConfig:
         if self.lipschitz_metric not in sm.LIPSCHITZ_METRICS:
             raise ConfigError(f"lipschitz_metric must be one of {sm.LIPSCHITZ_METRICS}, "
                               f"got {self.lipschitz_metric!r}")
+        if not self.solver_max_cpu_time > 0:
+            raise ConfigError("solver_max_cpu_time must be > 0 (inf for no cap), "
+                              f"got {self.solver_max_cpu_time}")
+
+    def solver_options(self) -> sm.IpoptOptions:
+        """The Ipopt options of every controller of the experiment."""
+        return sm.IpoptOptions(max_iter=self.solver_max_iter,
+                               max_cpu_time=self.solver_max_cpu_time)
 
 
 def to_dict(config: Any) -> dict[str, Any]:
@@ -159,9 +177,9 @@ def _toml_value(value: Any) -> str:
     if isinstance(value, (tuple, list)):
         return "[" + ", ".join(_toml_value(v) for v in value) + "]"
     if isinstance(value, float):
-        if not math.isfinite(value):
-            raise ConfigError(f"cannot write non-finite {value} to TOML")
-        return repr(value)
+        if math.isnan(value):
+            raise ConfigError(f"cannot write {value} to TOML")
+        return repr(value) if math.isfinite(value) else ("inf" if value > 0 else "-inf")
     if isinstance(value, int):
         return str(value)
     return json.dumps(str(value))

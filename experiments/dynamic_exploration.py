@@ -99,14 +99,16 @@ def mpc_config(config: Config, plant: Any, setting: str, horizon: int,
     """The SafeMPC configuration of one setting."""
     if setting == "exploration":
         return sm.SafeMPCConfig.for_plant(plant, horizon=horizon, lipschitz=lipschitz,
-                                          beta=config.beta, objective="exploration")
+                                          beta=config.beta, objective="exploration",
+                                          solver=config.solver_options())
     H = config.perf_horizon or horizon
     performance = sm.PerformanceTrajectory(
         H, shared_inputs=min(config.shared_inputs, H, horizon),
         deviation_weight=config.deviation_weight * np.eye(plant.n_x))
     return sm.SafeMPCConfig.for_plant(plant, horizon=horizon, lipschitz=lipschitz,
                                       beta=config.beta, objective="exploration_performance",
-                                      performance=performance)
+                                      performance=performance,
+                                      solver=config.solver_options())
 
 
 def run_unit(config: Config, unit: dict[str, Any], run: RunDir, progress: Progress) -> None:

@@ -2,7 +2,8 @@
 
 A run directory holds::
 
-    config.toml, config.json   the resolved configuration
+    config.toml, config.json   the resolved configuration (``--resume`` reads the TOML;
+                               the JSON writes non-finite numbers as null)
     meta.json                  experiment name, package version, command, status
     setup/seed<k>.npz          per-seed learning setup (hyperparameters, initial data, ...)
     checkpoints/<unit>.npz     state after the last completed iteration of a unit

@@ -23,7 +23,7 @@ from typing import Any, Iterable, Sequence
 from tqdm import tqdm
 
 import safempc as sm
-from experiments.config import from_dict, to_dict, to_toml
+from experiments.config import resolve, to_dict, to_toml
 from experiments import plots
 from experiments.results import RunDir, atomic_save_npz, atomic_write_text
 
@@ -123,7 +123,8 @@ def source_revision() -> dict[str, Any]:
 def load_config(run: RunDir) -> tuple[ModuleType, Any]:
     """The experiment module and the resolved configuration of an existing run."""
     module = experiment(run.meta["experiment"])
-    return module, from_dict(module.Config, run.read_json("config.json"))
+    # config.toml, not config.json: JSON has no infinity (solver_max_cpu_time = inf).
+    return module, resolve(module.Config, toml_path=run.file("config.toml"))
 
 
 def _pending(run: RunDir) -> list[tuple[RunDir, dict[str, Any]]]:

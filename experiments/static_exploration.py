@@ -107,7 +107,8 @@ def run_unit(config: Config, unit: dict[str, Any], run: RunDir, progress: Progre
     box = np.array(config.state_box)
     mpc_config = sm.SafeMPCConfig.for_plant(
         plant, horizon=T, lipschitz=lipschitz_from(setup), beta=config.beta,
-        objective="initial_std", initial_state_set=sm.Polytope.from_box(-box, box))
+        objective="initial_std", initial_state_set=sm.Polytope.from_box(-box, box),
+        solver=config.solver_options())
     controller = sm.SafeMPC(mpc_config, prior, gp, backup)
     progress.start(n, start, f"static {key}")
     for i in range(start, n):

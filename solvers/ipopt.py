@@ -25,7 +25,10 @@ class IpoptOptions:
     max_iter : int, default 100
         Iteration cap of one solve.
     max_cpu_time : float, default 1.0
-        CPU-time cap of one solve, in seconds.
+        CPU-time cap of one solve, in seconds, for real-time use. A solve that reaches it
+        ends where the machine's load put it, so its result depends on that load;
+        ``math.inf`` removes the cap, and ``max_iter`` alone then ends a solve, which makes
+        results reproducible (the experiments do this).
     tol : float, default 1e-6
         Ipopt's overall convergence tolerance.
     constr_viol_tol : float, default 1e-8
@@ -64,17 +67,16 @@ class IpoptOptions:
     def __post_init__(self) -> None:
         if int(self.max_iter) < 1:
             raise SolverInputError(f"max_iter must be >= 1, got {self.max_iter}")
-        for name in ("max_cpu_time", "tol", "constr_viol_tol", "warm_mu_init"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise SolverInputError(f"{name} must be a positive number, got {value!r}")
+        if self.max_cpu_time != math.inf:  # math.inf: no CPU-time cap
+            _check_positive("max_cpu_time", self.max_cpu_time, "a positive number or math.inf")
+        for name in ("tol", "constr_viol_tol", "warm_mu_init"):
+            _check_positive(name, getattr(self, name), "a positive number")
         object.__setattr__(self, "extra", dict(self.extra))
 
     def casadi_options(self, warm: bool) -> dict[str, Any]:
         """The option dictionary for ``casadi.nlpsol`` (cold or warm-start variant)."""
         ipopt: dict[str, Any] = {
             "max_iter": int(self.max_iter),
-            "max_cpu_time": float(self.max_cpu_time),
             "tol": float(self.tol),
             "constr_viol_tol": float(self.constr_viol_tol),
             "print_level": int(self.print_level),
@@ -82,6 +84,8 @@ class IpoptOptions:
             "linear_solver": self.linear_solver,
             "hessian_approximation": "exact" if self.exact_hessian else "limited-memory",
         }
+        if math.isfinite(self.max_cpu_time):
+            ipopt["max_cpu_time"] = float(self.max_cpu_time)
         if warm:
             ipopt.update({
                 "warm_start_init_point": "yes",
@@ -96,6 +100,12 @@ class IpoptOptions:
         ipopt.update(self.extra)
         return {"ipopt": ipopt, "print_time": False, "record_time": bool(self.record_time),
                 "error_on_fail": False}
+
+
+def _check_positive(name: str, value: Any, expected: str) -> None:
+    number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if not (number and math.isfinite(value) and value > 0):
+        raise SolverInputError(f"{name} must be {expected}, got {value!r}")
 
 
 class IpoptSolver:

@@ -103,3 +103,21 @@ def test_static_checkpoint_is_per_iteration(cli, tmp_path) -> None:
     checkpoint = load_npz(run / "checkpoints" / "T1-s0.npz")
     assert int(checkpoint["completed"]) == 2
     assert not (run / "units" / "T1-s0.npz").exists()
+
+
+def _plans(run: Path, name: str) -> int:
+    """Verified plans of a run: feasible restarts (static) or steps that used a new plan."""
+    m = load_npz(run / "metrics.npz")
+    suffix = "n_feasible" if name == "static" else "n_plan"
+    return int(sum(m[k].sum() for k in m if k.rsplit("/", 1)[-1] == suffix))
+
+
+@pytest.mark.parametrize("name", ["static", "dynamic", "cartpole"])
+def test_solver_limits_reach_every_controller(name, quick_run, cli, tmp_path) -> None:
+    # One Ipopt iteration cannot converge, so a run whose controllers really get the
+    # config's solver options has no verified plan at all, where the default has some.
+    assert _plans(quick_run(name), name) > 0
+    capped = cli([name, "--quick", "--set", "solver_max_iter=1"], tmp_path)
+    assert _plans(capped, name) == 0
+    config = json.loads((capped / "config.json").read_text())
+    assert config["solver_max_iter"] == 1
