@@ -25,7 +25,7 @@ import numpy as np
 import safempc as sm
 from experiments.config import CommonConfig, ConfigError
 from experiments.learning import initial_gp, lipschitz_from, prepare_setup, replay
-from experiments.results import RunDir, load_npz, restore_rng, rng_state
+from experiments.results import RunDir, load_npz
 from experiments.runner import Progress
 from experiments.units import unit_key
 
@@ -170,15 +170,9 @@ def run_unit(config: Config, unit: dict[str, Any], run: RunDir, progress: Progre
          "inputs": np.full((E, L, 1), np.nan), "solve_times": np.full((E, L), np.nan),
          "feasible": np.zeros((E, L), bool), "n_plan": np.zeros(E, np.int64),
          "n_shifted": np.zeros(E, np.int64), "n_backup": np.zeros(E, np.int64)}
-    checkpoint = run.load_checkpoint(key)
-    if checkpoint is None:
-        start, rng = 0, np.random.default_rng([seed, unit["horizon"], unit["perf_horizon"],
-                                               int(unit["controller"] == "cautious"),
-                                               _STREAM])
-    else:
-        start, rng = int(checkpoint["completed"]), restore_rng(checkpoint["rng"])
-        m = {name: checkpoint[name].copy() for name in m}
-        replay(gp, [_batch(m["states"][e], m["inputs"][e], prior) for e in range(start)])
+    start, rng, m = run.resume_unit(key, m, [seed, unit["horizon"], unit["perf_horizon"],
+                                             int(unit["controller"] == "cautious"), _STREAM])
+    replay(gp, [_batch(m["states"][e], m["inputs"][e], prior) for e in range(start)])
     controller = make_controller(config, unit, plant, gp, lipschitz_from(setup))
     progress.start(E, start, f"cartpole {key}")
     for e in range(start, E):
@@ -195,7 +189,7 @@ def run_unit(config: Config, unit: dict[str, Any], run: RunDir, progress: Progre
             m[f"n_{name}"][e] = counts.get(name, 0)
         gp.add(*_batch(record.states, record.inputs, prior))
         controller.refresh_model_parameters()
-        run.save_checkpoint(key, {**m, "completed": e + 1, "rng": rng_state(rng)})
+        run.save_checkpoint(key, m, e + 1, rng)
         progress.tick(cost=m["cost"][e], failures=float(m["failure"][:e + 1].sum()))
     run.save_unit(key, m)
 

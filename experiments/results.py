@@ -24,7 +24,7 @@ import os
 import secrets
 import tempfile
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -185,11 +185,29 @@ class RunDir:
         """A finished unit's metrics."""
         return load_npz(self.unit_path(key))
 
-    def save_checkpoint(self, key: str, arrays: Mapping[str, Any]) -> Path:
-        """Write a unit's checkpoint."""
-        return atomic_save_npz(self.checkpoint_path(key), arrays)
+    def save_checkpoint(self, key: str, metrics: Mapping[str, Any], completed: int,
+                        rng: np.random.Generator) -> Path:
+        """Write a unit's checkpoint: its metrics so far, the number of completed
+        iterations and the state of its random generator."""
+        return atomic_save_npz(self.checkpoint_path(key), {
+            **metrics, "completed": completed, "rng": rng_state(rng)})
 
-    def load_checkpoint(self, key: str) -> dict[str, np.ndarray] | None:
-        """A unit's checkpoint, or None."""
+    def resume_unit(self, key: str, metrics: dict[str, np.ndarray], seed: Sequence[int]
+                    ) -> tuple[int, np.random.Generator, dict[str, np.ndarray]]:
+        """Where a unit starts: ``(completed, rng, metrics)`` from its checkpoint, or
+        ``(0, default_rng(seed), metrics)`` (the given empty metrics) without one.
+
+        Parameters
+        ----------
+        key : str
+        metrics : dict of ndarray
+            The unit's empty metrics; their names select what is read back.
+        seed : sequence of int
+            Seed words of the unit's generator when it starts afresh.
+        """
         path = self.checkpoint_path(key)
-        return load_npz(path) if path.exists() else None
+        if not path.exists():
+            return 0, np.random.default_rng(list(seed)), metrics
+        checkpoint = load_npz(path)
+        return (int(checkpoint["completed"]), restore_rng(checkpoint["rng"]),
+                {name: checkpoint[name].copy() for name in metrics})

@@ -25,7 +25,7 @@ import numpy as np
 import safempc as sm
 from experiments.config import CommonConfig, ConfigError
 from experiments.learning import initial_gp, lipschitz_from, prepare_setup, replay
-from experiments.results import RunDir, load_npz, restore_rng, rng_state
+from experiments.results import RunDir, load_npz
 from experiments.runner import Progress
 from experiments.units import load_units, stack_units, unit_key
 
@@ -94,13 +94,10 @@ def run_unit(config: Config, unit: dict[str, Any], run: RunDir, progress: Progre
     gp = initial_gp(setup, config)
     n, n_x, n_u = config.iterations, plant.n_x, plant.n_u
     m = _empty_metrics(n, n_x, n_u)
-    checkpoint = run.load_checkpoint(key)
-    if checkpoint is None:
-        start, rng = 0, np.random.default_rng([seed, T, _STREAM])
+    start, rng, m = run.resume_unit(key, m, [seed, T, _STREAM])
+    if start == 0:
         m["information_gain"][0] = gp.information_gain(setup["Z0"])
     else:
-        start, rng = int(checkpoint["completed"]), restore_rng(checkpoint["rng"])
-        m = {name: checkpoint[name].copy() for name in m}
         done = np.flatnonzero(m["sampled"][:start])
         replay(gp, [(np.hstack([m["x0"][i], m["u0"][i]])[None], m["residual"][i][None])
                     for i in done])
@@ -132,7 +129,7 @@ def run_unit(config: Config, unit: dict[str, Any], run: RunDir, progress: Progre
             m["x0"][i], m["u0"][i], m["x_next"][i], m["residual"][i] = x0, u0, x_next, residual
             m["objective"][i] = best_objective
         m["information_gain"][i + 1] = gp.information_gain(_collected(setup["Z0"], m, i + 1))
-        run.save_checkpoint(key, {**m, "completed": i + 1, "rng": rng_state(rng)})
+        run.save_checkpoint(key, m, i + 1, rng)
         progress.tick(gain=m["information_gain"][i + 1])
     run.save_unit(key, {**m, "safe_set_H": plant.safe_set[0], "safe_set_h": plant.safe_set[1]})
 

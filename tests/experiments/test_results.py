@@ -51,3 +51,20 @@ def test_rng_state_round_trip() -> None:
     rng.random(5)
     copy = restore_rng(rng_state(rng))
     np.testing.assert_array_equal(copy.random(4), rng.random(4))
+
+
+def test_a_unit_resumes_where_its_checkpoint_left_it(tmp_path: Path) -> None:
+    run = RunDir.create(tmp_path, "r")
+    empty = {"cost": np.full(3, np.nan), "n": np.zeros(3, np.int64)}
+    start, rng, m = run.resume_unit("u", empty, [7, 1])
+    assert start == 0 and m is empty
+    np.testing.assert_array_equal(rng.random(2), np.random.default_rng([7, 1]).random(2))
+    m["cost"][0], m["n"][0] = 1.5, 4
+    run.save_checkpoint("u", m, 1, rng)
+    expected = rng.random(3)
+    start, rng, m = run.resume_unit("u", {"cost": np.full(3, np.nan), "n": np.zeros(3, np.int64)},
+                                    [7, 1])
+    assert start == 1 and m["cost"][0] == 1.5 and m["n"][0] == 4 and np.isnan(m["cost"][1])
+    np.testing.assert_array_equal(rng.random(3), expected)
+    run.save_unit("u", m)   # a finished unit drops its checkpoint
+    assert run.resume_unit("u", empty, [7, 1])[0] == 0
