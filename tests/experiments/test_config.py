@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -84,3 +86,15 @@ def test_grid_expansion() -> None:
 def test_shipped_toml_examples_are_the_defaults(name, module) -> None:
     path = Path(__file__).parents[2] / "experiments" / "configs" / f"{name}.toml"
     assert resolve(module.Config, None, path) == module.Config()
+
+
+def test_missing_experiments_extra_is_a_clear_error() -> None:
+    # tqdm is the one package of the "experiments" extra; hide it as if not installed.
+    root = Path(__file__).parents[2]
+    hide = ("import sys, runpy; sys.modules['tqdm'] = None; "
+            "runpy.run_module('experiments', run_name='__main__')")
+    done = subprocess.run([sys.executable, "-c", hide, "--help"], cwd=root,
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 1
+    assert 'pip install -e ".[experiments]"' in done.stderr
+    assert "Traceback" not in done.stderr
