@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Mapping
 
 import casadi as ca
@@ -168,7 +168,8 @@ class IpoptSolver:
             out = solver(**args)
         except Exception as error:  # noqa: BLE001 - any solver failure is a result
             elapsed = time.perf_counter() - start
-            return _failed(prob, f"exception: {error}", elapsed)
+            return replace(_failed(prob, f"exception: {error}", elapsed),
+                           warm_started=solver is self._warm)
         elapsed = time.perf_counter() - start
         stats = solver.stats()
         x = _flat(out["x"])
@@ -181,7 +182,8 @@ class IpoptSolver:
             success, status = False, "non-finite solution"
         return SolveResult(success=success, status=status,
                            iterations=int(stats.get("iter_count", 0)), solve_time=elapsed,
-                           x=x, f=result_f, g=g, lam_x=lam_x, lam_g=lam_g, stats=stats)
+                           x=x, f=result_f, g=g, lam_x=lam_x, lam_g=lam_g, stats=stats,
+                           warm_started=solver is self._warm)
 
 
 def _vector(value: ArrayLike, name: str, length: int, allow_inf: bool = False

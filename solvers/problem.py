@@ -99,6 +99,10 @@ class SolveResult:
         Constraint values at ``x``.
     lam_x, lam_g : ndarray, shape (n_x,), (n_g,)
         Multipliers of the bounds and constraints, for warm starts.
+    stats : dict
+        The backend's own statistics (not compared).
+    warm_started : bool
+        Whether the solve started from given multipliers (a warm start).
     """
 
     success: bool
@@ -111,6 +115,7 @@ class SolveResult:
     lam_x: NDArray[np.float64]
     lam_g: NDArray[np.float64]
     stats: dict = field(default_factory=dict, repr=False, compare=False)
+    warm_started: bool = False
 
 
 class NLPSolver(Protocol):

@@ -110,9 +110,8 @@ class _Timed:
 
         def solve(*args: Any, **kwargs: Any) -> SolveResult:
             result = original(*args, **kwargs)
-            warm = len(args) >= 8 and args[6] is not None and args[7] is not None
             (self.cold.append(result) if self._baseline
-             else self.results.append((warm, result)))
+             else self.results.append((result.warm_started, result)))
             return result
 
         solver.solve = solve

@@ -44,6 +44,12 @@ def test_warm_start_with_multipliers_needs_fewer_iterations() -> None:
     assert warm.success
     np.testing.assert_allclose(warm.x, _closed_form(4.05), atol=1e-6)
     assert warm.iterations < cold.iterations
+    assert warm.warm_started and not cold.warm_started and not first.warm_started
+    # Multipliers only count with warm starts enabled, and only both of them.
+    off = IpoptSolver(_projection_problem(), IpoptOptions(warm_start=False))
+    args = (first.x, [4.05], [-10, -10], [10, 10], [1], [2])
+    assert not off.solve(*args, first.lam_x, first.lam_g).warm_started
+    assert not solver.solve(*args, first.lam_x, None).warm_started
 
 
 def test_infeasible_problem_is_a_failed_result() -> None:
