@@ -8,6 +8,7 @@ processes) and ``plot`` (redraw and overlay runs). The modules:
 - :mod:`experiments.config` -- frozen configurations, TOML and ``key=value`` overrides;
 - :mod:`experiments.results` -- run directories, atomic writes, checkpoints;
 - :mod:`experiments.learning` -- the per-seed GP setup shared by all experiments;
+- :mod:`experiments.setup_cache` -- setups shared by the runs of a sweep;
 - :mod:`experiments.runner` -- units, progress, in-process and parallel execution;
 - :mod:`experiments.static_exploration`, :mod:`experiments.dynamic_exploration`,
   :mod:`experiments.cartpole_episodes` -- the experiments;

@@ -26,6 +26,7 @@ import safempc as sm
 from experiments.config import resolve, to_dict, to_toml
 from experiments import plots
 from experiments.results import RunDir, atomic_save_npz, atomic_write_text
+from experiments.setup_cache import SetupCache
 
 __all__ = ["EXPERIMENTS", "Interrupted", "Progress", "experiment", "start_run", "load_config",
            "source_revision",
@@ -91,17 +92,23 @@ def experiment(name: str) -> ModuleType:
 
 
 def start_run(name: str, config: Any, out: str, argv: Sequence[str] = (),
-              run_name: str | None = None) -> RunDir:
-    """Create a fresh run directory, write config and metadata, prepare every seed."""
+              run_name: str | None = None, setups: SetupCache | None = None) -> RunDir:
+    """Create a fresh run directory, write config and metadata, prepare every seed.
+
+    ``setups`` shares the per-seed setups between runs (a sweep's children) that agree on
+    every field preparing them reads; without it every seed is prepared here.
+    """
     module = experiment(name)
     run = RunDir.create(out, run_name or name)
     run.write_json("config.json", to_dict(config))
     atomic_write_text(run.file("config.toml"), to_toml(config))
     run.update_meta(experiment=name, version=sm.__version__, argv=list(argv),
-                    git=source_revision(), python=sys.version.split()[0], created=time.strftime("%Y-%m-%dT%H:%M:%S"),
+                    git=source_revision(), python=sys.version.split()[0],
+                    created=time.strftime("%Y-%m-%dT%H:%M:%S"),
                     status="running", units=[u["key"] for u in module.units(config)])
+    setups = setups or SetupCache()
     for seed in config.seeds:
-        atomic_save_npz(run.setup_path(seed), module.prepare_seed(config, seed))
+        atomic_save_npz(run.setup_path(seed), setups.setup(module, config, seed))
     return run
 
 

@@ -19,6 +19,7 @@ import safempc as sm
 from experiments.config import field_kind, parse_value
 from experiments.results import RunDir, atomic_write_text
 from experiments.runner import execute, start_run
+from experiments.setup_cache import SetupCache
 
 __all__ = ["expand_grid", "start_sweep", "run_sweep", "collect_table", "format_table"]
 
@@ -45,8 +46,10 @@ def start_sweep(name: str, config: Any, grid: Sequence[tuple[str, str]], out: st
 
     sweep = RunDir.create(out, f"sweep-{name}")
     combos = expand_grid(experiment(name).Config, grid)
+    setups = SetupCache()  # a grid over, e.g., beta prepares each seed's setup once
     children = [start_run(name, replace(config, **combo), str(sweep.path), argv,
-                          run_name=f"{name}-{i:02d}") for i, combo in enumerate(combos)]
+                          run_name=f"{name}-{i:02d}", setups=setups)
+                for i, combo in enumerate(combos)]
     sweep.update_meta(experiment="sweep", sweep_of=name, version=sm.__version__,
                       argv=list(argv), created=time.strftime("%Y-%m-%dT%H:%M:%S"),
                       children=[c.path.name for c in children],

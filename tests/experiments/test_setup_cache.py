@@ -1,0 +1,93 @@
+"""Setups shared between the runs of a sweep: reused exactly when the fields read agree."""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from experiments import static_exploration
+from experiments.cli import main
+from experiments.results import load_npz
+from experiments.setup_cache import SetupCache
+
+
+@dataclasses.dataclass(frozen=True)
+class _Config:
+    a: int = 1
+    b: float = 0.5
+    switch: bool = False
+    only_if_switched: int = 7
+    unread: str = "x"
+
+
+def _module(name: str = "fake") -> types.ModuleType:
+    module = types.ModuleType(name)
+    module.calls = 0
+
+    def prepare_seed(config, seed):
+        module.calls += 1
+        value = config.a * 10 + config.b + seed
+        if config.switch:          # a field read only on one path
+            value += config.only_if_switched
+        return {"value": np.array(value)}
+
+    module.prepare_seed = prepare_seed
+    return module
+
+
+def test_reused_exactly_when_every_field_read_agrees() -> None:
+    cache, module = SetupCache(), _module()
+    first = cache.setup(module, _Config(), 0)
+    assert cache.setup(module, _Config(unread="y", only_if_switched=9), 0) is first
+    assert module.calls == 1
+    for changed in (_Config(a=2), _Config(b=0.25), _Config(switch=True)):
+        assert cache.setup(module, changed, 0)["value"] == module.prepare_seed(changed, 0)["value"]
+    assert cache.setup(module, _Config(), 1)["value"] == 11.5      # another seed
+    assert cache.setup(_module("other"), _Config(), 0) is not first  # another experiment
+    # On the switched path only_if_switched is read, so it now matters.
+    switched = cache.setup(module, _Config(switch=True), 0)
+    assert cache.setup(module, _Config(switch=True, only_if_switched=0), 0) is not switched
+    assert cache.n_prepared == 7
+
+
+def test_equal_value_of_another_type_is_not_reused() -> None:
+    cache, module = SetupCache(), _module()
+    cache.setup(module, _Config(b=1.0), 0)
+    cache.setup(module, _Config(b=1), 0)   # 1 == 1.0, but not the same field value
+    assert cache.n_prepared == 2
+
+
+def test_the_recorded_view_is_read_only() -> None:
+    def prepare_seed(config, seed):
+        config.a = 3
+    with pytest.raises(AttributeError, match="read-only"):
+        SetupCache().setup(types.SimpleNamespace(__name__="m", prepare_seed=prepare_seed),
+                           _Config(), 0)
+
+
+def test_a_sweep_prepares_each_seed_once_when_the_grid_does_not_touch_it(
+        quick_run, tmp_path: Path, monkeypatch) -> None:
+    fresh = load_npz(quick_run("static") / "setup" / "seed0.npz")   # a run of its own
+    calls = []
+    original = static_exploration.prepare_seed
+    monkeypatch.setattr(static_exploration, "prepare_seed",
+                        lambda config, seed: calls.append(seed) or original(config, seed))
+    for grid, prepared in (("beta=1.5,2", 1), ("n_initial=20,25", 2)):
+        out = tmp_path / grid.split("=")[0]
+        assert main(["sweep", "static", "--quick", "--iterations", "1", "--grid", grid,
+                     "--workers", "1", "--out", str(out), "--quiet"]) == 0
+        (sweep,) = out.iterdir()
+        children = sorted(p for p in sweep.iterdir() if p.is_dir())
+        setups = [load_npz(child / "setup" / "seed0.npz") for child in children]
+        assert len(setups) == 2 and len(calls) == prepared
+        calls.clear()
+        if prepared == 1:
+            # The shared setup is the one a run of its own prepares, bit for bit.
+            for setup in setups:
+                assert setup.keys() == fresh.keys()
+                for name in fresh:
+                    np.testing.assert_array_equal(setup[name], fresh[name], err_msg=name)
