@@ -9,6 +9,7 @@ Examples::
     python -m experiments sweep static --horizons 1,2,3 --seeds 0,1 --grid beta=1.5,2 \\
         --workers 2
     python -m experiments plot results/static-... results/static-... --out results/cmp
+    python -m experiments cartpole --quick --print-config   # every key, as TOML
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 from experiments import plots
-from experiments.config import ConfigError, parse_assignment, resolve
+from experiments.config import ConfigError, parse_assignment, resolve, to_toml
 from experiments.results import RunDir
 from experiments.runner import EXPERIMENTS, Interrupted, execute, experiment, start_run
 from experiments.sweep import format_table, run_sweep, start_sweep
@@ -31,6 +32,13 @@ __all__ = ["main", "build_parser", "resolve_config"]
 EXIT_INTERRUPTED = 3
 #: Exit code after Ctrl-C (128 + SIGINT, as a shell reports it).
 EXIT_CTRL_C = 130
+
+
+_SUMMARIES = {
+    "static": "static exploration of the pendulum (resets to any state)",
+    "dynamic": "dynamic exploration of the pendulum (one closed loop, no resets)",
+    "cartpole": "episodic cart-pole: SafeMPC against cautious MPC",
+}
 
 
 def _config_options(parser: argparse.ArgumentParser) -> None:
@@ -48,6 +56,9 @@ def _config_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     parser.add_argument("--resume", metavar="RUN_DIR",
                         help="continue a killed run (config flags are ignored)")
+    parser.add_argument("--print-config", action="store_true",
+                        help="print the resolved configuration (every key, as TOML that "
+                             "--config reads) and exit")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -56,7 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
                                      description="Safe-exploration experiments (safempc).")
     commands = parser.add_subparsers(dest="command", required=True)
     for name in EXPERIMENTS:
-        sub = commands.add_parser(name, help=f"run the {name} experiment")
+        sub = commands.add_parser(name, help=_SUMMARIES[name])
         _config_options(sub)
         sub.add_argument("--workers", type=int, default=1,
                          help="worker processes over the units (default 1: in process)")
@@ -121,6 +132,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             written = [p for run in runs for p in plots.plot_run(run)]
             written += plots.overlay(runs, args.out or runs[0].path)
             print("\n".join(str(p) for p in written))
+            return 0
+        if getattr(args, "print_config", False):
+            if args.resume:
+                raise ConfigError(f"--print-config with --resume: the run's configuration "
+                                  f"is {Path(args.resume) / 'config.toml'}")
+            name = args.name if args.command == "sweep" else args.command
+            print(to_toml(resolve_config(name, args)), end="")
             return 0
         if args.command == "sweep":
             if args.resume:

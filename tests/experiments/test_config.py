@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from experiments.cli import build_parser, resolve_config
+from experiments.cli import build_parser, main, resolve_config
 from experiments import cartpole_episodes, dynamic_exploration, static_exploration
 from experiments.config import ConfigError, parse_assignment, resolve, to_toml
 from experiments.sweep import expand_grid
@@ -98,3 +98,16 @@ def test_missing_experiments_extra_is_a_clear_error() -> None:
     assert done.returncode == 1
     assert 'pip install -e ".[experiments]"' in done.stderr
     assert "Traceback" not in done.stderr
+
+
+def test_print_config_is_the_resolved_config_as_toml(tmp_path: Path, capsys) -> None:
+    out = tmp_path / "out"
+    assert main(["cartpole", "--quick", "--set", "beta=3", "--seeds", "2,4",
+                 "--print-config", "--out", str(out)]) == 0
+    path = tmp_path / "printed.toml"
+    path.write_text(capsys.readouterr().out)
+    expected = resolve(cartpole_episodes.Config, cartpole_episodes.QUICK, None,
+                       [("beta", "3"), ("seeds", "2,4")])
+    assert resolve(cartpole_episodes.Config, None, path) == expected
+    assert not out.exists(), "printing the config must not start a run"
+    assert main(["static", "--resume", str(tmp_path), "--print-config"]) == 2
