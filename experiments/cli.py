@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -24,7 +25,7 @@ from experiments import plots
 from experiments.config import ConfigError, parse_assignment, resolve, to_toml
 from experiments.results import RunDir
 from experiments.runner import EXPERIMENTS, Interrupted, execute, experiment, start_run
-from experiments.sweep import format_table, run_sweep, start_sweep
+from experiments.sweep import expand_grid, format_table, run_sweep, start_sweep
 
 __all__ = ["main", "build_parser", "resolve_config"]
 
@@ -115,6 +116,20 @@ def _expand(paths: Sequence[str]) -> list[RunDir]:
     return runs
 
 
+def _printed_config(args: argparse.Namespace) -> str:
+    """The ``--print-config`` text: the resolved configuration, one per grid point."""
+    if args.resume:
+        raise ConfigError("--print-config does not combine with --resume: a run's "
+                          "configuration is its config.toml (a sweep's, each child's)")
+    if args.command != "sweep":
+        return to_toml(resolve_config(args.command, args))
+    config = resolve_config(args.name, args)
+    grid = [parse_assignment(text) for text in args.grid]
+    combos = expand_grid(type(config), grid)
+    return "\n".join((f"# grid point {i}: {combo}\n" if grid else "")
+                     + to_toml(replace(config, **combo)) for i, combo in enumerate(combos))
+
+
 def _interrupted(reason: str, target: RunDir | None) -> str:
     where = f"; resume with --resume {target.path}" if target is not None else ""
     return f"interrupted ({reason}){where}"
@@ -134,11 +149,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             print("\n".join(str(p) for p in written))
             return 0
         if getattr(args, "print_config", False):
-            if args.resume:
-                raise ConfigError(f"--print-config with --resume: the run's configuration "
-                                  f"is {Path(args.resume) / 'config.toml'}")
-            name = args.name if args.command == "sweep" else args.command
-            print(to_toml(resolve_config(name, args)), end="")
+            print(_printed_config(args), end="")
             return 0
         if args.command == "sweep":
             if args.resume:

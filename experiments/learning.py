@@ -34,8 +34,9 @@ def prepare_setup(plant: Any, seed: int, config: Any, region: NDArray[np.float64
     plant : sm.InvertedPendulum or sm.CartPole
     seed : int
     config : CommonConfig
-        Reads ``n_hyper``, ``hyper_iterations``, ``n_initial``, ``kernel``,
-        ``lipschitz_samples``, ``lipschitz_safety_factor``, ``lipschitz_metric``.
+        Reads ``n_hyper``, ``hyper_iterations``, ``n_initial``, ``initial_excitation``,
+        ``kernel``, ``max_points``, ``lipschitz_samples``, ``lipschitz_safety_factor``,
+        ``lipschitz_metric``.
     region : ndarray, shape (n_x + n_u,)
         Half-widths of the box of ``z = (x, u)`` for the fit data and the Lipschitz
         estimate.

@@ -15,6 +15,7 @@ import signal
 import subprocess
 import sys
 import time
+import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import ModuleType
@@ -127,11 +128,21 @@ def source_revision() -> dict[str, Any]:
     return {"commit": commit, "dirty": bool(status.strip())}
 
 
+#: Keys added to the configs after runs were made, with the value those runs used (their
+#: defaults then); a resumed older run keeps it instead of taking today's default.
+_VALUES_BEFORE_THE_KEY: dict[str, Any] = {"solver_max_iter": 100, "solver_max_cpu_time": 1.0}
+
+
 def load_config(run: RunDir) -> tuple[ModuleType, Any]:
     """The experiment module and the resolved configuration of an existing run."""
     module = experiment(run.meta["experiment"])
     # config.toml, not config.json: JSON has no infinity (solver_max_cpu_time = inf).
-    return module, resolve(module.Config, toml_path=run.file("config.toml"))
+    path = run.file("config.toml")
+    with open(path, "rb") as handle:
+        stored = tomllib.load(handle)
+    missing = [(key, str(value)) for key, value in _VALUES_BEFORE_THE_KEY.items()
+               if key not in stored]
+    return module, resolve(module.Config, toml_path=path, assignments=missing)
 
 
 def _pending(run: RunDir) -> list[tuple[RunDir, dict[str, Any]]]:

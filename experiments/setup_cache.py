@@ -7,7 +7,11 @@ configuration agrees on every field that preparing it READ. The fields are not l
 hand: the cache records which attributes ``prepare_seed`` actually reads, so a field added
 to the setup later cannot be forgotten. This is exact because ``prepare_seed`` is a
 deterministic function of the seed and the fields it reads: with the same values it takes
-the same path, reads the same fields and returns the same arrays.
+the same path, reads the same fields and returns the same arrays. It asks one thing of
+``prepare_seed``: that it read the configuration through plain attribute access only.
+The recording view is not the configuration's class, so ``isinstance``, ``type``,
+``dataclasses.is_dataclass`` or ``==`` on it would differ from the real configuration
+(``dataclasses.replace`` and ``asdict`` fail loudly on it).
 """
 
 from __future__ import annotations
@@ -78,4 +82,12 @@ class SetupCache:
 
 
 def _same(a: Any, b: Any) -> bool:
-    return type(a) is type(b) and a == b
+    """Equal values of the same type, element by element, bit for bit for floats
+    (``-0.0`` is not ``0.0``, ``1`` is not ``1.0``, also inside tuples)."""
+    return _fingerprint(a) == _fingerprint(b)
+
+
+def _fingerprint(value: Any) -> Any:
+    if isinstance(value, (tuple, list)):
+        return type(value).__name__, tuple(_fingerprint(v) for v in value)
+    return type(value).__name__, repr(value)

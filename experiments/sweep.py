@@ -11,6 +11,7 @@ from __future__ import annotations
 import csv
 import io
 import itertools
+import math
 import time
 from dataclasses import replace
 from typing import Any, Sequence
@@ -53,8 +54,7 @@ def start_sweep(name: str, config: Any, grid: Sequence[tuple[str, str]], out: st
     sweep.update_meta(experiment="sweep", sweep_of=name, version=sm.__version__,
                       argv=list(argv), created=time.strftime("%Y-%m-%dT%H:%M:%S"),
                       children=[c.path.name for c in children],
-                      grid=[{k: list(v) if isinstance(v, tuple) else v for k, v in c.items()}
-                            for c in combos],
+                      grid=[{k: _meta_value(v) for k, v in c.items()} for c in combos],
                       status="running")
     return sweep, children
 
@@ -79,6 +79,16 @@ def collect_table(sweep: RunDir) -> list[dict[str, Any]]:
         for row in summary["rows"]:
             rows.append({"run": name, **{k: _cell(v) for k, v in combo.items()}, **row})
     return rows
+
+
+def _meta_value(value: Any) -> Any:
+    """A grid value for ``meta.json``: tuples as lists, non-finite floats as text (JSON
+    has no infinity, and null would read as a missing value)."""
+    if isinstance(value, tuple):
+        return [_meta_value(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return repr(value)
+    return value
 
 
 def _cell(value: Any) -> Any:

@@ -65,8 +65,9 @@ class IpoptOptions:
     extra: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        if int(self.max_iter) < 1:
-            raise SolverInputError(f"max_iter must be >= 1, got {self.max_iter}")
+        if not (isinstance(self.max_iter, (int, np.integer))
+                and not isinstance(self.max_iter, bool) and self.max_iter >= 1):
+            raise SolverInputError(f"max_iter must be an integer >= 1, got {self.max_iter!r}")
         if self.max_cpu_time != math.inf:  # math.inf: no CPU-time cap
             _check_positive("max_cpu_time", self.max_cpu_time, "a positive number or math.inf")
         for name in ("tol", "constr_viol_tol", "warm_mu_init"):

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -12,6 +14,7 @@ import pytest
 from experiments.cli import build_parser, main, resolve_config
 from experiments import cartpole_episodes, dynamic_exploration, static_exploration
 from experiments.config import ConfigError, parse_assignment, resolve, to_toml
+from experiments.runner import load_config, start_run
 from experiments.sweep import expand_grid
 
 
@@ -111,3 +114,31 @@ def test_print_config_is_the_resolved_config_as_toml(tmp_path: Path, capsys) -> 
     assert resolve(cartpole_episodes.Config, None, path) == expected
     assert not out.exists(), "printing the config must not start a run"
     assert main(["static", "--resume", str(tmp_path), "--print-config"]) == 2
+
+
+def test_print_config_of_a_sweep_prints_every_grid_point(capsys) -> None:
+    assert main(["sweep", "static", "--quick", "--grid", "beta=1,2",
+                 "--grid", "solver_max_cpu_time=0.5,inf", "--print-config"]) == 0
+    points = capsys.readouterr().out.split("# grid point ")[1:]
+    assert len(points) == 4
+    values = [(c.beta, c.solver_max_cpu_time) for c in
+              (resolve(static_exploration.Config, None, _toml_file(p)) for p in points)]
+    assert values == [(1.0, 0.5), (1.0, math.inf), (2.0, 0.5), (2.0, math.inf)]
+
+
+def _toml_file(text: str) -> Path:
+    path = Path(tempfile.mkdtemp()) / "point.toml"
+    path.write_text(text.split("\n", 1)[1])   # drop the "grid point" line
+    return path
+
+
+def test_a_run_made_before_the_solver_keys_resumes_with_the_limits_it_ran_with(
+        tmp_path: Path) -> None:
+    run = start_run("static", resolve(static_exploration.Config, static_exploration.QUICK),
+                    str(tmp_path))
+    toml = run.file("config.toml")
+    toml.write_text("".join(line for line in toml.read_text().splitlines(keepends=True)
+                            if not line.startswith("solver_")))
+    _, config = load_config(run)
+    assert (config.solver_max_iter, config.solver_max_cpu_time) == (100, 1.0)
+    assert config.beta == static_exploration.Config().beta

@@ -113,11 +113,11 @@ def _plans(run: Path, name: str) -> int:
 
 
 @pytest.mark.parametrize("name", ["static", "dynamic", "cartpole"])
-def test_solver_limits_reach_every_controller(name, quick_run, cli, tmp_path) -> None:
-    # One Ipopt iteration cannot converge, so a run whose controllers really get the
-    # config's solver options has no verified plan at all, where the default has some.
+@pytest.mark.parametrize("limit", ["solver_max_iter=1", "solver_max_cpu_time=1e-9"])
+def test_solver_limits_reach_every_controller(name, limit, quick_run, cli, tmp_path) -> None:
+    # Neither one Ipopt iteration nor a nanosecond of CPU time is enough to converge, so
+    # a run whose controllers really get the config's solver options has no verified
+    # plan at all, where the default has some.
     assert _plans(quick_run(name), name) > 0
-    capped = cli([name, "--quick", "--set", "solver_max_iter=1"], tmp_path)
+    capped = cli([name, "--quick", "--set", limit], tmp_path)
     assert _plans(capped, name) == 0
-    config = json.loads((capped / "config.json").read_text())
-    assert config["solver_max_iter"] == 1

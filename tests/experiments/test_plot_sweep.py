@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 import shutil
 import signal
@@ -12,9 +13,12 @@ import sys
 import time
 from pathlib import Path
 
-from experiments import plots
+from experiments import plots, static_exploration
 from experiments.cli import main
+from experiments.config import resolve
 from experiments.results import RunDir
+from experiments.runner import load_config
+from experiments.sweep import start_sweep
 
 
 def test_plot_redraws_and_overlays(quick_run, cli, tmp_path) -> None:
@@ -104,3 +108,12 @@ def test_ctrl_c_stops_a_parallel_sweep_at_once_and_it_resumes(tmp_path: Path) ->
     rows = json.loads((sweep / "table.json").read_text())
     assert {(r["controller"], r["seed"]) for r in rows} == {
         (c, s) for c in ("safempc", "cautious") for s in (0, 1)}
+
+
+def test_an_infinite_grid_value_is_kept_in_the_sweep_metadata(tmp_path: Path) -> None:
+    config = resolve(static_exploration.Config, static_exploration.QUICK)
+    sweep, children = start_sweep("static", config, [("solver_max_cpu_time", "0.5,inf")],
+                                  str(tmp_path))
+    grid = json.loads((sweep.path / "meta.json").read_text())["grid"]
+    assert grid == [{"solver_max_cpu_time": 0.5}, {"solver_max_cpu_time": "inf"}]
+    assert [load_config(child)[1].solver_max_cpu_time for child in children] == [0.5, math.inf]

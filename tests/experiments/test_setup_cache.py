@@ -11,6 +11,7 @@ import pytest
 
 from experiments import static_exploration
 from experiments.cli import main
+from experiments.config import resolve
 from experiments.results import load_npz
 from experiments.setup_cache import SetupCache
 
@@ -54,11 +55,25 @@ def test_reused_exactly_when_every_field_read_agrees() -> None:
     assert cache.n_prepared == 7
 
 
-def test_equal_value_of_another_type_is_not_reused() -> None:
+@dataclasses.dataclass(frozen=True)
+class _TupleConfig:
+    pair: tuple = (1.0, 0.0)
+
+
+def test_values_equal_by_eq_but_not_bit_for_bit_are_not_reused() -> None:
     cache, module = SetupCache(), _module()
     cache.setup(module, _Config(b=1.0), 0)
-    cache.setup(module, _Config(b=1), 0)   # 1 == 1.0, but not the same field value
-    assert cache.n_prepared == 2
+    cache.setup(module, _Config(b=1), 0)      # 1 == 1.0, but not the same field value
+    cache.setup(module, _Config(b=0.0), 0)
+    cache.setup(module, _Config(b=-0.0), 0)   # -0.0 == 0.0, but another sign bit
+    assert cache.n_prepared == 4
+
+    def reads_pair(config, seed):
+        return {"pair": np.array(config.pair)}
+    tuples = types.SimpleNamespace(__name__="tuples", prepare_seed=reads_pair)
+    for pair in ((1.0, 0.0), (1, 0), (1.0, -0.0), (1.0, 0.0)):
+        cache.setup(tuples, _TupleConfig(pair=pair), 0)
+    assert cache.n_prepared == 7                # the last one is reused
 
 
 def test_the_recorded_view_is_read_only() -> None:
@@ -70,8 +85,10 @@ def test_the_recorded_view_is_read_only() -> None:
 
 
 def test_a_sweep_prepares_each_seed_once_when_the_grid_does_not_touch_it(
-        quick_run, tmp_path: Path, monkeypatch) -> None:
-    fresh = load_npz(quick_run("static") / "setup" / "seed0.npz")   # a run of its own
+        tmp_path: Path, monkeypatch) -> None:
+    # What prepare_seed gives called directly with the real configuration (no recorder).
+    fresh = static_exploration.prepare_seed(
+        resolve(static_exploration.Config, static_exploration.QUICK), 0)
     calls = []
     original = static_exploration.prepare_seed
     monkeypatch.setattr(static_exploration, "prepare_seed",
@@ -86,7 +103,7 @@ def test_a_sweep_prepares_each_seed_once_when_the_grid_does_not_touch_it(
         assert len(setups) == 2 and len(calls) == prepared
         calls.clear()
         if prepared == 1:
-            # The shared setup is the one a run of its own prepares, bit for bit.
+            # The shared setup is the one a direct call prepares, bit for bit.
             for setup in setups:
                 assert setup.keys() == fresh.keys()
                 for name in fresh:

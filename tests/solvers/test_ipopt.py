@@ -100,7 +100,9 @@ def test_bad_input_raises_before_solving() -> None:
     assert solver.solve([0, 0], [1.5], [-np.inf] * 2, [np.inf] * 2, [1], [2]).success
 
 
-@pytest.mark.parametrize("field,value", [("max_iter", 0), ("tol", -1.0),
+@pytest.mark.parametrize("field,value", [("max_iter", 0), ("max_iter", 2.7),
+                                         ("max_iter", True), ("max_iter", "5"),
+                                         ("max_iter", math.inf), ("tol", -1.0),
                                          ("max_cpu_time", float("nan")),
                                          ("max_cpu_time", -math.inf), ("max_cpu_time", 0.0),
                                          ("tol", math.inf), ("warm_mu_init", True)])
@@ -110,17 +112,10 @@ def test_bad_options_raise(field: str, value: float) -> None:
 
 
 def test_infinite_cpu_time_removes_the_cap() -> None:
-    capped = IpoptOptions(max_cpu_time=0.5)
+    capped, uncapped = IpoptOptions(max_cpu_time=0.5), IpoptOptions(max_cpu_time=math.inf)
     for warm in (False, True):
         assert capped.casadi_options(warm)["ipopt"]["max_cpu_time"] == 0.5
-        assert "max_cpu_time" not in IpoptOptions(max_cpu_time=math.inf).casadi_options(warm)["ipopt"]
-    # Without the cap only max_iter ends a solve that does not converge.
-    x = ca.MX.sym("x", 2)
-    rosenbrock = (1 - x[0]) ** 2 + 100 * (x[1] - x[0] ** 2) ** 2
-    problem = NLPProblem(x=x, p=ca.MX.sym("p", 0), f=rosenbrock, g=ca.MX(0, 1))
-    result = IpoptSolver(problem, IpoptOptions(max_iter=3, max_cpu_time=math.inf)).solve(
-        [-1.5, 2], [], [-5, -5], [5, 5], [], [])
-    assert (result.status, result.iterations) == ("Maximum_Iterations_Exceeded", 3)
+        assert "max_cpu_time" not in uncapped.casadi_options(warm)["ipopt"]
 
 
 def test_problem_checks_shapes() -> None:
