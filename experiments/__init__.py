@@ -12,5 +12,6 @@ processes) and ``plot`` (redraw and overlay runs). The modules:
 - :mod:`experiments.runner` -- units, progress, in-process and parallel execution;
 - :mod:`experiments.static_exploration`, :mod:`experiments.dynamic_exploration`,
   :mod:`experiments.cartpole_episodes` -- the experiments;
-- :mod:`experiments.plots`, :mod:`experiments.sweep`, :mod:`experiments.cli`.
+- :mod:`experiments.plots`, :mod:`experiments.sweep`, :mod:`experiments.status`,
+  :mod:`experiments.cli`.
 """

@@ -30,10 +30,13 @@ from experiments.runner import Progress
 from experiments.units import unit_key
 
 __all__ = ["Config", "QUICK", "ITERATIONS_FIELD", "units", "prepare_seed", "run_unit",
-           "collect", "INPUT_MAP"]
+           "collect", "summary_row", "controller_rows", "INPUT_MAP"]
 
 #: Keeps (x', theta, theta', u) of z = (x, x', theta, theta', u).
 INPUT_MAP = np.hstack([np.zeros((4, 1)), np.eye(4)])
+
+#: Finished units with their metrics, ``(unit, metrics)`` pairs.
+Finished = list[tuple[dict[str, Any], dict[str, np.ndarray]]]
 
 
 @dataclass(frozen=True)
@@ -200,23 +203,59 @@ def _batch(states: np.ndarray, inputs: np.ndarray, prior: Any
 
 
 def collect(config: Config, run: RunDir) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    """Per-unit metrics as ``<key>/<name>`` arrays (controllers differ in structure) and
-    one summary row per unit."""
+    """Per-unit metrics as ``<key>/<name>`` arrays (controllers differ in structure), one
+    summary row per unit and one per controller."""
     metrics: dict[str, np.ndarray] = {}
-    rows = []
-    for unit in units(config):
-        u = run.load_unit(unit["key"])
+    finished = [(unit, run.load_unit(unit["key"])) for unit in units(config)]
+    for unit, u in finished:
         for name, value in u.items():
             metrics[f"{unit['key']}/{name}"] = value
-        times = u["solve_times"].ravel() * 1e3
-        rows.append({"controller": unit["controller"], "horizon": unit["horizon"],
-                     "perf_horizon": unit["perf_horizon"], "seed": unit["seed"],
-                     "first_cost": float(u["cost"][0]), "final_cost": float(u["cost"][-1]),
-                     "mean_cost": float(u["cost"].mean()),
-                     "failed_episodes": int(u["failure"].sum()),
-                     "feasible_share": float(u["feasible"].mean()),
-                     "n_plan": int(u["n_plan"].sum()), "n_shifted": int(u["n_shifted"].sum()),
-                     "n_backup": int(u["n_backup"].sum()),
+    return metrics, {"rows": [summary_row(config, unit, u) for unit, u in finished],
+                     "controllers": controller_rows(config, finished)}
+
+
+def summary_row(config: Config, unit: dict[str, Any], u: dict[str, np.ndarray]
+                ) -> dict[str, Any]:
+    """The summary row of one finished unit (its metrics ``u``)."""
+    times = u["solve_times"].ravel() * 1e3
+    return {"controller": unit["controller"], "horizon": unit["horizon"],
+            "perf_horizon": unit["perf_horizon"], "seed": unit["seed"],
+            "first_cost": float(u["cost"][0]), "final_cost": float(u["cost"][-1]),
+            "mean_cost": float(u["cost"].mean()),
+            "failed_episodes": int(u["failure"].sum()),
+            "feasible_share": float(u["feasible"].mean()),
+            "n_plan": int(u["n_plan"].sum()), "n_shifted": int(u["n_shifted"].sum()),
+            "n_backup": int(u["n_backup"].sum()),
+            "solve_ms_median": float(np.median(times)),
+            "solve_ms_max": float(times.max())}
+
+
+def controller_rows(config: Config, finished: Finished) -> list[dict[str, Any]]:
+    """One row per controller over its finished seeds: failed episodes (summed), the cost
+    of the first and the last episode (means over seeds), the share of steps that applied
+    a new plan, and the solve-time median and 90th percentile over all its solves.
+
+    Parameters
+    ----------
+    config : Config
+    finished : list of (unit, metrics)
+        Finished units (all of them, or those of an unfinished run).
+    """
+    groups: dict[tuple[str, int, int], list[dict[str, np.ndarray]]] = {}
+    for unit, u in finished:
+        key = (unit["controller"], unit["horizon"], unit["perf_horizon"])
+        groups.setdefault(key, []).append(u)
+    rows = []
+    for (controller, T, H), us in groups.items():
+        times = np.concatenate([u["solve_times"].ravel() for u in us]) * 1e3
+        steps = sum(u["feasible"].size for u in us)
+        rows.append({"controller": controller, "horizon": T, "perf_horizon": H,
+                     "seeds": len(us), "of_seeds": len(config.seeds),
+                     "failed_episodes": int(sum(u["failure"].sum() for u in us)),
+                     "episodes": int(sum(u["failure"].size for u in us)),
+                     "first_cost": float(np.mean([u["cost"][0] for u in us])),
+                     "final_cost": float(np.mean([u["cost"][-1] for u in us])),
+                     "plan_share": float(sum(u["n_plan"].sum() for u in us) / steps),
                      "solve_ms_median": float(np.median(times)),
-                     "solve_ms_max": float(times.max())})
-    return metrics, {"rows": rows}
+                     "solve_ms_p90": float(np.percentile(times, 90))})
+    return rows

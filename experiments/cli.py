@@ -10,6 +10,7 @@ Examples::
         --workers 2
     python -m experiments plot results/static-... results/static-... --out results/cmp
     python -m experiments cartpole --quick --print-config   # every key, as TOML
+    python -m experiments status results/sweep-cartpole-...  # progress, also while it runs
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from experiments import plots
 from experiments.config import ConfigError, parse_assignment, resolve, to_toml
 from experiments.results import RunDir
 from experiments.runner import EXPERIMENTS, Interrupted, execute, experiment, start_run
+from experiments.status import describe_status
 from experiments.sweep import expand_grid, format_table, run_sweep, start_sweep
 
 __all__ = ["main", "build_parser", "resolve_config"]
@@ -81,6 +83,9 @@ def build_parser() -> argparse.ArgumentParser:
     sweep.add_argument("--grid", metavar="KEY=V1,V2", action="append", default=[],
                        help="a setting to sweep (repeatable; tuple values split by ';')")
     sweep.add_argument("--workers", type=int, default=2)
+    status = commands.add_parser("status", help="progress and finished results of runs "
+                                                "(also while they run)")
+    status.add_argument("runs", nargs="+", help="run or sweep directories")
     plot = commands.add_parser("plot", help="redraw runs and overlay several")
     plot.add_argument("runs", nargs="+", help="run or sweep directories")
     plot.add_argument("--out", help="directory of the overlay figures (default: the first "
@@ -142,6 +147,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     start = time.perf_counter()
     target: RunDir | None = None   # the run or sweep that a Ctrl-C leaves to resume
     try:
+        if args.command == "status":
+            print("\n\n".join(describe_status(run) for run in _expand(args.runs)))
+            return 0
         if args.command == "plot":
             runs = _expand(args.runs)
             written = [p for run in runs for p in plots.plot_run(run)]

@@ -27,7 +27,7 @@ from experiments.runner import Progress
 from experiments.units import load_units, stack_units, unit_key
 
 __all__ = ["Config", "QUICK", "ITERATIONS_FIELD", "SETTINGS", "units", "prepare_seed",
-           "run_unit", "collect"]
+           "run_unit", "collect", "summary_row"]
 
 SETTINGS = ("exploration", "performance")
 
@@ -153,18 +153,21 @@ def collect(config: Config, run: RunDir) -> tuple[dict[str, np.ndarray], dict[st
     metrics = stack_units(loaded, names, grid)
     metrics.update(horizons=np.array(config.horizons), seeds=np.array(config.seeds),
                    settings=np.array(config.settings))
-    rows = []
-    for unit, u in zip(units(config), loaded):
-        gain, times = u["information_gain"], u["solve_times"] * 1e3
-        rows.append({"setting": unit["setting"], "horizon": unit["horizon"],
-                     "seed": unit["seed"],
-                     "information_gain_50": float(gain[min(50, len(gain) - 1)]),
-                     "final_information_gain": float(gain[-1]),
-                     "violations": int(u["violations"]),
-                     "feasible_share": float(u["feasible"].mean()),
-                     "n_plan": int(u["n_plan"]), "n_shifted": int(u["n_shifted"]),
-                     "n_backup": int(u["n_backup"]),
-                     "solve_ms_median": float(np.median(times)),
-                     "solve_ms_p90": float(np.percentile(times, 90)),
-                     "solve_ms_max": float(times.max())})
+    rows = [summary_row(config, unit, u) for unit, u in zip(units(config), loaded)]
     return metrics, {"rows": rows}
+
+
+def summary_row(config: Config, unit: dict[str, Any], u: dict[str, np.ndarray]
+                ) -> dict[str, Any]:
+    """The summary row of one finished unit (its metrics ``u``)."""
+    gain, times = u["information_gain"], u["solve_times"] * 1e3
+    return {"setting": unit["setting"], "horizon": unit["horizon"], "seed": unit["seed"],
+            "information_gain_50": float(gain[min(50, len(gain) - 1)]),
+            "final_information_gain": float(gain[-1]),
+            "violations": int(u["violations"]),
+            "feasible_share": float(u["feasible"].mean()),
+            "n_plan": int(u["n_plan"]), "n_shifted": int(u["n_shifted"]),
+            "n_backup": int(u["n_backup"]),
+            "solve_ms_median": float(np.median(times)),
+            "solve_ms_p90": float(np.percentile(times, 90)),
+            "solve_ms_max": float(times.max())}

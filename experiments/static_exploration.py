@@ -30,7 +30,7 @@ from experiments.runner import Progress
 from experiments.units import load_units, stack_units, unit_key
 
 __all__ = ["Config", "QUICK", "ITERATIONS_FIELD", "units", "prepare_seed", "run_unit",
-           "collect"]
+           "collect", "summary_row"]
 
 
 @dataclass(frozen=True)
@@ -150,18 +150,22 @@ def collect(config: Config, run: RunDir) -> tuple[dict[str, np.ndarray], dict[st
     loaded = load_units(run, units(config))
     metrics = stack_units(loaded, names, (len(config.horizons), len(config.seeds)))
     metrics.update(horizons=np.array(config.horizons), seeds=np.array(config.seeds))
-    rows = []
-    for unit, u in zip(units(config), loaded):
-        gain = u["information_gain"]
-        rows.append({"horizon": unit["horizon"], "seed": unit["seed"],
-                     "final_information_gain": float(gain[-1]),
-                     "information_gain_50": float(gain[min(50, len(gain) - 1)]),
-                     "samples": int(u["sampled"].sum()),
-                     "infeasible_iterations": int((~u["sampled"]).sum()),
-                     "feasible_restart_share": float(u["n_feasible"].mean() / config.restarts),
-                     "mean_iteration_time_s": float(u["solve_time"].mean())})
+    rows = [summary_row(config, unit, u) for unit, u in zip(units(config), loaded)]
     return metrics, {"rows": rows, "infeasible_policy": "an iteration without a feasible "
                      "restart samples nothing and is counted in infeasible_iterations"}
+
+
+def summary_row(config: Config, unit: dict[str, Any], u: dict[str, np.ndarray]
+                ) -> dict[str, Any]:
+    """The summary row of one finished unit (its metrics ``u``)."""
+    gain = u["information_gain"]
+    return {"horizon": unit["horizon"], "seed": unit["seed"],
+            "final_information_gain": float(gain[-1]),
+            "information_gain_50": float(gain[min(50, len(gain) - 1)]),
+            "samples": int(u["sampled"].sum()),
+            "infeasible_iterations": int((~u["sampled"]).sum()),
+            "feasible_restart_share": float(u["n_feasible"].mean() / config.restarts),
+            "mean_iteration_time_s": float(u["solve_time"].mean())}
 
 
 def _collected(Z0: np.ndarray, m: dict[str, np.ndarray], n_done: int) -> np.ndarray:

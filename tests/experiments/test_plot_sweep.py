@@ -13,11 +13,12 @@ import sys
 import time
 from pathlib import Path
 
-from experiments import plots, static_exploration
+from experiments import cartpole_episodes, plots, static_exploration
 from experiments.cli import main
 from experiments.config import resolve
 from experiments.results import RunDir
 from experiments.runner import load_config
+from experiments.status import run_progress
 from experiments.sweep import start_sweep
 
 
@@ -117,3 +118,32 @@ def test_an_infinite_grid_value_is_kept_in_the_sweep_metadata(tmp_path: Path) ->
     grid = json.loads((sweep.path / "meta.json").read_text())["grid"]
     assert grid == [{"solver_max_cpu_time": 0.5}, {"solver_max_cpu_time": "inf"}]
     assert [load_config(child)[1].solver_max_cpu_time for child in children] == [0.5, math.inf]
+
+
+def test_status_of_an_unfinished_and_of_a_finished_run(quick_run, cli, tmp_path,
+                                                       capsys) -> None:
+    run = cli(["cartpole", "--quick", "--stop-after", "1"], tmp_path, expect=3)
+    progress = run_progress(RunDir(run))
+    assert not progress["finished"]
+    assert [(u["key"], done) for u, done in progress["in_progress"]] == [
+        ("safempc-T1-H0-s0", 1)]
+    capsys.readouterr()
+    assert main(["status", str(run)]) == 0
+    assert "0 of 2 units finished, 1 in progress" in capsys.readouterr().out
+
+    done = quick_run("cartpole")
+    summary = json.loads((done / "summary.json").read_text())
+    progress = run_progress(RunDir(done))
+    assert len(progress["finished"]) == 2 and not progress["pending"]
+    # The per-controller rows agree with the per-unit rows they summarise.
+    for row in summary["controllers"]:
+        units = [r for r in summary["rows"] if (r["controller"], r["horizon"],
+                 r["perf_horizon"]) == (row["controller"], row["horizon"], row["perf_horizon"])]
+        assert row["seeds"] == len(units)
+        assert row["failed_episodes"] == sum(r["failed_episodes"] for r in units)
+        assert math.isclose(row["final_cost"], sum(r["final_cost"] for r in units) / len(units))
+        steps = row["episodes"] * cartpole_episodes.QUICK["episode_length"]
+        assert math.isclose(row["plan_share"] * steps, sum(r["n_plan"] for r in units))
+    assert main(["status", str(done)]) == 0
+    out = capsys.readouterr().out
+    assert "2 of 2 units finished" in out and "per controller" in out

@@ -1,0 +1,64 @@
+"""Progress of a run or a sweep, while it runs or after it was stopped.
+
+``python -m experiments status RUN_OR_SWEEP_DIR...`` reads only what the run has written
+(finished units and checkpoints), so it is safe beside a running sweep. It prints how many
+units have finished, which are in progress with their completed iterations or episodes,
+and the summary rows of the finished units; for the cart-pole also one row per controller.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from experiments.results import RunDir, load_npz
+from experiments.runner import load_config
+from experiments.sweep import format_table
+
+__all__ = ["run_progress", "describe_status"]
+
+
+def run_progress(run: RunDir) -> dict[str, Any]:
+    """Finished, in-progress and pending units of ``run``.
+
+    Returns
+    -------
+    dict
+        ``finished`` (list of units), ``in_progress`` (list of (unit, completed
+        iterations): the units with a checkpoint), ``pending`` (list of units: not
+        started, or started but not yet past their first checkpoint), ``module`` and
+        ``config``.
+    """
+    module, config = load_config(run)
+    finished, in_progress, pending = [], [], []
+    for unit in module.units(config):
+        if run.unit_done(unit["key"]):
+            finished.append(unit)
+        elif run.checkpoint_path(unit["key"]).exists():
+            completed = int(load_npz(run.checkpoint_path(unit["key"]))["completed"])
+            in_progress.append((unit, completed))
+        else:
+            pending.append(unit)
+    return {"module": module, "config": config, "finished": finished,
+            "in_progress": in_progress, "pending": pending}
+
+
+def describe_status(run: RunDir) -> str:
+    """A few lines on ``run``'s progress and the table of its finished units."""
+    progress = run_progress(run)
+    module, config = progress["module"], progress["config"]
+    finished = progress["finished"]
+    n = len(finished) + len(progress["in_progress"]) + len(progress["pending"])
+    total = getattr(config, module.ITERATIONS_FIELD)
+    lines = [f"{run.path.name} ({run.meta['experiment']}, {run.meta.get('status', '?')}): "
+             f"{len(finished)} of {n} units finished, {len(progress['in_progress'])} in "
+             f"progress, {len(progress['pending'])} pending"]
+    for unit, completed in progress["in_progress"]:
+        lines.append(f"  in progress: {unit['key']} ({completed} of {total} "
+                     f"{module.ITERATIONS_FIELD})")
+    loaded = [(unit, run.load_unit(unit["key"])) for unit in finished]
+    if loaded and hasattr(module, "controller_rows"):   # many seeds: one row per controller
+        lines += ["", "per controller, over its finished seeds:",
+                  format_table(module.controller_rows(config, loaded))]
+    elif loaded:
+        lines += ["", format_table([module.summary_row(config, u, m) for u, m in loaded])]
+    return "\n".join(lines)
