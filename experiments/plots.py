@@ -243,7 +243,10 @@ def _cartpole_failures(run: RunDir, config: dict[str, Any]) -> tuple[Any, str]:
         failed.append(sum(int(u["failure"].sum()) for u in units))
         total.append(sum(u["failure"].size for u in units))
     fig, ax = plt.subplots(figsize=(max(5, 0.9 * len(names)), 4))
-    ax.bar(np.arange(len(names)), failed, color="tab:red")
+    bars = ax.bar(np.arange(len(names)), failed, color="tab:red")
+    ax.bar_label(bars, fontsize=7)   # a count on every bar, so 0 is seen as 0, not missing
+    ax.yaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_ylim(0, max(failed + [1]) * 1.15)
     ax.set_xticks(np.arange(len(names)), names, rotation=45, ha="right", fontsize=7)
     ax.set_ylabel(f"episodes with a failure (of {total[0] if total else 0})")
     ax.set_title("Cart-pole: safety failures" + _partial_note(run, config, len(controllers)))
