@@ -15,7 +15,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
-from matplotlib.ticker import MaxNLocator  # noqa: E402
+from matplotlib.ticker import FuncFormatter, MaxNLocator  # noqa: E402
 import numpy as np  # noqa: E402
 
 import safempc as sm  # noqa: E402
@@ -225,12 +225,17 @@ def _cartpole_curves(ax: Any, run: RunDir, config: dict[str, Any], label: str = 
 
 
 def _cartpole_cost(run: RunDir, config: dict[str, Any]) -> tuple[Any, str]:
-    fig, ax = plt.subplots(figsize=(7, 4.5))
+    fig, ax = plt.subplots(figsize=(8.5, 4.5))
     controllers = _finished(run, config)
     _cartpole_curves(ax, run, config, controllers=controllers)
     ax.set_title("Cart-pole: cost per episode (mean over seeds)"
                  + _partial_note(run, config, len(controllers)))
-    ax.legend(fontsize=7)
+    ax.set_yscale("log")   # costs span 200 to above 10,000 between controllers
+    plain = FuncFormatter(lambda value, _: f"{value:,.0f}")
+    ax.yaxis.set_major_formatter(plain)
+    ax.yaxis.set_minor_formatter(plain)
+    ax.tick_params(axis="y", which="minor", labelsize=7)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     return fig, "cartpole_cost"
 
 
