@@ -19,6 +19,8 @@ from models._validation import as_array, as_matrix, check_positive
 from models.exceptions import DimensionError, NotFittedError, ParameterError
 from models.gp_export import (VARIANCE_FLOOR, ThetaLayout, build_functions, extend_factors,
                               lipschitz_maxima, pack_theta, posterior_factors)
+from models.gp_metric import (LIPSCHITZ_METRICS, check_metric_name, gram, metric_factors,
+                              std_lipschitz_bound)
 from models.kernels import (KERNELS, GPHyperparameters, kernel_columns,
                             kernel_diagonal, kernel_matrix, learn_hyperparameters)
 from models.residual import LipschitzConstants
@@ -28,20 +30,6 @@ __all__ = ["GPResidualModel", "GPHyperparameters", "residual_data", "LIPSCHITZ_M
 
 MIN_POINTS = 2
 """Fewest training points ``fit`` accepts (the target standardisation needs two)."""
-
-LIPSCHITZ_METRICS: tuple[str, ...] = ("euclidean", "kernel")
-"""The norms Lipschitz constants can be stated in (see ``GPResidualModel.kernel_metric``)."""
-
-
-def _gram(factors: NDArray[np.float64]) -> NDArray[np.float64]:
-    """``R_j^T R_j`` for factors of shape (n_outputs, d, n_inputs)."""
-    return np.einsum("jdi,jdk->jik", factors, factors)
-
-
-def _check_metric_name(metric: str) -> None:
-    if metric not in LIPSCHITZ_METRICS:
-        raise ParameterError(f"metric must be one of {LIPSCHITZ_METRICS}, got {metric!r}")
-
 
 def residual_data(states: ArrayLike, inputs: ArrayLike, next_states: ArrayLike,
                   prior: Callable[[NDArray[np.float64], NDArray[np.float64]], ArrayLike]
@@ -297,22 +285,12 @@ class GPResidualModel:
         -------
         ndarray, shape (n_outputs, n_inputs, n_inputs)
         """
-        return _gram(self._metric_factors())
-
-    def _kernel_rates(self) -> NDArray[np.float64]:
-        """``kappa s_j^2 / l_j^2 + v_j`` per output and mapped input, shape (n_outputs, d):
-        the kernel metric's weights on the standardised scale (see
-        :meth:`std_lipschitz_bound`)."""
-        self._require_fitted()
-        hyp = self.hyperparameters_
-        kappa = 1.0 if self.kernel == "rbf" else 5.0 / 3.0
-        return (kappa * hyp.signal_variance[:, None] / hyp.lengthscales ** 2
-                + hyp.linear_variance[:, None])
+        return gram(self._metric_factors())
 
     def _metric_factors(self) -> NDArray[np.float64]:
-        """``R_j = c_j diag(sqrt(kappa s_j^2 / l_j^2 + v_j)) P``, ``M_j = R_j^T R_j``."""
-        roots = self.hyperparameters_.target_scale[:, None] * np.sqrt(self._kernel_rates())
-        return roots[:, :, None] * self._map[None]
+        """The kernel metric's factors ``R_j`` (``M_j = R_j^T R_j``)."""
+        self._require_fitted()
+        return metric_factors(self.hyperparameters_, self.kernel, self._map)
 
     def std_lipschitz_bound(self, metric: str = "euclidean") -> NDArray[np.float64]:
         """A guaranteed Lipschitz constant of the posterior std, per output, for ANY data.
@@ -339,12 +317,7 @@ class GPResidualModel:
         ndarray, shape (n_outputs,)
         """
         self._require_fitted()
-        _check_metric_name(metric)
-        if metric == "kernel":
-            return np.ones(self.n_outputs)
-        map_norm = float(np.linalg.norm(self._map, 2))
-        return (self.hyperparameters_.target_scale * map_norm
-                * np.sqrt(self._kernel_rates().max(axis=1)))
+        return std_lipschitz_bound(self.hyperparameters_, self.kernel, self._map, metric)
 
     def estimate_lipschitz(self, lower: ArrayLike, upper: ArrayLike, n_samples: int = 1000,
                            safety_factor: float = 1.5,
@@ -380,7 +353,7 @@ class GPResidualModel:
         LipschitzConstants
         """
         self._require_fitted()
-        _check_metric_name(metric)
+        check_metric_name(metric)
         lo = as_array(lower, "lower", shape=(self.n_inputs,))
         hi = as_array(upper, "upper", shape=(self.n_inputs,))
         if np.any(hi < lo):
@@ -398,7 +371,7 @@ class GPResidualModel:
                                                       points, factors)
         std = np.minimum(std_gradient * safety_factor, self.std_lipschitz_bound(metric))
         return LipschitzConstants(std, mean_hessian * safety_factor,
-                                  None if factors is None else _gram(factors))
+                                  None if factors is None else gram(factors))
 
     def _check_settings(self) -> None:
         if self.kernel not in KERNELS:
