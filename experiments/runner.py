@@ -15,7 +15,6 @@ import signal
 import subprocess
 import sys
 import time
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import ModuleType
@@ -136,13 +135,9 @@ _VALUES_BEFORE_THE_KEY: dict[str, Any] = {"solver_max_iter": 100, "solver_max_cp
 def load_config(run: RunDir) -> tuple[ModuleType, Any]:
     """The experiment module and the resolved configuration of an existing run."""
     module = experiment(run.meta["experiment"])
-    # config.toml, not config.json: JSON has no infinity (solver_max_cpu_time = inf).
-    path = run.file("config.toml")
-    with open(path, "rb") as handle:
-        stored = tomllib.load(handle)
-    missing = [(key, str(value)) for key, value in _VALUES_BEFORE_THE_KEY.items()
-               if key not in stored]
-    return module, resolve(module.Config, toml_path=path, assignments=missing)
+    # config.toml, not config.json: JSON has no infinity (solver_max_cpu_time = inf). The
+    # old values sit under the TOML, so they count only where a run's file lacks the key.
+    return module, resolve(module.Config, _VALUES_BEFORE_THE_KEY, run.file("config.toml"))
 
 
 def _pending(run: RunDir) -> list[tuple[RunDir, dict[str, Any]]]:
