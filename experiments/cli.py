@@ -16,11 +16,14 @@ Examples::
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
+import threading
 import time
+from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Iterator, Sequence
 
 from experiments import plots
 from experiments.config import ConfigError, parse_assignment, resolve, to_toml
@@ -35,6 +38,35 @@ __all__ = ["main", "build_parser", "resolve_config"]
 EXIT_INTERRUPTED = 3
 #: Exit code after Ctrl-C (128 + SIGINT, as a shell reports it).
 EXIT_CTRL_C = 130
+#: Exit code after SIGTERM (128 + SIGTERM), e.g. from ``kill`` or a batch scheduler.
+EXIT_SIGTERM = 143
+
+
+class Terminated(BaseException):
+    """SIGTERM arrived: stop as after Ctrl-C.
+
+    A ``BaseException``, like ``KeyboardInterrupt``, so that no ``except Exception`` on
+    the way (a controller's fallback after a failed solve, say) mistakes it for an error
+    of the code it interrupts.
+    """
+
+
+def _raise_terminated(signum: int, frame: Any) -> None:
+    raise Terminated()
+
+
+@contextmanager
+def _sigterm_stops_gracefully() -> Iterator[None]:
+    """Within the block SIGTERM raises :class:`Terminated` (then the previous handler is
+    back); outside the main thread, where Python cannot set handlers, nothing changes."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 _SUMMARIES = {
@@ -141,9 +173,18 @@ def _interrupted(reason: str, target: RunDir | None) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point; returns the exit code."""
+    """Entry point; returns the exit code.
+
+    Ctrl-C and SIGTERM both stop a run at once, worker processes included, and print how
+    to resume it (exit codes :data:`EXIT_CTRL_C` and :data:`EXIT_SIGTERM`).
+    """
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
+    with _sigterm_stops_gracefully():
+        return _run_command(args, argv)
+
+
+def _run_command(args: argparse.Namespace, argv: list[str]) -> int:
     start = time.perf_counter()
     target: RunDir | None = None   # the run or sweep that a Ctrl-C leaves to resume
     try:
@@ -185,6 +226,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(_interrupted("Ctrl-C", target), file=sys.stderr)
         return EXIT_CTRL_C
+    except Terminated:
+        print(_interrupted("SIGTERM", target), file=sys.stderr)
+        return EXIT_SIGTERM
     except (ConfigError, FileNotFoundError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 2

@@ -179,8 +179,9 @@ def execute(runs: Iterable[RunDir], workers: int = 1, quiet: bool = False,
     runs : iterable of RunDir
     workers : int, default 1
         1 runs in this process (with per-unit progress bars); more uses a pool of
-        spawned worker processes over all units of all runs. Ctrl-C (or a failing unit)
-        terminates the workers; ``--resume`` continues from the checkpoints.
+        spawned worker processes over all units of all runs. Ctrl-C, SIGTERM (see
+        :func:`experiments.cli.main`) or a failing unit terminates the workers;
+        ``--resume`` continues from the checkpoints.
     quiet : bool, default False
     stop_after : int, optional
         See :class:`Progress` (in-process only).

@@ -13,6 +13,8 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 from experiments import cartpole_episodes, plots, static_exploration
 from experiments.cli import main
 from experiments.config import resolve
@@ -72,14 +74,19 @@ def test_sweep_runs_the_grid_in_two_workers(tmp_path: Path) -> None:
         assert (sweep / child / "static_information_gain.png").is_file()
 
 
-def test_ctrl_c_stops_a_parallel_sweep_at_once_and_it_resumes(tmp_path: Path) -> None:
-    """Ctrl-C ends a 2-worker sweep promptly with exit code 130, its workers stopped
-    rather than left to finish the queue, and the sweep then resumes to completion.
+@pytest.mark.parametrize("signum, code, reason", [(signal.SIGINT, 130, "Ctrl-C"),
+                                                  (signal.SIGTERM, 143, "SIGTERM")])
+def test_a_signal_stops_a_parallel_sweep_at_once_and_it_resumes(
+        tmp_path: Path, signum: int, code: int, reason: str) -> None:
+    """Ctrl-C (SIGINT) or SIGTERM ends a 2-worker sweep promptly with exit code 128 +
+    the signal, its workers stopped rather than left to finish the queue, and the sweep
+    then resumes to completion.
 
     A worker that is inside Ipopt survives a SIGINT (CasADi turns it into a failed
     solve), which is how a real sweep hung: the parent, in a concurrent.futures
     executor, waited for every queued unit. The test reproduces that deterministically by
-    sending SIGINT to the parent only."""
+    sending the signal to the parent only. SIGTERM is what ``kill``, batch schedulers and
+    CI send; it used to kill the parent outright (exit -15), with no resume hint."""
     root = Path(__file__).resolve().parents[2]
     command = [sys.executable, "-m", "experiments", "sweep", "cartpole", "--quick",
                "--seeds", "0,1", "--iterations", "6", "--workers", "2",
@@ -92,13 +99,14 @@ def test_ctrl_c_stops_a_parallel_sweep_at_once_and_it_resumes(tmp_path: Path) ->
             break
         time.sleep(0.2)
     assert process.poll() is None, "the sweep ended before it could be interrupted"
-    os.kill(process.pid, signal.SIGINT)
+    os.kill(process.pid, signum)
     try:
         _, err = process.communicate(timeout=30)
     except subprocess.TimeoutExpired:
         os.killpg(process.pid, signal.SIGKILL)
-        raise AssertionError("the sweep did not stop within 30 s of Ctrl-C")
-    assert process.returncode == 130, err
+        raise AssertionError(f"the sweep did not stop within 30 s of {reason}")
+    assert process.returncode == code, err
+    assert f"interrupted ({reason})" in err
     (sweep,) = tmp_path.iterdir()
     # The workers were stopped, not left to finish the queue (that would complete all 4).
     assert len(list(sweep.glob("*/units/*.npz"))) < 4
