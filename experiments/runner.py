@@ -28,9 +28,8 @@ from experiments import plots
 from experiments.results import RunDir, atomic_save_npz, atomic_write_text
 from experiments.setup_cache import SetupCache
 
-__all__ = ["EXPERIMENTS", "Interrupted", "Progress", "experiment", "start_run", "load_config",
-           "source_revision",
-           "execute", "finalize"]
+__all__ = ["EXPERIMENTS", "Interrupted", "Progress", "experiment", "start_run",
+           "prepare_setups", "load_config", "source_revision", "execute", "finalize"]
 
 #: Experiment name -> module implementing it.
 EXPERIMENTS = {"static": "experiments.static_exploration",
@@ -92,11 +91,11 @@ def experiment(name: str) -> ModuleType:
 
 
 def start_run(name: str, config: Any, out: str, argv: Sequence[str] = (),
-              run_name: str | None = None, setups: SetupCache | None = None) -> RunDir:
-    """Create a fresh run directory, write config and metadata, prepare every seed.
+              run_name: str | None = None) -> RunDir:
+    """Create a fresh run directory with its configuration and metadata.
 
-    ``setups`` shares the per-seed setups between runs (a sweep's children) that agree on
-    every field preparing them reads; without it every seed is prepared here.
+    The seeds' setups are prepared by :func:`execute` (:func:`prepare_setups`), so a run
+    stopped before or while they are prepared resumes like any other.
     """
     module = experiment(name)
     run = RunDir.create(out, run_name or name)
@@ -106,10 +105,22 @@ def start_run(name: str, config: Any, out: str, argv: Sequence[str] = (),
                     git=source_revision(), python=sys.version.split()[0],
                     created=time.strftime("%Y-%m-%dT%H:%M:%S"),
                     status="running", units=[u["key"] for u in module.units(config)])
-    setups = setups or SetupCache()
-    for seed in config.seeds:
-        atomic_save_npz(run.setup_path(seed), setups.setup(module, config, seed))
     return run
+
+
+def prepare_setups(run: RunDir, setups: SetupCache | None = None) -> int:
+    """Prepare and write the setup of every seed of ``run`` that has none yet.
+
+    ``setups`` shares the per-seed setups between runs (a sweep's children) that agree on
+    every field preparing them reads; without it every missing seed is prepared here.
+    Returns the number of setups written.
+    """
+    module, config = load_config(run)
+    setups = setups or SetupCache()
+    missing = [seed for seed in config.seeds if not run.setup_path(seed).exists()]
+    for seed in missing:
+        atomic_save_npz(run.setup_path(seed), setups.setup(module, config, seed))
+    return len(missing)
 
 
 def source_revision() -> dict[str, Any]:
@@ -172,7 +183,8 @@ def _init_worker() -> None:
 
 def execute(runs: Iterable[RunDir], workers: int = 1, quiet: bool = False,
             stop_after: int | None = None) -> None:
-    """Run every unfinished unit of ``runs``, then :func:`finalize` each run.
+    """Prepare the missing setups of ``runs``, run every unfinished unit, then
+    :func:`finalize` each run.
 
     Parameters
     ----------
@@ -187,6 +199,9 @@ def execute(runs: Iterable[RunDir], workers: int = 1, quiet: bool = False,
         See :class:`Progress` (in-process only).
     """
     runs = list(runs)
+    setups = SetupCache()  # a sweep over, e.g., beta prepares each seed's setup once
+    for run in runs:
+        prepare_setups(run, setups)
     jobs = [job for run in runs for job in _pending(run)]
     if workers <= 1 or len(jobs) <= 1:
         progress = Progress(quiet=quiet, stop_after=stop_after)

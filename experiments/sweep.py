@@ -20,7 +20,6 @@ import safempc as sm
 from experiments.config import field_kind, parse_value
 from experiments.results import RunDir, atomic_write_text
 from experiments.runner import execute, start_run
-from experiments.setup_cache import SetupCache
 
 __all__ = ["expand_grid", "start_sweep", "run_sweep", "collect_table", "format_table"]
 
@@ -42,14 +41,14 @@ def expand_grid(config_class: type, grid: Sequence[tuple[str, str]]
 
 def start_sweep(name: str, config: Any, grid: Sequence[tuple[str, str]], out: str,
                 argv: Sequence[str] = ()) -> tuple[RunDir, list[RunDir]]:
-    """Create the sweep directory and one prepared child run per grid combination."""
+    """Create the sweep directory and one child run per grid combination (their setups
+    are prepared by :func:`run_sweep`, each seed's once for the children that share it)."""
     from experiments.runner import experiment
 
     sweep = RunDir.create(out, f"sweep-{name}")
     combos = expand_grid(experiment(name).Config, grid)
-    setups = SetupCache()  # a grid over, e.g., beta prepares each seed's setup once
     children = [start_run(name, replace(config, **combo), str(sweep.path), argv,
-                          run_name=f"{name}-{i:02d}", setups=setups)
+                          run_name=f"{name}-{i:02d}")
                 for i, combo in enumerate(combos)]
     sweep.update_meta(experiment="sweep", sweep_of=name, version=sm.__version__,
                       argv=list(argv), created=time.strftime("%Y-%m-%dT%H:%M:%S"),

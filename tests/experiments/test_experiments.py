@@ -121,3 +121,34 @@ def test_solver_limits_reach_every_controller(name, limit, quick_run, cli, tmp_p
     assert _plans(quick_run(name), name) > 0
     capped = cli([name, "--quick", "--set", limit], tmp_path)
     assert _plans(capped, name) == 0
+
+
+@pytest.mark.parametrize("command", [["dynamic"], ["sweep", "dynamic", "--workers", "1"]])
+def test_a_run_stopped_while_its_seeds_are_prepared_resumes(command, cli, same_metrics,
+                                                            tmp_path, monkeypatch,
+                                                            capsys) -> None:
+    """Ctrl-C during the (slow) preparation of the second seed leaves a run, or a sweep,
+    that ``--resume`` completes to the numbers of an uninterrupted run. Preparation used
+    to come before the run was recorded: a sweep stopped then had no metadata to resume
+    from, and Ctrl-C printed no resume hint."""
+    args = [*command, "--quick", "--seeds", "0,1"]
+    reference = cli(args, tmp_path / "reference")
+    prepare, calls = dynamic_exploration.prepare_seed, []
+
+    def interrupted_on_the_second_seed(config, seed):
+        calls.append(seed)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return prepare(config, seed)
+
+    monkeypatch.setattr(dynamic_exploration, "prepare_seed", interrupted_on_the_second_seed)
+    run = cli(args, tmp_path / "stopped", expect=130)
+    assert f"--resume {run}" in capsys.readouterr().err
+    sweep = command[0] == "sweep"
+    child = next(p for p in run.iterdir() if p.is_dir()) if sweep else run
+    assert [p.name for p in (child / "setup").iterdir()] == ["seed0.npz"]
+    resume = ["sweep", "dynamic"] if sweep else ["dynamic"]
+    assert main([*resume, "--resume", str(run), "--quiet"]) == 0
+    assert calls == [0, 1, 1]   # the resume prepared only the missing seed
+    reference_child = next(p for p in reference.iterdir() if p.is_dir()) if sweep else reference
+    same_metrics(reference_child, child)
