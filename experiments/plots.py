@@ -179,22 +179,18 @@ def _controllers(config: dict[str, Any]) -> list[dict[str, Any]]:
     return out
 
 
-def _finished(run: RunDir, config: dict[str, Any]) -> list[dict[str, Any]]:
+def finished_controllers(run: RunDir, config: dict[str, Any]) -> list[dict[str, Any]]:
+    """The controllers of a cart-pole run whose units have finished for every seed, as
+    dicts with ``label``, unit-key ``prefix`` (without seed), ``cautious``, ``T``, ``H``.
+
+    All of them once the run is complete; while a long sweep is still running (or was
+    interrupted), ``python -m experiments plot`` draws these."""
     return [c for c in _controllers(config)
             if all(run.unit_done(f"{c['prefix']}-s{s}") for s in config["seeds"])]
 
 
-def finished_controllers(run: RunDir, config: dict[str, Any]) -> list[tuple[str, str]]:
-    """(label, unit-key prefix) of the controllers of a cart-pole run whose units have
-    finished for every seed.
-
-    All of them once the run is complete; while a long sweep is still running (or was
-    interrupted), ``python -m experiments plot`` draws these."""
-    return [(c["label"], c["prefix"]) for c in _finished(run, config)]
-
-
-def _partial_note(run: RunDir, config: dict[str, Any], done: int | None = None) -> str:
-    done = len(_finished(run, config)) if done is None else done
+def _partial_note(config: dict[str, Any], done: int) -> str:
+    """The title suffix of a run with ``done`` of its controllers finished."""
     total = len(_controllers(config))
     return "" if done == total else f" ({done} of {total} controllers finished)"
 
@@ -213,7 +209,7 @@ def _controller_style(config: dict[str, Any], controller: dict[str, Any]) -> dic
 
 def _cartpole_curves(ax: Any, run: RunDir, config: dict[str, Any], label: str = "",
                      controllers: list[dict[str, Any]] | None = None) -> None:
-    for c in _finished(run, config) if controllers is None else controllers:
+    for c in finished_controllers(run, config) if controllers is None else controllers:
         costs = np.array([run.load_unit(f"{c['prefix']}-s{s}")["cost"]
                           for s in config["seeds"]])
         episodes = np.arange(1, costs.shape[1] + 1)
@@ -226,10 +222,10 @@ def _cartpole_curves(ax: Any, run: RunDir, config: dict[str, Any], label: str = 
 
 def _cartpole_cost(run: RunDir, config: dict[str, Any]) -> tuple[Any, str]:
     fig, ax = plt.subplots(figsize=(8.5, 4.5))
-    controllers = _finished(run, config)
+    controllers = finished_controllers(run, config)
     _cartpole_curves(ax, run, config, controllers=controllers)
     ax.set_title("Cart-pole: cost per episode (mean over seeds)"
-                 + _partial_note(run, config, len(controllers)))
+                 + _partial_note(config, len(controllers)))
     ax.set_yscale("log")   # costs span 200 to above 10,000 between controllers
     plain = FuncFormatter(lambda value, _: f"{value:,.0f}")
     ax.yaxis.set_major_formatter(plain)
@@ -241,7 +237,7 @@ def _cartpole_cost(run: RunDir, config: dict[str, Any]) -> tuple[Any, str]:
 
 def _cartpole_failures(run: RunDir, config: dict[str, Any]) -> tuple[Any, str]:
     names, failed, total = [], [], []
-    controllers = _finished(run, config)
+    controllers = finished_controllers(run, config)
     for c in controllers:
         units = [run.load_unit(f"{c['prefix']}-s{s}") for s in config["seeds"]]
         names.append(c["label"])
@@ -254,7 +250,7 @@ def _cartpole_failures(run: RunDir, config: dict[str, Any]) -> tuple[Any, str]:
     ax.set_ylim(0, max(failed + [1]) * 1.15)
     ax.set_xticks(np.arange(len(names)), names, rotation=45, ha="right", fontsize=7)
     ax.set_ylabel(f"episodes with a failure (of {total[0] if total else 0})")
-    ax.set_title("Cart-pole: safety failures" + _partial_note(run, config, len(controllers)))
+    ax.set_title("Cart-pole: safety failures" + _partial_note(config, len(controllers)))
     return fig, "cartpole_failures"
 
 

@@ -48,12 +48,12 @@ def test_plot_draws_the_finished_controllers_of_an_unfinished_cartpole_run(quick
     unit.unlink()
     run = RunDir(run_path)
     config = run.read_json("config.json")
-    assert [name for name, _ in plots.finished_controllers(run, config)] == [
-        "SafeMPC T=1 H=0"]
+    finished = plots.finished_controllers(run, config)
+    assert [c["label"] for c in finished] == ["SafeMPC T=1 H=0"]
     assert main(["plot", str(run_path)]) == 0
     for name in ("cartpole_cost", "cartpole_failures"):
         assert (run_path / f"{name}.png").stat().st_size > 1000
-    assert plots._partial_note(run, config) == " (1 of 2 controllers finished)"
+    assert plots._partial_note(config, len(finished)) == " (1 of 2 controllers finished)"
 
 
 def test_sweep_runs_the_grid_in_two_workers(tmp_path: Path) -> None:
