@@ -29,7 +29,8 @@ from experiments.results import RunDir, atomic_save_npz, atomic_write_text
 from experiments.setup_cache import SetupCache
 
 __all__ = ["EXPERIMENTS", "Interrupted", "Progress", "experiment", "start_run",
-           "prepare_setups", "load_config", "source_revision", "execute", "finalize"]
+           "prepare_setups", "load_config", "source_revision", "execute", "finalize",
+           "record_invocation", "wall_seconds"]
 
 #: Experiment name -> module implementing it.
 EXPERIMENTS = {"static": "experiments.static_exploration",
@@ -184,7 +185,8 @@ def _init_worker() -> None:
 def execute(runs: Iterable[RunDir], workers: int = 1, quiet: bool = False,
             stop_after: int | None = None) -> None:
     """Prepare the missing setups of ``runs``, run every unfinished unit, then
-    :func:`finalize` each run.
+    :func:`finalize` each run. Each call, finished or stopped, is recorded in every run's
+    ``meta.json`` (:func:`record_invocation`).
 
     Parameters
     ----------
@@ -199,6 +201,20 @@ def execute(runs: Iterable[RunDir], workers: int = 1, quiet: bool = False,
         See :class:`Progress` (in-process only).
     """
     runs = list(runs)
+    started, clock, outcome = time.strftime("%Y-%m-%dT%H:%M:%S"), time.perf_counter(), "stopped"
+    try:
+        _run_units(runs, workers, quiet, stop_after)
+        outcome = "complete"
+    finally:  # also when stopped: a run resumed across sessions adds up its wall time
+        seconds = time.perf_counter() - clock
+        for run in runs:
+            record_invocation(run, started, seconds, outcome)
+    for run in runs:
+        finalize(run)
+
+
+def _run_units(runs: list[RunDir], workers: int, quiet: bool, stop_after: int | None
+               ) -> None:
     setups = SetupCache()  # a sweep over, e.g., beta prepares each seed's setup once
     for run in runs:
         prepare_setups(run, setups)
@@ -207,21 +223,43 @@ def execute(runs: Iterable[RunDir], workers: int = 1, quiet: bool = False,
         progress = Progress(quiet=quiet, stop_after=stop_after)
         for run, unit in jobs:
             _run_one(str(run.path), unit, progress=progress)
-    else:
-        if stop_after is not None:
-            raise ValueError("stop_after needs workers=1")
-        context = multiprocessing.get_context("spawn")
-        # A multiprocessing pool, not concurrent.futures: leaving the ``with`` block on an
-        # exception (Ctrl-C, a failed unit) terminates the workers at once, where an
-        # executor waits for every queued unit (measured: a sweep hung on Ctrl-C).
-        with context.Pool(workers, initializer=_init_worker) as pool, \
-                tqdm(total=len(jobs), desc="units", disable=quiet) as bar:
-            for key in pool.imap_unordered(_run_job, [(str(run.path), unit)
-                                                      for run, unit in jobs]):
-                bar.set_postfix_str(key, refresh=False)
-                bar.update(1)
-    for run in runs:
-        finalize(run)
+        return
+    if stop_after is not None:
+        raise ValueError("stop_after needs workers=1")
+    context = multiprocessing.get_context("spawn")
+    # A multiprocessing pool, not concurrent.futures: leaving the ``with`` block on an
+    # exception (Ctrl-C, a failed unit) terminates the workers at once, where an executor
+    # waits for every queued unit (measured: a sweep hung on Ctrl-C).
+    with context.Pool(workers, initializer=_init_worker) as pool, \
+            tqdm(total=len(jobs), desc="units", disable=quiet) as bar:
+        for key in pool.imap_unordered(_run_job, [(str(run.path), unit)
+                                                  for run, unit in jobs]):
+            bar.set_postfix_str(key, refresh=False)
+            bar.update(1)
+
+
+def record_invocation(run: RunDir, started: str, seconds: float, outcome: str) -> None:
+    """Append one invocation (a start or a ``--resume``) to ``meta.json["invocations"]``.
+
+    Parameters
+    ----------
+    run : RunDir
+    started : str
+        Local start time, ``YYYY-mm-ddTHH:MM:SS``.
+    seconds : float
+        Its wall time until its units were done or it was stopped (the units of a sweep's
+        children run in one pool, so each child records the sweep's wall time).
+    outcome : {"complete", "stopped"}
+    """
+    invocations = run.meta.get("invocations", [])
+    invocations.append({"started": started, "wall_seconds": round(seconds, 1),
+                        "outcome": outcome})
+    run.update_meta(invocations=invocations)
+
+
+def wall_seconds(meta: dict[str, Any]) -> float:
+    """The wall time of all recorded invocations of a run (0 when none was recorded)."""
+    return float(sum(i["wall_seconds"] for i in meta.get("invocations", [])))
 
 
 def finalize(run: RunDir) -> dict[str, Any]:
@@ -230,7 +268,7 @@ def finalize(run: RunDir) -> dict[str, Any]:
     metrics, summary = module.collect(config, run)
     atomic_save_npz(run.file("metrics.npz"), metrics)
     summary = {"experiment": run.meta["experiment"], "version": sm.__version__,
-               "run": run.path.name, **summary}
+               "run": run.path.name, "wall_seconds": wall_seconds(run.meta), **summary}
     run.write_json("summary.json", summary)
     figures = plots.plot_run(run)
     run.update_meta(status="complete", finished=time.strftime("%Y-%m-%dT%H:%M:%S"),

@@ -11,7 +11,7 @@ from __future__ import annotations
 from typing import Any
 
 from experiments.results import RunDir, load_npz
-from experiments.runner import load_config
+from experiments.runner import load_config, wall_seconds
 from experiments.sweep import format_table
 
 __all__ = ["run_progress", "describe_status"]
@@ -52,6 +52,10 @@ def describe_status(run: RunDir) -> str:
     lines = [f"{run.path.name} ({run.meta['experiment']}, {run.meta.get('status', '?')}): "
              f"{len(finished)} of {n} units finished, {len(progress['in_progress'])} in "
              f"progress, {len(progress['pending'])} pending"]
+    invocations = run.meta.get("invocations", [])
+    if invocations:
+        lines.append(f"  wall time {_duration(wall_seconds(run.meta))} over "
+                     f"{len(invocations)} invocation{'s' if len(invocations) > 1 else ''}")
     for unit, completed in progress["in_progress"]:
         lines.append(f"  in progress: {unit['key']} ({completed} of {total} "
                      f"{module.ITERATIONS_FIELD})")
@@ -62,3 +66,12 @@ def describe_status(run: RunDir) -> str:
     elif loaded:
         lines += ["", format_table([module.summary_row(config, u, m) for u, m in loaded])]
     return "\n".join(lines)
+
+
+def _duration(seconds: float) -> str:
+    """``'2 h 05 min'``, ``'4 min 10 s'`` or ``'12.3 s'``."""
+    if seconds >= 3600:
+        return f"{int(seconds // 3600)} h {int(seconds % 3600 // 60):02d} min"
+    if seconds >= 60:
+        return f"{int(seconds // 60)} min {int(seconds % 60):02d} s"
+    return f"{seconds:.1f} s"

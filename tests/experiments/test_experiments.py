@@ -96,6 +96,11 @@ def test_resume_gives_the_uninterrupted_numbers(name, stop_after, quick_run, cli
     assert not (run / "metrics.npz").exists()
     assert main([name, "--resume", str(run), "--quiet"]) == 0
     same_metrics(quick_run(name), run)
+    invocations = json.loads((run / "meta.json").read_text())["invocations"]
+    assert [i["outcome"] for i in invocations] == ["stopped", "complete"]
+    assert all(i["wall_seconds"] > 0 for i in invocations)
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["wall_seconds"] == pytest.approx(sum(i["wall_seconds"] for i in invocations))
 
 
 def test_static_checkpoint_is_per_iteration(cli, tmp_path) -> None:

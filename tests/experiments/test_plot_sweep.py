@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from experiments import cartpole_episodes, plots, static_exploration
+from experiments import cartpole_episodes, plots, static_exploration, status
 from experiments.cli import main
 from experiments.config import resolve
 from experiments.results import RunDir
@@ -137,7 +137,9 @@ def test_status_of_an_unfinished_and_of_a_finished_run(quick_run, cli, tmp_path,
         ("safempc-T1-H0-s0", 1)]
     capsys.readouterr()
     assert main(["status", str(run)]) == 0
-    assert "0 of 2 units finished, 1 in progress" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "0 of 2 units finished, 1 in progress" in out
+    assert "over 1 invocation\n" in out
 
     done = quick_run("cartpole")
     summary = json.loads((done / "summary.json").read_text())
@@ -155,3 +157,9 @@ def test_status_of_an_unfinished_and_of_a_finished_run(quick_run, cli, tmp_path,
     assert main(["status", str(done)]) == 0
     out = capsys.readouterr().out
     assert "2 of 2 units finished" in out and "per controller" in out
+
+
+@pytest.mark.parametrize("seconds, text", [(12.34, "12.3 s"), (250.0, "4 min 10 s"),
+                                           (7530.0, "2 h 05 min"), (3600.0, "1 h 00 min")])
+def test_durations_read_as_a_person_writes_them(seconds: float, text: str) -> None:
+    assert status._duration(seconds) == text
