@@ -125,7 +125,11 @@ def check_symmetric_psd(matrix: NDArray[np.float64], name: str, *, definite: boo
     Returns
     -------
     ndarray, shape (n, n)
-        The exactly symmetrised matrix ``(M + M^T) / 2``.
+        The exactly symmetrised matrix ``S = (M + M^T) / 2``; if round-off left ``S`` an
+        eigenvalue in ``[-rtol * scale, 0)``, its positive part ``V max(w, 0) V^T`` instead
+        (``S = V diag(w) V^T``), which is PSD and ``>= S`` in the Loewner order. An ellipsoid shape, a noise shape or
+        a metric is thereby never used with a negative direction, which would make an
+        outer bound (a largest-eigenvalue bound, a Minkowski sum) smaller than it must be.
     """
     if matrix.ndim != 2 or matrix.shape[0] != matrix.shape[1]:
         raise DimensionError(f"{name} must be a square matrix, got shape {matrix.shape}")
@@ -133,13 +137,16 @@ def check_symmetric_psd(matrix: NDArray[np.float64], name: str, *, definite: boo
     if not np.allclose(matrix, matrix.T, rtol=0.0, atol=rtol * scale):
         raise ParameterError(f"{name} must be symmetric")
     symmetric = 0.5 * (matrix + matrix.T)
-    eigenvalues = np.linalg.eigvalsh(symmetric) if symmetric.size else np.zeros(0)
+    if not symmetric.size:
+        return symmetric
+    values, vectors = np.linalg.eigh(symmetric)
     floor = 0.0 if definite else -rtol * scale
-    if eigenvalues.size and (eigenvalues.min() <= floor if definite
-                             else eigenvalues.min() < floor):
+    if values.min() <= floor if definite else values.min() < floor:
         kind = "positive definite" if definite else "positive semi-definite"
         raise ParameterError(
-            f"{name} must be {kind}, smallest eigenvalue is {eigenvalues.min():.3g}")
+            f"{name} must be {kind}, smallest eigenvalue is {values.min():.3g}")
+    if values.min() < 0.0:
+        return (vectors * np.maximum(values, 0.0)) @ vectors.T
     return symmetric
 
 

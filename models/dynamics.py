@@ -15,7 +15,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from models._validation import as_array, as_matrix, as_vector, check_nonnegative
-from models.exceptions import DimensionError
+from models.exceptions import DimensionError, ParameterError
 
 __all__ = ["PriorModel", "LinearModel", "NonlinearModel", "Symbolic"]
 
@@ -27,6 +27,14 @@ class PriorModel(ABC):
 
     Subclasses implement :meth:`symbolic`; numeric evaluation and Jacobians follow from it
     unless a subclass provides faster closed forms.
+
+    Parameters
+    ----------
+    n_x, n_u : int
+        State and input dimensions.
+    gradient_lipschitz : array_like, shape (n_x,), optional
+        See :attr:`gradient_lipschitz`. May be omitted only for an ``h`` that is affine in
+        ``(x, u)`` (then it is 0); otherwise :class:`ParameterError` is raised.
     """
 
     def __init__(self, n_x: int, n_u: int, gradient_lipschitz: ArrayLike | None = None):
@@ -34,7 +42,16 @@ class PriorModel(ABC):
             raise DimensionError(f"n_x and n_u must be >= 1, got {n_x}, {n_u}")
         self._n_x = int(n_x)
         self._n_u = int(n_u)
+        x = ca.SX.sym("x", self._n_x)
+        u = ca.SX.sym("u", self._n_u)
+        out = self.symbolic(x, u)
         if gradient_lipschitz is None:
+            xu = ca.vertcat(x, u)
+            if ca.depends_on(ca.jacobian(out, xu), xu):
+                raise ParameterError(
+                    f"{type(self).__name__} is not affine in (x, u), so it needs "
+                    "gradient_lipschitz: the curvature of h enters the safety tube, and 0 "
+                    "(the default, right for an affine h only) would be unsafe")
             lipschitz = np.zeros(self._n_x)
         else:
             lipschitz = as_vector(gradient_lipschitz, "gradient_lipschitz", self._n_x)
@@ -42,9 +59,6 @@ class PriorModel(ABC):
                 check_nonnegative(value, "gradient_lipschitz")
         lipschitz.setflags(write=False)
         self._gradient_lipschitz = lipschitz
-        x = ca.SX.sym("x", self._n_x)
-        u = ca.SX.sym("u", self._n_u)
-        out = self.symbolic(x, u)
         self._function = ca.Function("h", [x, u], [out, ca.jacobian(out, x),
                                                    ca.jacobian(out, u)],
                                      ["x", "u"], ["x_next", "A", "B"])

@@ -53,15 +53,6 @@ class ResidualModel(Protocol):
         """The current numeric value of ``theta``, shape (n_parameters,)."""
 
 
-def _psd_part(matrix: NDArray[np.float64]) -> NDArray[np.float64]:
-    """``matrix`` if its eigenvalues are all >= 0, else ``V max(w, 0) V^T`` (>= matrix)."""
-    symmetric = 0.5 * (matrix + matrix.T)
-    values, vectors = np.linalg.eigh(symmetric)
-    if values.min() >= 0.0:
-        return matrix
-    return (vectors * np.maximum(values, 0.0)) @ vectors.T
-
-
 @dataclass(frozen=True)
 class LipschitzConstants:
     """Lipschitz constants of a residual model, per output, over its operating region.
@@ -111,7 +102,7 @@ class LipschitzConstants:
             if metric.shape[1] != metric.shape[2]:
                 raise DimensionError(f"metric must have shape (n_outputs, n, n), got "
                                      f"{metric.shape}")
-            metric = np.array([_psd_part(check_symmetric_psd(m, f"metric[{j}]"))
+            metric = np.array([check_symmetric_psd(m, f"metric[{j}]")
                                for j, m in enumerate(metric)]).reshape(metric.shape)
             metric.setflags(write=False)
         std.setflags(write=False)

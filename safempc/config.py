@@ -115,6 +115,8 @@ class SafeMPCConfig:
         Safety horizon T >= 1.
     safe_set : Polytope
         Terminal safe set X_safe (5.9), where the backup controller is known to be safe.
+        It must lie in ``state_constraints``, which :class:`safempc.SafeMPC` checks: the
+        last tube ellipsoid R_T is kept in X_safe only, so X_safe is what keeps it in X.
     input_constraints : Polytope
         Input set U; build a box with ``Polytope.from_box``.
     lipschitz : LipschitzConstants

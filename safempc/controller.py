@@ -18,6 +18,7 @@ from safempc.exceptions import PlanningError
 from safempc.nlp import SafeMPCProblem
 from safempc.plan import InputSource, Plan, StepInfo
 from safempc.predictor import EllipsoidalPredictor
+from safempc.safe_set import check_safe_set_inside
 from solvers import IpoptSolver, NLPProblem, NLPSolver, SolveResult
 
 __all__ = ["SafeMPC", "BackupController", "SolverFactory"]
@@ -52,6 +53,13 @@ class SafeMPC:
     solver : callable, optional
         ``solver(problem) -> NLPSolver``; default Ipopt with ``config.solver``.
 
+    Raises
+    ------
+    ParameterError
+        ``config.safe_set`` does not lie in ``config.state_constraints`` (5.9).
+    DimensionError
+        The prior or the model does not fit the configuration.
+
     Attributes
     ----------
     plan : Plan or None
@@ -73,6 +81,8 @@ class SafeMPC:
         if model.n_inputs != n_x + n_u or model.n_outputs != n_x:
             raise DimensionError(f"model maps {model.n_inputs} -> {model.n_outputs}, needs "
                                  f"{n_x + n_u} -> {n_x}")
+        if self.uses_terminal_set and config.state_constraints is not None:
+            check_safe_set_inside(config.safe_set, config.state_constraints)
         self.config = config
         self.prior = prior
         self.model = model

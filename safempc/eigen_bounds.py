@@ -40,8 +40,15 @@ under-estimate, breaks the safety guarantee, and is deliberately not offered.
 Numerics: ``tr(M^k)`` is computed from ``N = M / s`` with ``s = tr(M) + tiny`` (so the
 eigenvalues of ``N`` lie in ``[0, 1]`` and no power overflows or underflows), as
 ``s * (tr(N^k) + delta^k)^(1/k)``; both ``tiny`` and ``delta`` only increase the bound and
-keep it smooth at ``M = 0``, and a relative factor ``1 + 1e-12`` covers rounding, so the
-bound holds in floating point too. All functions accept NumPy arrays and CasADi SX/MX/DM alike.
+keep it smooth at ``M = 0``, and a relative factor ``1 + 1e-12`` covers rounding. That
+factor covers it where ``M`` is not far from normal (checked against 60-digit arithmetic
+on random shapes with gains up to 1e2: every bound held, the tightest by 2e-13). The
+powers of ``N`` are formed from the non-symmetric ``M = Q S``, whose rounding error is
+relative to ``||N||_F^2``, not to the eigenvalues: for a strongly non-normal ``M`` (a thin
+``Q`` under gains near 1e4) ``schatten8`` came out up to 5e-12 *below* ``lambda_max``.
+That is orders of magnitude below the NLP's margin back-off (``margin_tolerance``, 1e-6),
+but the factor alone does not cover it; bounding the symmetric ``L^T Q L`` with
+``S = L L^T`` instead would. All functions accept NumPy arrays and CasADi SX/MX/DM alike.
 """
 
 from __future__ import annotations

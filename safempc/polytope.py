@@ -182,17 +182,41 @@ class Polytope:
             points = points[order]
         return points
 
+    def support(self, directions: ArrayLike) -> NDArray[np.float64]:
+        """The support function ``max {d^T x : x in P}`` per direction (one LP each).
+
+        Parameters
+        ----------
+        directions : array_like, shape (m, n)
+
+        Returns
+        -------
+        ndarray, shape (m,)
+            ``inf`` where the polytope is unbounded along the direction.
+        """
+        D = as_matrix(directions, "directions", None, self.dim)
+        out = np.empty(D.shape[0])
+        for i, direction in enumerate(D):
+            result = linprog(-direction, A_ub=self.H, b_ub=self.h,
+                             bounds=[(None, None)] * self.dim, method="highs")
+            if result.status not in (0, 3):
+                raise ParameterError(f"support LP failed: {result.message}")
+            out[i] = np.inf if result.status == 3 else -result.fun
+        return out
+
+    def excess_over(self, outer: "Polytope") -> NDArray[np.float64]:
+        """How far this polytope reaches past each half-space of ``outer``: ``max_{x in P}
+        H_i x - h_i`` per row ``i`` of ``outer``, shape (outer.n_rows,); all ``<= 0`` iff
+        ``P`` lies in ``outer`` (rows are unit length, so these are distances)."""
+        if outer.dim != self.dim:
+            raise DimensionError(f"outer has dimension {outer.dim}, this polytope {self.dim}")
+        return self.support(outer.H) - outer.h
+
     def bounding_box(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """The smallest box ``(lower, upper)`` containing the polytope, shapes (n,) each;
         infinite entries where the polytope is unbounded in that direction."""
-        lower = np.empty(self.dim)
-        upper = np.empty(self.dim)
-        for i, direction in enumerate(np.eye(self.dim)):
-            for sign, out in ((1.0, upper), (-1.0, lower)):
-                result = linprog(-sign * direction, A_ub=self.H, b_ub=self.h,
-                                 bounds=[(None, None)] * self.dim, method="highs")
-                out[i] = sign * np.inf if result.status == 3 else sign * -result.fun
-        return lower, upper
+        eye = np.eye(self.dim)
+        return -self.support(-eye), self.support(eye)
 
     def sample(self, n_samples: int, rng: np.random.Generator) -> NDArray[np.float64]:
         """Uniform samples by rejection from the bounding box, shape (n_samples, n)."""

@@ -20,9 +20,29 @@ from models.plant import Plant
 from safempc.backup import LQRBackup
 from safempc.polytope import Polytope
 
-__all__ = ["SafeSetReport", "verify_safe_set", "largest_verified_scale"]
+__all__ = ["SafeSetReport", "verify_safe_set", "largest_verified_scale",
+           "check_safe_set_inside"]
 
 Array = NDArray[np.float64]
+
+#: Tolerance of :func:`check_safe_set_inside`: the accuracy of the LP solver.
+CONTAINMENT_TOL = 1e-9
+
+
+def check_safe_set_inside(safe_set: Polytope, state_constraints: Polytope) -> None:
+    """Raise :class:`ParameterError` unless ``X_safe`` lies in ``X`` (Assumption 8, (5.9)).
+
+    Exact up to :data:`CONTAINMENT_TOL` (relative to the row's offset): one LP per row of
+    ``X`` (:meth:`Polytope.excess_over`).
+    """
+    excess = safe_set.excess_over(state_constraints)
+    worst = int(np.argmax(excess))
+    if excess[worst] > CONTAINMENT_TOL * max(1.0, abs(float(state_constraints.h[worst]))):
+        raise ParameterError(
+            f"safe_set must lie in state_constraints (5.9): it reaches {excess[worst]:.3g} "
+            f"past row {worst} of the state constraints "
+            f"({np.round(state_constraints.H[worst], 6).tolist()} x <= "
+            f"{state_constraints.h[worst]:.6g})")
 
 
 @dataclass(frozen=True, eq=False)

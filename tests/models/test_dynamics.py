@@ -160,3 +160,27 @@ def test_nonlinear_model_bad_construction() -> None:
         NonlinearModel(_pendulum_euler, 2, 1, gradient_lipschitz=[1.0, 0.0, 0.0])
     with pytest.raises(DimensionError, match="n_x"):
         NonlinearModel(_pendulum_euler, 0, 1, gradient_lipschitz=[])
+
+
+def test_a_nonlinear_subclass_without_gradient_lipschitz_is_refused() -> None:
+    """The curvature of h enters the safety tube; a user subclass of PriorModel that
+    forgets it used to get 0 silently. Only an affine h may leave it out."""
+    from models.dynamics import PriorModel
+
+    class Pendulum(PriorModel):
+        def __init__(self) -> None:
+            super().__init__(2, 1)
+
+        def symbolic(self, x, u):
+            return ca.vertcat(x[0] + 0.1 * x[1], x[1] + 0.1 * ca.sin(x[0]) + 0.1 * u)
+
+    class Shifted(PriorModel):
+        def __init__(self) -> None:
+            super().__init__(2, 1)
+
+        def symbolic(self, x, u):
+            return ca.vertcat(x[0] + 0.1 * x[1] + 1.0, 2.0 * x[1] - u)
+
+    with pytest.raises(ParameterError, match="Pendulum is not affine.*gradient_lipschitz"):
+        Pendulum()
+    np.testing.assert_array_equal(Shifted().gradient_lipschitz, [0.0, 0.0])

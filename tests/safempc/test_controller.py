@@ -204,6 +204,26 @@ def test_config_validation() -> None:
         _config(2, feedback_gains=np.ones((2, 2)))
 
 
+def test_a_safe_set_that_leaves_the_state_constraints_is_refused() -> None:
+    """X_safe within X is Assumption 8 (5.9): the last tube ellipsoid is kept in X_safe
+    only, so a safe set that pokes out of X would let it leave X unseen. Cautious MPC has
+    no terminal set and takes such a configuration."""
+    def build(kind, box, state):
+        return kind(_config(2, box=box, state_constraints=state), LinearModel(A, B),
+                    ConstantResidual(2, 1), _Backup())
+
+    wall = sm.Polytope(np.array([[1.0, 0.0]]), np.array([1.0]), bounded=False)  # x1 <= 1
+    build(SafeMPC, 1.0, wall)                                  # X_safe touches the wall
+    with pytest.raises(sm.ParameterError, match=r"reaches 0\.5 past row 0"):
+        build(SafeMPC, 1.5, wall)
+    build(sm.CautiousMPC, 1.5, wall)
+    diagonal = sm.Polytope(np.array([[1.0, 1.0]]), np.array([1.0]), bounded=False)
+    # The box [-0.6, 0.6]^2 lies in x1 <= 1 and x2 <= 1 but not in x1 + x2 <= 1: the
+    # corner (0.6, 0.6) is (1.2 - 1) / sqrt(2) past it.
+    with pytest.raises(sm.ParameterError, match=r"reaches 0\.141"):
+        build(SafeMPC, 0.6, diagonal)
+
+
 def test_a_solver_that_raises_is_a_fallback_not_a_crash() -> None:
     def raising(problem):
         class Solver:

@@ -182,3 +182,30 @@ def test_query_shapes_are_checked() -> None:
         box.ellipsoid_margins(np.zeros(3), np.eye(2))
     with pytest.raises(ParameterError, match="shape"):
         box.ellipsoid_margins(np.zeros(2), -np.eye(2))
+
+
+def test_support_and_bounding_box_of_a_triangle() -> None:
+    triangle = Polytope.from_vertices([[0.0, 0.0], [2.0, 0.0], [0.0, 1.0]])
+    np.testing.assert_allclose(triangle.support([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0],
+                                                 [-1.0, -1.0]]), [2.0, 1.0, 2.0, 0.0],
+                               atol=1e-12)
+    lower, upper = triangle.bounding_box()
+    np.testing.assert_allclose(lower, [0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(upper, [2.0, 1.0], atol=1e-12)
+    half_plane = Polytope(np.array([[1.0, 0.0]]), np.array([1.0]), bounded=False)
+    assert half_plane.support([[1.0, 0.0]])[0] == pytest.approx(1.0)
+    assert half_plane.support([[0.0, 1.0]])[0] == np.inf
+
+
+def test_excess_over_is_the_distance_past_each_outer_row() -> None:
+    box = Polytope.from_box([-1.0, -1.0], [1.0, 1.0])
+    inner = Polytope.from_box([-0.5, -0.5], [0.5, 0.5])
+    assert np.all(inner.excess_over(box) == pytest.approx(-0.5))
+    shifted = Polytope.from_box([0.5, -0.5], [1.25, 0.5])
+    excess = shifted.excess_over(box)
+    assert excess.max() == pytest.approx(0.25)
+    # The sampled points of the shifted box that leave the outer box go no further.
+    points = shifted.sample(2000, np.random.default_rng(0))
+    assert np.max(box.margins(points) * -1.0) <= 0.25 + 1e-12
+    with pytest.raises(DimensionError):
+        inner.excess_over(Polytope.from_box([-1.0], [1.0]))

@@ -278,3 +278,25 @@ def test_bad_input_raises_typed_errors() -> None:
     with pytest.raises(DimensionError, match="u"):
         predictor.one_step_from_point(ca.MX.sym("x", 2), ca.MX.sym("u", 2),
                                       ca.MX.sym("t", 2))
+
+
+def test_a_shape_with_a_rounding_negative_eigenvalue_is_used_by_its_psd_part() -> None:
+    """A noise shape or tube shape that passes the PSD check with an eigenvalue just below
+    0 must not enter a bound with that negative direction (with diag(1e-6, -5e-10) the
+    trace bound of the largest eigenvalue came out at 9.995e-7, below the true 1e-6): it
+    is used by its PSD part, which is >= it, and gives the tube of the clean shape."""
+    rng = np.random.default_rng(6)
+    system = linear_system(2, 1, rng)
+    r = system.residual
+    rotation = np.array([[np.cos(0.3), -np.sin(0.3)], [np.sin(0.3), np.cos(0.3)]])
+    W = rotation @ np.diag([1e-6, -5e-10]) @ rotation.T
+    clean_W = rotation @ np.diag([1e-6, 0.0]) @ rotation.T
+    used = EllipsoidalPredictor(system.prior, r, r.lipschitz(), 2.0, noise_shape=W).noise_shape
+    rounding = 1e-15 * 1e-6          # what V max(w, 0) V^T itself leaves, relative 1e-15
+    assert np.linalg.eigvalsh(used).min() >= -rounding         # was -5e-10
+    assert np.linalg.eigvalsh(used - W).min() >= -rounding     # used >= W (Loewner)
+    np.testing.assert_allclose(used, clean_W, atol=1e-20)
+    predictor = EllipsoidalPredictor(system.prior, r, r.lipschitz(), 2.0)
+    K, k, p = np.zeros((1, 2)), np.zeros(1), np.zeros(2)
+    np.testing.assert_allclose(predictor.propagate(p, W, K, k)[1],
+                               predictor.propagate(p, clean_W, K, k)[1], rtol=1e-9, atol=1e-20)
