@@ -202,6 +202,8 @@ def execute(runs: Iterable[RunDir], workers: int = 1, quiet: bool = False,
     """
     runs = list(runs)
     started, clock, outcome = time.strftime("%Y-%m-%dT%H:%M:%S"), time.perf_counter(), "stopped"
+    for run in runs:
+        run.update_meta(status="running")
     try:
         _run_units(runs, workers, quiet, stop_after)
         outcome = "complete"
@@ -254,7 +256,8 @@ def record_invocation(run: RunDir, started: str, seconds: float, outcome: str) -
     invocations = run.meta.get("invocations", [])
     invocations.append({"started": started, "wall_seconds": round(seconds, 1),
                         "outcome": outcome})
-    run.update_meta(invocations=invocations)
+    status = {"stopped": {"status": "stopped"}}.get(outcome, {})  # finalize sets complete
+    run.update_meta(invocations=invocations, **status)
 
 
 def wall_seconds(meta: dict[str, Any]) -> float:

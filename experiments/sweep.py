@@ -61,7 +61,12 @@ def start_sweep(name: str, config: Any, grid: Sequence[tuple[str, str]], out: st
 def run_sweep(sweep: RunDir, workers: int = 2, quiet: bool = False) -> list[dict[str, Any]]:
     """Run (or resume) every child, then write and return the table."""
     children = [RunDir(sweep.file(name)) for name in sweep.meta["children"]]
-    execute(children, workers=workers, quiet=quiet)
+    sweep.update_meta(status="running")
+    try:
+        execute(children, workers=workers, quiet=quiet)
+    except BaseException:  # Ctrl-C, SIGTERM or a failed unit: resumable
+        sweep.update_meta(status="stopped")
+        raise
     rows = collect_table(sweep)
     sweep.write_json("table.json", rows)
     atomic_write_text(sweep.file("table.csv"), _csv(rows))

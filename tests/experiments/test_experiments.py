@@ -94,6 +94,7 @@ def test_resume_gives_the_uninterrupted_numbers(name, stop_after, quick_run, cli
     run = cli([name, "--quick", "--stop-after", str(stop_after)], tmp_path,
               expect=EXIT_INTERRUPTED)
     assert not (run / "metrics.npz").exists()
+    assert json.loads((run / "meta.json").read_text())["status"] == "stopped"
     assert main([name, "--resume", str(run), "--quiet"]) == 0
     same_metrics(quick_run(name), run)
     invocations = json.loads((run / "meta.json").read_text())["invocations"]

@@ -111,7 +111,9 @@ def test_a_signal_stops_a_parallel_sweep_at_once_and_it_resumes(
     # The workers were stopped, not left to finish the queue (that would complete all 4).
     assert len(list(sweep.glob("*/units/*.npz"))) < 4
     assert f"--resume {sweep}" in err
-    assert json.loads((sweep / "meta.json").read_text())["status"] != "complete"
+    assert json.loads((sweep / "meta.json").read_text())["status"] == "stopped"
+    assert {json.loads(child.read_text())["status"]
+            for child in sweep.glob("*/meta.json")} == {"stopped"}
     assert main(["sweep", "cartpole", "--resume", str(sweep), "--quiet"]) == 0
     assert json.loads((sweep / "meta.json").read_text())["status"] == "complete"
     rows = json.loads((sweep / "table.json").read_text())
