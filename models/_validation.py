@@ -127,9 +127,10 @@ def check_symmetric_psd(matrix: NDArray[np.float64], name: str, *, definite: boo
     ndarray, shape (n, n)
         The exactly symmetrised matrix ``S = (M + M^T) / 2``; if round-off left ``S`` an
         eigenvalue in ``[-rtol * scale, 0)``, its positive part ``V max(w, 0) V^T`` instead
-        (``S = V diag(w) V^T``), which is PSD and ``>= S`` in the Loewner order. An ellipsoid shape, a noise shape or
-        a metric is thereby never used with a negative direction, which would make an
-        outer bound (a largest-eigenvalue bound, a Minkowski sum) smaller than it must be.
+        (``S = V diag(w) V^T``), which is PSD and ``>= S`` in the Loewner order. An
+        ellipsoid shape, a noise shape or a metric is thereby never used with a negative
+        direction, which would make an outer bound (a largest-eigenvalue bound, a
+        Minkowski sum) smaller than it must be.
     """
     if matrix.ndim != 2 or matrix.shape[0] != matrix.shape[1]:
         raise DimensionError(f"{name} must be a square matrix, got shape {matrix.shape}")

@@ -254,9 +254,6 @@ class Polytope:
         return np.asarray(result.x[:n])
 
     def _check_bounded(self) -> None:
-        for direction in np.vstack([np.eye(self.dim), -np.eye(self.dim)]):
-            result = linprog(-direction, A_ub=self.H, b_ub=self.h,
-                             bounds=[(None, None)] * self.dim, method="highs")
-            if result.status == 3:
-                raise ParameterError("polytope H x <= h is unbounded; pass bounded=False "
+        if np.any(np.isinf(self.support(np.vstack([np.eye(self.dim), -np.eye(self.dim)])))):
+            raise ParameterError("polytope H x <= h is unbounded; pass bounded=False "
                                      "for a constraint set that is meant to be unbounded")
