@@ -256,4 +256,4 @@ class Polytope:
     def _check_bounded(self) -> None:
         if np.any(np.isinf(self.support(np.vstack([np.eye(self.dim), -np.eye(self.dim)])))):
             raise ParameterError("polytope H x <= h is unbounded; pass bounded=False "
-                                     "for a constraint set that is meant to be unbounded")
+                                 "for a constraint set that is meant to be unbounded")
