@@ -168,3 +168,30 @@ def test_identity_metric_equals_the_euclidean_bound() -> None:
             float(lambda_max_upper_bound(Q, K, name)), rel=1e-12)
         assert float(lambda_max_upper_bound(Q, None, name, metric=np.eye(3))) == \
             pytest.approx(float(lambda_max_upper_bound(Q, None, name)), rel=1e-12)
+
+
+def _lambda_max_60_digits(Q: np.ndarray, K: np.ndarray) -> "mpmath.mpf":
+    """lambda_max(Q (I + K^T K)) of the exact float64 inputs, in 60-digit arithmetic."""
+    import mpmath
+
+    with mpmath.workdps(60):
+        Qm, Km = mpmath.matrix(Q.tolist()), mpmath.matrix(K.tolist())
+        M = Qm * (mpmath.eye(Q.shape[0]) + Km.T * Km)
+        return max(mpmath.re(value) for value in mpmath.eig(M, left=False, right=False))
+
+
+@pytest.mark.parametrize("n,m", [(2, 1), (4, 1), (4, 2)])
+def test_bounds_hold_without_slack_against_60_digit_eigenvalues(n: int, m: int) -> None:
+    """The float64 bounds are >= the true lambda_max with no tolerance at all, on thin
+    (rank 1) and generic Q with gains up to 1e2: the rounding factor covers the rounding.
+    (The float64 reference of the tests above needs a 1e-12 slack of its own.)"""
+    import mpmath
+
+    rng = np.random.default_rng(60 + n * 10 + m)
+    f = _bound_functions(n, m)
+    for _ in range(40):
+        Q, K = _random_pair(n, m, rng)
+        K = K * 10.0 ** rng.uniform(0, 1)  # gains up to ~1e2
+        truth = _lambda_max_60_digits(Q, K)
+        for name, value in zip(ORDER, np.asarray(f(Q, K)).ravel()):
+            assert mpmath.mpf(float(value)) >= truth, (name, value, truth)
