@@ -312,7 +312,25 @@ class SafeMPC:
 
 def default_gain(prior: PriorModel, backup: BackupController) -> NDArray[np.float64]:
     """The LQR gain ``K`` (``u = K x``) of the prior linearised at the origin, with the
-    backup's weights ``Q`` and ``R``, shape (n_u, n_x)."""
+    backup's weights ``Q`` and ``R``.
+
+    Parameters
+    ----------
+    prior : PriorModel
+        Linearised at ``x = 0, u = 0``.
+    backup : BackupController
+        Must have the LQR weights ``Q``, shape (n_x, n_x), and ``R``, shape (n_u, n_u),
+        as :class:`LQRBackup` has.
+
+    Returns
+    -------
+    ndarray, shape (n_u, n_x)
+
+    Raises
+    ------
+    ParameterError
+        The backup has no ``Q`` and ``R``.
+    """
     Q = getattr(backup, "Q", None)
     R = getattr(backup, "R", None)
     if Q is None or R is None:
