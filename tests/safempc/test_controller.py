@@ -322,3 +322,14 @@ def test_warm_start_is_shifted_once_per_step_since_the_last_plan() -> None:
         assert controller.info.source is InputSource.SHIFTED
         w = problem.shift(w, tail)
         np.testing.assert_allclose(guesses[age], w, atol=1e-12)
+
+
+def test_default_gain_is_the_discrete_lqr_gain_of_the_prior() -> None:
+    """Known answer: -(R + B^T P B)^-1 B^T P A with P from scipy's Riccati solver."""
+    np.testing.assert_allclose(sm.default_gain(LinearModel(A, B), _Backup()),
+                               _Backup().gain, rtol=1e-9, atol=1e-12)
+
+
+def test_default_gain_needs_the_backup_weights() -> None:
+    with pytest.raises(sm.ParameterError, match="no Q and R"):
+        sm.default_gain(LinearModel(A, B), lambda x: np.zeros(1))
