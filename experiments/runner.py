@@ -203,7 +203,7 @@ def execute(runs: Iterable[RunDir], workers: int = 1, quiet: bool = False,
     runs = list(runs)
     started, clock, outcome = time.strftime("%Y-%m-%dT%H:%M:%S"), time.perf_counter(), "stopped"
     for run in runs:
-        run.update_meta(status="running")
+        run.update_meta(status="running", running_since=started)
     try:
         _run_units(runs, workers, quiet, stop_after)
         outcome = "complete"
@@ -241,7 +241,8 @@ def _run_units(runs: list[RunDir], workers: int, quiet: bool, stop_after: int | 
 
 
 def record_invocation(run: RunDir, started: str, seconds: float, outcome: str) -> None:
-    """Append one invocation (a start or a ``--resume``) to ``meta.json["invocations"]``.
+    """Append one invocation (a start or a ``--resume``) to ``meta.json["invocations"]``
+    (and clear ``running_since``, the start that :func:`execute` records while it runs).
 
     Parameters
     ----------
@@ -257,7 +258,7 @@ def record_invocation(run: RunDir, started: str, seconds: float, outcome: str) -
     invocations.append({"started": started, "wall_seconds": round(seconds, 1),
                         "outcome": outcome})
     status = {"stopped": {"status": "stopped"}}.get(outcome, {})  # finalize sets complete
-    run.update_meta(invocations=invocations, **status)
+    run.update_meta(invocations=invocations, running_since=None, **status)
 
 
 def wall_seconds(meta: dict[str, Any]) -> float:

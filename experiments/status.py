@@ -2,12 +2,14 @@
 
 ``python -m experiments status RUN_OR_SWEEP_DIR...`` reads only what the run has written
 (finished units and checkpoints), so it is safe beside a running sweep. It prints how many
-units have finished, which are in progress with their completed iterations or episodes,
-and the summary rows of the finished units; for the cart-pole also one row per controller.
+units have finished, when a running invocation started, which units are in progress (with
+their completed iterations or episodes) and the summary rows of the finished units; for the
+cart-pole also one row per controller.
 """
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 from experiments.results import RunDir, load_npz
@@ -56,6 +58,11 @@ def describe_status(run: RunDir) -> str:
     if invocations:
         lines.append(f"  wall time {_duration(wall_seconds(run.meta))} over "
                      f"{len(invocations)} invocation{'s' if len(invocations) > 1 else ''}")
+    since = run.meta.get("running_since")
+    if since and run.meta.get("status") == "running":
+        elapsed = time.time() - time.mktime(time.strptime(since, "%Y-%m-%dT%H:%M:%S"))
+        lines.append(f"  running since {since.replace('T', ' ')} ({_duration(elapsed)} ago; "
+                     "if no process runs it, it was killed: --resume continues it)")
     for unit, completed in progress["in_progress"]:
         lines.append(f"  in progress: {unit['key']} ({completed} of {total} "
                      f"{module.ITERATIONS_FIELD})")

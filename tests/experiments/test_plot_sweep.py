@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-from experiments import cartpole_episodes, plots, static_exploration, status
+from experiments import cartpole_episodes, plots, runner, static_exploration, status
 from experiments.cli import main
 from experiments.config import resolve
 from experiments.results import RunDir
@@ -165,3 +165,24 @@ def test_status_of_an_unfinished_and_of_a_finished_run(quick_run, cli, tmp_path,
                                            (7530.0, "2 h 05 min"), (3600.0, "1 h 00 min")])
 def test_durations_read_as_a_person_writes_them(seconds: float, text: str) -> None:
     assert status._duration(seconds) == text
+
+
+def test_status_says_since_when_a_run_runs(cli, tmp_path, capsys, monkeypatch) -> None:
+    """While ``execute`` runs, meta.json has the invocation's start and status shows it;
+    the recorded invocation clears it."""
+    seen, run_units = [], runner._run_units
+
+    def look(runs, *args) -> None:
+        seen.append(runs[0].meta.get("running_since"))
+        capsys.readouterr()
+        assert main(["status", str(runs[0].path)]) == 0
+        seen.append(capsys.readouterr().out)
+        run_units(runs, *args)
+
+    monkeypatch.setattr(runner, "_run_units", look)
+    run = cli(["cartpole", "--quick"], tmp_path)
+    since, out = seen
+    assert since and f"running since {since.replace('T', ' ')} (" in out
+    assert "if no process runs it, it was killed" in out
+    meta = json.loads((run / "meta.json").read_text())
+    assert meta["running_since"] is None and meta["invocations"][0]["started"] == since
