@@ -209,6 +209,7 @@ class EllipsoidalPredictor:
             self._prior_curvature = ca.DM(prior_curvature) if np.any(prior_curvature > 0) \
                 else None
         self._std_lipschitz = ca.DM(np.asarray(lipschitz.std))
+        self._term_constants = (prior_curvature, mean_curvature)   # for remainder_terms
         self._h = prior.casadi_function()
         self._rollouts: dict[int, ca.Function] = {}
 
@@ -446,6 +447,48 @@ class EllipsoidalPredictor:
         k_ = as_vector(k, "k", self.n_u)
         p_next, Q_next = self.one_step(p_, Q_, K_, k_, self._theta(theta))
         return np.asarray(p_next).ravel(), np.asarray(Q_next)
+
+    def remainder_terms(self, p: ArrayLike, Q: ArrayLike, K: ArrayLike, k: ArrayLike,
+                        theta: ArrayLike | None = None) -> dict[str, NDArray[np.float64]]:
+        """The half-widths of one step's remainder box, split by where they come from.
+
+        For diagnosis: which term makes a tube grow (and a problem infeasible). The terms
+        add up to the box :meth:`propagate` uses (to rounding); with a metric the model
+        terms use each output's reach ``l_j`` and the prior's term the Euclidean ``l``.
+
+        Parameters
+        ----------
+        p : array_like, shape (n_x,)
+        Q : array_like, shape (n_x, n_x)
+            Symmetric PSD shape of the step's ellipsoid.
+        K : array_like, shape (n_u, n_x)
+        k : array_like, shape (n_u,)
+        theta : array_like, shape (n_parameters,), optional
+            Default: ``model.parameter_vector()``.
+
+        Returns
+        -------
+        dict of str to ndarray, each shape (n_x,)
+            ``"confidence"`` ``beta sigma(a)``; ``"std_lipschitz"`` ``beta L_sigma l_j``;
+            ``"mean_curvature"`` ``L_dmu / 2 l_j^2``; ``"prior_curvature"``
+            ``L_dh / 2 l^2``; ``"reach"`` the reach radii ``l_j`` (``l`` for every output
+            without a metric).
+        """
+        p_ = as_vector(p, "p", self.n_x)
+        Q_ = ca.DM(check_symmetric_psd(as_matrix(Q, "Q", self.n_x, self.n_x), "Q"))
+        K_ = ca.DM(as_matrix(K, "K", self.n_u, self.n_x))
+        k_ = as_vector(k, "k", self.n_u)
+        _, std, _ = self._residual(np.concatenate([p_, k_]), self._theta(theta))
+        prior_curvature, mean_curvature = self._term_constants
+        euclidean = float(self._radius(Q_, K_))
+        reach = np.full(self.n_x, euclidean) if self._metric is None else np.array(
+            [0.0 if metric is None else float(self._radius(Q_, K_, metric))
+             for metric in self._metric])
+        return {"confidence": self._beta * np.asarray(std).ravel(),
+                "std_lipschitz": self._beta * np.asarray(self._std_lipschitz).ravel() * reach,
+                "mean_curvature": 0.5 * mean_curvature * reach ** 2,
+                "prior_curvature": 0.5 * prior_curvature * euclidean ** 2,
+                "reach": reach}
 
     def __repr__(self) -> str:
         return (f"EllipsoidalPredictor(n_x={self.n_x}, n_u={self.n_u}, beta={self.beta}, "

@@ -300,3 +300,41 @@ def test_a_shape_with_a_rounding_negative_eigenvalue_is_used_by_its_psd_part() -
     K, k, p = np.zeros((1, 2)), np.zeros(1), np.zeros(2)
     np.testing.assert_allclose(predictor.propagate(p, W, K, k)[1],
                                predictor.propagate(p, clean_W, K, k)[1], rtol=1e-9, atol=1e-20)
+
+
+@pytest.mark.parametrize("with_metric", [False, True])
+def test_remainder_terms_add_up_to_the_step_remainder(with_metric: bool) -> None:
+    """The diagnostic split: each term by its formula, and together the box of the step
+    (Q+ rebuilt from their sum equals propagate's), Euclidean and with metrics."""
+    rng = np.random.default_rng(4)
+    system = sine_system(2, 1, rng, prior_amplitude=0.5)
+    r = system.residual
+    metric = np.stack([np.diag([2.0, 0.5, 0.1]), np.diag([0.3, 1.0, 4.0])])
+    L = r.lipschitz(metric if with_metric else None)
+    predictor = EllipsoidalPredictor(system.prior, r, L, 2.0)
+    p, Q = np.array([0.1, -0.3]), np.array([[0.2, 0.05], [0.05, 0.1]])
+    K, k = np.array([[0.4, -0.7]]), np.array([0.2])
+    terms = predictor.remainder_terms(p, Q, K, k)
+    z = np.concatenate([p, k])[None]
+    S = np.vstack([np.eye(2), K])
+    W = metric if with_metric else np.repeat(np.eye(3)[None], 2, axis=0)
+    l2 = np.array([np.sum(np.linalg.eigvals(Q @ S.T @ W[j] @ S).real ** 8) ** (1 / 8)
+                   for j in range(2)])
+    euclidean_l2 = np.sum(np.linalg.eigvals(Q @ S.T @ S).real ** 8) ** (1 / 8)
+    np.testing.assert_allclose(terms["reach"], np.sqrt(l2), rtol=1e-9)
+    np.testing.assert_allclose(terms["confidence"], 2.0 * r.std(z)[0], rtol=1e-12)
+    np.testing.assert_allclose(terms["std_lipschitz"], 2.0 * L.std * np.sqrt(l2), rtol=1e-9)
+    np.testing.assert_allclose(terms["mean_curvature"], L.mean_gradient / 2 * l2, rtol=1e-9)
+    np.testing.assert_allclose(terms["prior_curvature"],
+                               np.asarray(system.prior.gradient_lipschitz) / 2 * euclidean_l2,
+                               rtol=1e-9)
+    assert np.all(terms["prior_curvature"] > 0) and np.all(terms["mean_curvature"] > 0)
+    d = sum(terms[name] for name in ("confidence", "std_lipschitz", "mean_curvature",
+                                     "prior_curvature"))
+    A, B = system.prior.jacobians(p, k)
+    J = np.asarray(r.casadi_function()(z.T, r.parameter_vector())[2])
+    G = A + J[:, :2] + (B + J[:, 2:]) @ K
+    Q1, Q2 = G @ Q @ G.T, 2 * np.diag(d ** 2)
+    c = np.sqrt(np.trace(Q1) / np.trace(Q2))
+    np.testing.assert_allclose(predictor.propagate(p, Q, K, k)[1],
+                               (1 + 1 / c) * Q1 + (1 + c) * Q2, rtol=1e-10)

@@ -1,0 +1,107 @@
+"""Why a cart-pole SafeMPC finds no plan: how its tube grows, and from which term.
+
+For one seed of a cart-pole run (its setup: the fixed hyperparameters, the initial data and
+the Lipschitz constants, so the GP of the first episode), the tube from a given state
+under the feed-forward inputs ``k = 0`` and the controller's feedback gains. It prints per
+step the largest semi-axis of the tube, the largest of each remainder term over the outputs
+(``EllipsoidalPredictor.remainder_terms``) and the smallest terminal margin of the horizon
+T that ends at that step (negative: the tube leaves the safe set). ``k = 0`` is one plan among
+many, so a negative margin alone proves nothing; a tube whose semi-axes outgrow the safe
+set by orders of magnitude, from terms that hardly depend on ``k``, does.
+
+Run from the repository root::
+
+    python -m experiments.diagnostics.cartpole_tube_growth RUN_DIR [--seed 0]
+        [--horizon 5] [--state 0,0,0,0]
+
+``RUN_DIR`` is a cart-pole run (a sweep's child, e.g. the recorded grid's
+``experiments/recorded/sweep-cartpole-*/cartpole-00-*``).
+"""
+
+from __future__ import annotations
+
+import os
+
+for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_name, "1")
+
+import argparse  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+import safempc as sm  # noqa: E402
+from experiments import cartpole_episodes  # noqa: E402
+from experiments.learning import initial_gp, lipschitz_from  # noqa: E402
+from experiments.results import RunDir, load_npz  # noqa: E402
+from experiments.runner import load_config  # noqa: E402
+
+TERMS = ("confidence", "std_lipschitz", "mean_curvature", "prior_curvature")
+
+
+def tube_growth(run: RunDir, seed: int, horizon: int, state: np.ndarray
+                ) -> tuple[list[dict[str, float]], list[float]]:
+    """The ``k = 0`` tube of the longest horizon; shorter horizons are its prefixes.
+
+    Returns
+    -------
+    steps : list of dict, length ``horizon``
+        Per step: ``semi_axis``, the tube's largest semi-axis, and per remainder term the
+        largest over the outputs, of the step that leads to it (NaN for the first step,
+        whose box is ``beta sigma`` from the point state).
+    terminal_margins : list of float, length ``horizon``
+        For ``T = 1 .. horizon``: the smallest margin of the tube's step ``T`` in the safe
+        set.
+    """
+    _, config = load_config(run)
+    setup = load_npz(run.setup_path(seed))
+    plant = sm.CartPole()
+    gp = initial_gp(setup, config, input_map=cartpole_episodes.INPUT_MAP)
+    unit = {"controller": "safempc", "horizon": horizon, "perf_horizon": 0, "seed": seed}
+    controller = cartpole_episodes.make_controller(config, unit, plant, gp,
+                                                   lipschitz_from(setup))
+    predictor, gains = controller.predictor, controller.gains
+    k = np.zeros((plant.n_u, horizon))
+    centres, shapes = predictor.predict(state, k, gains)
+    steps, terminal_margins = [], []
+    for t in range(horizon):
+        row = {"semi_axis": float(np.sqrt(np.linalg.eigvalsh(shapes[t]).max()))}
+        if t == 0:
+            row.update({name: np.nan for name in TERMS})
+        else:
+            terms = predictor.remainder_terms(centres[:, t - 1], shapes[t - 1], gains[t],
+                                              k[:, t])
+            row.update({name: float(terms[name].max()) for name in TERMS})
+        steps.append(row)
+        margins = controller.problem.tube.margins(list(centres.T[:t + 1]), list(shapes[:t + 1]),
+                                                  k[:, :t + 1], list(gains[:t + 1]))
+        terminal_margins.append(float(margins["terminal"].min()))
+    return steps, terminal_margins
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("run", type=Path)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--horizon", type=int, default=5,
+                        help="the longest T (shorter ones are its prefixes)")
+    parser.add_argument("--state", default="0,0,0,0")
+    args = parser.parse_args(argv)
+    run = RunDir(args.run)
+    state = np.array([float(v) for v in args.state.split(",")])
+    print(f"{run.path.name}, seed {args.seed}, from x0 = {state}, k = 0. Per step: the "
+          "tube's largest semi-axis, the largest remainder term over the outputs, and the "
+          "terminal margin of T = step")
+    print(f"{'step':>4} {'semi-axis':>10} " + " ".join(f"{n:>15}" for n in TERMS)
+          + f" {'terminal margin':>16}")
+    steps, terminal = tube_growth(run, args.seed, args.horizon, state)
+    for t, row in enumerate(steps):
+        print(f"{t + 1:>4} {row['semi_axis']:>10.4g} "
+              + " ".join(f"{row[n]:>15.4g}" for n in TERMS) + f" {terminal[t]:>16.4g}")
+    safe_low, safe_high = sm.Polytope(*sm.CartPole().safe_set).bounding_box()
+    print(f"safe set half-widths (x, x', theta, theta'): {np.round((safe_high - safe_low) / 2, 3)}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
