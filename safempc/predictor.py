@@ -469,10 +469,11 @@ class EllipsoidalPredictor:
         Returns
         -------
         dict of str to ndarray, each shape (n_x,)
-            ``"confidence"`` ``beta sigma(a)``; ``"std_lipschitz"`` ``beta L_sigma l_j``;
-            ``"mean_curvature"`` ``L_dmu / 2 l_j^2``; ``"prior_curvature"``
-            ``L_dh / 2 l^2``; ``"reach"`` the reach radii ``l_j`` (``l`` for every output
-            without a metric).
+            ``"confidence"`` ``beta sigma(a)`` at ``a = (p, k)``; ``"std_lipschitz"``
+            ``beta L_sigma l_j``; ``"mean_curvature"`` ``L_dmu / 2 l_j^2``;
+            ``"prior_curvature"`` ``L_dh / 2 l^2``; ``"reach"`` the reach radii ``l_j``:
+            the Euclidean ``l`` for every output when the constants are Euclidean, and
+            with a metric 0 for an output whose constants are both zero.
         """
         p_ = as_vector(p, "p", self.n_x)
         Q_ = ca.DM(check_symmetric_psd(as_matrix(Q, "Q", self.n_x, self.n_x), "Q"))

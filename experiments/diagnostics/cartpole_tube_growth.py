@@ -5,9 +5,10 @@ the Lipschitz constants, so the GP of the first episode), the tube from a given 
 under the feed-forward inputs ``k = 0`` and the controller's feedback gains. It prints per
 step the largest semi-axis of the tube, the largest of each remainder term over the outputs
 (``EllipsoidalPredictor.remainder_terms``) and the smallest terminal margin of the horizon
-T that ends at that step (negative: the tube leaves the safe set). ``k = 0`` is one plan among
-many, so a negative margin alone proves nothing; a tube whose semi-axes outgrow the safe
-set by orders of magnitude, from terms that hardly depend on ``k``, does.
+T that ends at that step (negative: the tube leaves the safe set), and how far the start
+state lies inside the safe set. ``k = 0`` is one plan among many, so this is evidence, not
+a proof, that no plan exists: the Lipschitz terms depend on ``k`` only through the reach,
+and that only through the GP (its Jacobian and std) along the centres.
 
 Run from the repository root::
 
@@ -98,8 +99,11 @@ def main(argv: list[str] | None = None) -> int:
     for t, row in enumerate(steps):
         print(f"{t + 1:>4} {row['semi_axis']:>10.4g} "
               + " ".join(f"{row[n]:>15.4g}" for n in TERMS) + f" {terminal[t]:>16.4g}")
-    safe_low, safe_high = sm.Polytope(*sm.CartPole().safe_set).bounding_box()
-    print(f"safe set half-widths (x, x', theta, theta'): {np.round((safe_high - safe_low) / 2, 3)}")
+    safe_set = sm.Polytope(*sm.CartPole().safe_set)
+    low, high = safe_set.bounding_box()
+    print(f"x0 lies {float(safe_set.margins(state).min()):.4g} inside the safe set (distance "
+          f"to its nearest face); the set's half-widths (x, x', theta, theta'): "
+          f"{np.round((high - low) / 2, 3)}")
     return 0
 
 

@@ -12,18 +12,16 @@ from experiments.results import RunDir, load_npz
 from experiments.runner import load_config
 
 
-def test_tube_growth_matches_an_independent_evaluation(quick_run, capsys) -> None:
-    """Semi-axes and terminal margins of the k = 0 tube against the predictor's tube and
-    the half-space margins ``(h_i - a_i^T p - sqrt(a_i^T Q a_i)) / ||a_i||`` of the safe
-    set (distances: the polytopes normalise their rows), computed here; each horizon's
-    margin is that of its own prefix."""
+def test_tube_growth_matches_an_independent_evaluation(quick_run) -> None:
+    """Against a predictor built here: each step's semi-axis and remainder terms (those of
+    the step that leads to it), and each horizon's terminal margin from its own rollout
+    of that length, as ``(h_i - a_i^T p - sqrt(a_i^T Q a_i)) / ||a_i||`` (the polytopes
+    normalise their rows)."""
     run = RunDir(quick_run("cartpole"))
-    steps, terminal = diagnostic.tube_growth(run, 0, 3, np.zeros(4))
-    assert len(steps) == len(terminal) == 3
+    horizon = 3
+    steps, terminal = diagnostic.tube_growth(run, 0, horizon, np.zeros(4))
+    assert len(steps) == len(terminal) == horizon
     assert all(np.isnan(steps[0][name]) for name in diagnostic.TERMS)
-    for row in steps[1:]:
-        assert all(np.isfinite(row[name]) and row[name] >= 0 for name in diagnostic.TERMS)
-        assert row["confidence"] > 0 and row["std_lipschitz"] > 0
 
     _, config = load_config(run)
     setup = load_npz(run.setup_path(0))
@@ -31,16 +29,23 @@ def test_tube_growth_matches_an_independent_evaluation(quick_run, capsys) -> Non
     gp = initial_gp(setup, config, input_map=cartpole_episodes.INPUT_MAP)
     predictor = sm.EllipsoidalPredictor(plant.prior(), gp, lipschitz_from(setup),
                                         config.beta)
-    gains = np.repeat(sm.default_gain(plant.prior(), sm.LQRBackup.for_plant(plant))[None],
-                      3, 0)
-    centres, shapes = predictor.predict(np.zeros(4), np.zeros((1, 3)), gains)
+    gain = sm.default_gain(plant.prior(), sm.LQRBackup.for_plant(plant))
     H, h = plant.safe_set
     norms = np.linalg.norm(H, axis=1)
-    for t in range(3):
-        Q = shapes[t]
-        assert steps[t]["semi_axis"] == np.sqrt(np.linalg.eigvalsh(Q).max())
-        margin = (h - H @ centres[:, t] - np.sqrt(np.einsum("ij,jk,ik->i", H, Q, H))) / norms
-        np.testing.assert_allclose(terminal[t], margin.min(), rtol=1e-9, atol=1e-12)
+    for T in range(1, horizon + 1):
+        centres, shapes = predictor.predict(np.zeros(4), np.zeros((1, T)),
+                                            np.repeat(gain[None], T, 0))
+        p, Q = centres[:, -1], shapes[-1]
+        row = steps[T - 1]
+        np.testing.assert_allclose(row["semi_axis"], np.sqrt(np.linalg.eigvalsh(Q).max()),
+                                   rtol=1e-9)
+        margin = (h - H @ p - np.sqrt(np.einsum("ij,jk,ik->i", H, Q, H))) / norms
+        np.testing.assert_allclose(terminal[T - 1], margin.min(), rtol=1e-9, atol=1e-12)
+        if T > 1:
+            terms = predictor.remainder_terms(centres[:, -2], shapes[-2], gain, [0.0])
+            for name in diagnostic.TERMS:
+                np.testing.assert_allclose(row[name], terms[name].max(), rtol=1e-9)
+            assert row["confidence"] > 0 and row["std_lipschitz"] > 0
 
 
 def test_tube_growth_prints_one_row_per_step(quick_run, capsys) -> None:
@@ -48,4 +53,4 @@ def test_tube_growth_prints_one_row_per_step(quick_run, capsys) -> None:
     lines = capsys.readouterr().out.splitlines()
     rows = [line.split() for line in lines if line.strip()[:1].isdigit()]
     assert [row[0] for row in rows] == ["1", "2"] and all(len(row) == 7 for row in rows)
-    assert "safe set half-widths" in lines[-1]
+    assert lines[-1].startswith("x0 lies ") and "inside the safe set" in lines[-1]

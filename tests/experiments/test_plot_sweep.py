@@ -186,3 +186,15 @@ def test_status_says_since_when_a_run_runs(cli, tmp_path, capsys, monkeypatch) -
     assert "if no process runs it, it was killed" in out
     meta = json.loads((run / "meta.json").read_text())
     assert meta["running_since"] is None and meta["invocations"][0]["started"] == since
+
+
+def test_a_stopped_invocation_clears_running_since(cli, tmp_path, monkeypatch) -> None:
+    def interrupt(runs, *args) -> None:
+        assert runs[0].meta["running_since"]
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(runner, "_run_units", interrupt)
+    run = cli(["cartpole", "--quick"], tmp_path, expect=130)
+    meta = json.loads((run / "meta.json").read_text())
+    assert meta["status"] == "stopped" and meta["running_since"] is None
+    assert [i["outcome"] for i in meta["invocations"]] == ["stopped"]

@@ -338,3 +338,35 @@ def test_remainder_terms_add_up_to_the_step_remainder(with_metric: bool) -> None
     c = np.sqrt(np.trace(Q1) / np.trace(Q2))
     np.testing.assert_allclose(predictor.propagate(p, Q, K, k)[1],
                                (1 + 1 / c) * Q1 + (1 + c) * Q2, rtol=1e-10)
+
+
+def test_remainder_terms_of_an_output_without_lipschitz_terms() -> None:
+    """With a metric, an output whose constants are both zero has no reach of its own
+    (0) and no Lipschitz terms; the other output and propagate are unaffected."""
+    rng = np.random.default_rng(4)
+    system = sine_system(2, 1, rng)
+    r = system.residual
+    metric = np.stack([np.diag([2.0, 0.5, 0.1]), np.diag([0.3, 1.0, 4.0])])
+    full = r.lipschitz(metric)
+    zeroed = LipschitzConstants(full.std * [1.0, 0.0], full.mean_gradient * [1.0, 0.0],
+                                metric)
+    p, Q = np.array([0.1, -0.3]), np.array([[0.2, 0.05], [0.05, 0.1]])
+    K, k = np.array([[0.4, -0.7]]), np.array([0.2])
+    both = EllipsoidalPredictor(system.prior, r, full, 2.0).remainder_terms(p, Q, K, k)
+    one = EllipsoidalPredictor(system.prior, r, zeroed, 2.0)
+    terms = one.remainder_terms(p, Q, K, k)
+    assert both["reach"][1] > 0 and both["std_lipschitz"][1] > 0
+    assert terms["reach"][1] == 0.0 and terms["reach"][0] == both["reach"][0] > 0
+    assert terms["std_lipschitz"][1] == terms["mean_curvature"][1] == 0.0
+    for name in ("std_lipschitz", "mean_curvature", "confidence"):
+        assert terms[name][0] == both[name][0]
+    d = terms["confidence"] + terms["std_lipschitz"] + terms["mean_curvature"] \
+        + terms["prior_curvature"]
+    z = np.concatenate([p, k])[None]
+    A, B = system.prior.jacobians(p, k)
+    J = np.asarray(r.casadi_function()(z.T, r.parameter_vector())[2])
+    G = A + J[:, :2] + (B + J[:, 2:]) @ K
+    Q1, Q2 = G @ Q @ G.T, 2 * np.diag(d ** 2)
+    c = np.sqrt(np.trace(Q1) / np.trace(Q2))
+    np.testing.assert_allclose(one.propagate(p, Q, K, k)[1], (1 + 1 / c) * Q1 + (1 + c) * Q2,
+                               rtol=1e-10)
