@@ -16,6 +16,7 @@ Examples::
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 import threading
@@ -40,6 +41,9 @@ EXIT_INTERRUPTED = 3
 EXIT_CTRL_C = 130
 #: Exit code after SIGTERM (128 + SIGTERM), e.g. from ``kill`` or a batch scheduler.
 EXIT_SIGTERM = 143
+#: Exit code when standard output is a pipe whose reader has gone (``status ... | head``):
+#: 128 + SIGPIPE, what a shell reports for a tool that SIGPIPE ends, without a traceback.
+EXIT_BROKEN_PIPE = 141
 
 
 class Terminated(BaseException):
@@ -176,12 +180,20 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point; returns the exit code.
 
     Ctrl-C and SIGTERM both stop a run at once, worker processes included, and print how
-    to resume it (exit codes :data:`EXIT_CTRL_C` and :data:`EXIT_SIGTERM`).
+    to resume it (exit codes :data:`EXIT_CTRL_C` and :data:`EXIT_SIGTERM`). Output into a
+    pipe that was closed ends quietly with :data:`EXIT_BROKEN_PIPE`.
     """
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
-    with _sigterm_stops_gracefully():
-        return _run_command(args, argv)
+    try:
+        with _sigterm_stops_gracefully():
+            code = _run_command(args, argv)
+        sys.stdout.flush()   # a closed pipe shows here, not in the interpreter's exit
+        return code
+    except BrokenPipeError:
+        # Point stdout at /dev/null so the interpreter's final flush cannot fail again.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_BROKEN_PIPE
 
 
 def _run_command(args: argparse.Namespace, argv: list[str]) -> int:

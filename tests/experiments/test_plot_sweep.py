@@ -198,3 +198,16 @@ def test_a_stopped_invocation_clears_running_since(cli, tmp_path, monkeypatch) -
     meta = json.loads((run / "meta.json").read_text())
     assert meta["status"] == "stopped" and meta["running_since"] is None
     assert [i["outcome"] for i in meta["invocations"]] == ["stopped"]
+
+
+def test_status_into_a_closed_pipe_ends_quietly(quick_run) -> None:
+    """``status RUN | head -1``: no traceback when the reader has gone, exit 141."""
+    read, write = os.pipe()
+    os.close(read)   # the reader is gone before anything is written
+    root = Path(__file__).resolve().parents[2]
+    done = subprocess.run([sys.executable, "-m", "experiments", "status",
+                           str(quick_run("cartpole"))], cwd=root, stdout=write,
+                          stderr=subprocess.PIPE, text=True, timeout=120)
+    os.close(write)
+    assert done.returncode == 141, done.stderr
+    assert "Traceback" not in done.stderr
