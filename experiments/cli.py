@@ -28,7 +28,7 @@ from typing import Any, Iterator, Sequence
 
 from experiments import plots
 from experiments.config import ConfigError, parse_assignment, resolve, to_toml
-from experiments.results import RunDir
+from experiments.results import RunDir, expand_sweeps
 from experiments.runner import EXPERIMENTS, Interrupted, execute, experiment, start_run
 from experiments.status import describe_status
 from experiments.sweep import expand_grid, format_table, run_sweep, start_sweep
@@ -146,17 +146,6 @@ def resolve_config(name: str, args: argparse.Namespace) -> Any:
                    assignments)
 
 
-def _expand(paths: Sequence[str]) -> list[RunDir]:
-    runs = []
-    for path in paths:
-        run = RunDir(path)
-        if run.meta["experiment"] == "sweep":
-            runs += [RunDir(run.file(child)) for child in run.meta["children"]]
-        else:
-            runs.append(run)
-    return runs
-
-
 def _printed_config(args: argparse.Namespace) -> str:
     """The ``--print-config`` text: the resolved configuration, one per grid point."""
     if args.resume:
@@ -201,10 +190,10 @@ def _run_command(args: argparse.Namespace, argv: list[str]) -> int:
     target: RunDir | None = None   # the run or sweep that a Ctrl-C leaves to resume
     try:
         if args.command == "status":
-            print("\n\n".join(describe_status(run) for run in _expand(args.runs)))
+            print("\n\n".join(describe_status(run) for run in expand_sweeps(args.runs)))
             return 0
         if args.command == "plot":
-            runs = _expand(args.runs)
+            runs = expand_sweeps(args.runs)
             written = [p for run in runs for p in plots.plot_run(run)]
             written += plots.overlay(runs, args.out or runs[0].path)
             print("\n".join(str(p) for p in written))

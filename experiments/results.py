@@ -24,11 +24,11 @@ import os
 import secrets
 import tempfile
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-__all__ = ["RunDir", "atomic_write_bytes", "atomic_write_text", "atomic_write_json",
+__all__ = ["RunDir", "expand_sweeps", "atomic_write_bytes", "atomic_write_text", "atomic_write_json",
            "atomic_save_npz", "load_npz", "rng_state", "restore_rng", "to_jsonable"]
 
 
@@ -211,3 +211,21 @@ class RunDir:
         checkpoint = load_npz(path)
         return (int(checkpoint["completed"]), restore_rng(checkpoint["rng"]),
                 {name: checkpoint[name].copy() for name in metrics})
+
+
+def expand_sweeps(paths: Iterable[str | Path]) -> list[RunDir]:
+    """The run directories at ``paths``, each sweep replaced by its children (in order).
+
+    Raises
+    ------
+    FileNotFoundError
+        A path holds no ``meta.json`` (it is not a run or sweep directory).
+    """
+    runs = []
+    for path in paths:
+        run = RunDir(path)
+        if run.meta["experiment"] == "sweep":
+            runs += [RunDir(run.file(child)) for child in run.meta["children"]]
+        else:
+            runs.append(run)
+    return runs

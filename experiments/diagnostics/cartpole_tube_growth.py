@@ -15,8 +15,8 @@ Run from the repository root::
     python -m experiments.diagnostics.cartpole_tube_growth RUN_DIR [--seed 0]
         [--horizon 5] [--state 0,0,0,0]
 
-``RUN_DIR`` is a cart-pole run (a sweep's child, e.g. the recorded grid's
-``experiments/recorded/sweep-cartpole-*/cartpole-00-*``).
+``RUN_DIR`` is a cart-pole run or a sweep of them (each child is diagnosed), e.g. the
+recorded grid ``experiments/recorded/sweep-cartpole-*``.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ import numpy as np  # noqa: E402
 import safempc as sm  # noqa: E402
 from experiments import cartpole_episodes  # noqa: E402
 from experiments.learning import initial_gp, lipschitz_from  # noqa: E402
-from experiments.results import RunDir, load_npz  # noqa: E402
+from experiments.results import RunDir, expand_sweeps, load_npz  # noqa: E402
 from experiments.runner import load_config  # noqa: E402
 
 TERMS = ("confidence", "std_lipschitz", "mean_curvature", "prior_curvature")
@@ -88,17 +88,26 @@ def main(argv: list[str] | None = None) -> int:
                         help="the longest T (shorter ones are its prefixes)")
     parser.add_argument("--state", default="0,0,0,0")
     args = parser.parse_args(argv)
-    run = RunDir(args.run)
+    try:
+        runs = [run for run in expand_sweeps([args.run])
+                if run.meta["experiment"] == "cartpole"]
+    except FileNotFoundError as error:
+        parser.error(f"{args.run} is not a run or sweep directory ({error})")
+    if not runs:
+        parser.error(f"{args.run} holds no cart-pole run")
     state = np.array([float(v) for v in args.state.split(",")])
-    print(f"{run.path.name}, seed {args.seed}, from x0 = {state}, k = 0. Per step: the "
-          "tube's largest semi-axis, the largest remainder term over the outputs, and the "
-          "terminal margin of T = step")
-    print(f"{'step':>4} {'semi-axis':>10} " + " ".join(f"{n:>15}" for n in TERMS)
-          + f" {'terminal margin':>16}")
-    steps, terminal = tube_growth(run, args.seed, args.horizon, state)
-    for t, row in enumerate(steps):
-        print(f"{t + 1:>4} {row['semi_axis']:>10.4g} "
-              + " ".join(f"{row[n]:>15.4g}" for n in TERMS) + f" {terminal[t]:>16.4g}")
+    if state.shape != (4,):
+        parser.error(f"--state needs 4 values, got {args.state!r}")
+    for run in runs:
+        print(f"{run.path.name}, seed {args.seed}, from x0 = {state}, k = 0. Per step: "
+              "the tube's largest semi-axis, the largest remainder term over the outputs, "
+              "and the terminal margin of T = step")
+        print(f"{'step':>4} {'semi-axis':>10} " + " ".join(f"{n:>15}" for n in TERMS)
+              + f" {'terminal margin':>16}")
+        steps, terminal = tube_growth(run, args.seed, args.horizon, state)
+        for t, row in enumerate(steps):
+            print(f"{t + 1:>4} {row['semi_axis']:>10.4g} "
+                  + " ".join(f"{row[n]:>15.4g}" for n in TERMS) + f" {terminal[t]:>16.4g}")
     safe_set = sm.Polytope(*sm.CartPole().safe_set)
     low, high = safe_set.bounding_box()
     print(f"x0 lies {float(safe_set.margins(state).min()):.4g} inside the safe set (distance "

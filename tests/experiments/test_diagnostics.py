@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 import safempc as sm
 from experiments import cartpole_episodes
@@ -54,3 +55,15 @@ def test_tube_growth_prints_one_row_per_step(quick_run, capsys) -> None:
     rows = [line.split() for line in lines if line.strip()[:1].isdigit()]
     assert [row[0] for row in rows] == ["1", "2"] and all(len(row) == 7 for row in rows)
     assert lines[-1].startswith("x0 lies ") and "inside the safe set" in lines[-1]
+
+
+def test_tube_growth_rejects_what_is_not_a_cartpole_run(quick_run, tmp_path,
+                                                        capsys) -> None:
+    for path, message in ((tmp_path, "is not a run or sweep directory"),
+                          (quick_run("dynamic"), "holds no cart-pole run")):
+        with pytest.raises(SystemExit) as stop:
+            diagnostic.main([str(path)])
+        assert stop.value.code == 2 and message in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        diagnostic.main([str(quick_run("cartpole")), "--state", "0,0"])
+    assert "--state needs 4 values" in capsys.readouterr().err
