@@ -23,13 +23,28 @@ import json
 import os
 import secrets
 import tempfile
+import time
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-__all__ = ["RunDir", "expand_sweeps", "atomic_write_bytes", "atomic_write_text", "atomic_write_json",
-           "atomic_save_npz", "load_npz", "rng_state", "restore_rng", "to_jsonable"]
+__all__ = ["RunDir", "expand_sweeps", "atomic_write_bytes", "atomic_write_text",
+           "atomic_write_json", "atomic_save_npz", "load_npz", "rng_state", "restore_rng",
+           "to_jsonable", "TIMESTAMP_FORMAT", "timestamp", "seconds_since"]
+
+#: Local time as meta.json records it (``created``, ``finished``, invocation starts).
+TIMESTAMP_FORMAT = "%Y-%m-%dT%H:%M:%S"
+
+
+def timestamp() -> str:
+    """The local time now, in :data:`TIMESTAMP_FORMAT`."""
+    return time.strftime(TIMESTAMP_FORMAT)
+
+
+def seconds_since(stamp: str) -> float:
+    """Seconds from a :func:`timestamp` (same time zone) until now."""
+    return time.time() - time.mktime(time.strptime(stamp, TIMESTAMP_FORMAT))
 
 
 def atomic_write_bytes(path: str | Path, data: bytes) -> Path:

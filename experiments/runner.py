@@ -25,7 +25,7 @@ from tqdm import tqdm
 import safempc as sm
 from experiments.config import resolve, to_dict, to_toml
 from experiments import plots
-from experiments.results import RunDir, atomic_save_npz, atomic_write_text
+from experiments.results import RunDir, atomic_save_npz, atomic_write_text, timestamp
 from experiments.setup_cache import SetupCache
 
 __all__ = ["EXPERIMENTS", "Interrupted", "Progress", "experiment", "start_run",
@@ -104,7 +104,7 @@ def start_run(name: str, config: Any, out: str, argv: Sequence[str] = (),
     atomic_write_text(run.file("config.toml"), to_toml(config))
     run.update_meta(experiment=name, version=sm.__version__, argv=list(argv),
                     git=source_revision(), python=sys.version.split()[0],
-                    created=time.strftime("%Y-%m-%dT%H:%M:%S"),
+                    created=timestamp(),
                     status="running", units=[u["key"] for u in module.units(config)])
     return run
 
@@ -201,7 +201,7 @@ def execute(runs: Iterable[RunDir], workers: int = 1, quiet: bool = False,
         See :class:`Progress` (in-process only).
     """
     runs = list(runs)
-    started, clock, outcome = time.strftime("%Y-%m-%dT%H:%M:%S"), time.perf_counter(), "stopped"
+    started, clock, outcome = timestamp(), time.perf_counter(), "stopped"
     for run in runs:
         run.update_meta(status="running", running_since=started)
     try:
@@ -275,6 +275,6 @@ def finalize(run: RunDir) -> dict[str, Any]:
                "run": run.path.name, "wall_seconds": wall_seconds(run.meta), **summary}
     run.write_json("summary.json", summary)
     figures = plots.plot_run(run)
-    run.update_meta(status="complete", finished=time.strftime("%Y-%m-%dT%H:%M:%S"),
+    run.update_meta(status="complete", finished=timestamp(),
                     plots=[p.name for p in figures])
     return summary

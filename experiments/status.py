@@ -9,10 +9,9 @@ cart-pole also one row per controller.
 
 from __future__ import annotations
 
-import time
 from typing import Any
 
-from experiments.results import RunDir, load_npz
+from experiments.results import RunDir, load_npz, seconds_since
 from experiments.runner import load_config, wall_seconds
 from experiments.sweep import format_table
 
@@ -60,8 +59,8 @@ def describe_status(run: RunDir) -> str:
                      f"{len(invocations)} invocation{'s' if len(invocations) > 1 else ''}")
     since = run.meta.get("running_since")
     if since and run.meta.get("status") == "running":
-        elapsed = time.time() - time.mktime(time.strptime(since, "%Y-%m-%dT%H:%M:%S"))
-        lines.append(f"  running since {since.replace('T', ' ')} ({_duration(elapsed)} ago; "
+        lines.append(f"  running since {since.replace('T', ' ')} "
+                     f"({_duration(seconds_since(since))} ago; "
                      "if no process runs it, it was killed: --resume continues it)")
     for unit, completed in progress["in_progress"]:
         lines.append(f"  in progress: {unit['key']} ({completed} of {total} "

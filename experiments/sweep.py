@@ -12,13 +12,12 @@ import csv
 import io
 import itertools
 import math
-import time
 from dataclasses import replace
 from typing import Any, Sequence
 
 import safempc as sm
 from experiments.config import field_kind, parse_value
-from experiments.results import RunDir, atomic_write_text
+from experiments.results import RunDir, atomic_write_text, timestamp
 from experiments.runner import execute, start_run
 
 __all__ = ["expand_grid", "start_sweep", "run_sweep", "collect_table", "format_table"]
@@ -51,7 +50,7 @@ def start_sweep(name: str, config: Any, grid: Sequence[tuple[str, str]], out: st
                           run_name=f"{name}-{i:02d}")
                 for i, combo in enumerate(combos)]
     sweep.update_meta(experiment="sweep", sweep_of=name, version=sm.__version__,
-                      argv=list(argv), created=time.strftime("%Y-%m-%dT%H:%M:%S"),
+                      argv=list(argv), created=timestamp(),
                       children=[c.path.name for c in children],
                       grid=[{k: _meta_value(v) for k, v in c.items()} for c in combos],
                       status="running")
@@ -70,7 +69,7 @@ def run_sweep(sweep: RunDir, workers: int = 2, quiet: bool = False) -> list[dict
     rows = collect_table(sweep)
     sweep.write_json("table.json", rows)
     atomic_write_text(sweep.file("table.csv"), _csv(rows))
-    sweep.update_meta(status="complete", finished=time.strftime("%Y-%m-%dT%H:%M:%S"))
+    sweep.update_meta(status="complete", finished=timestamp())
     return rows
 
 

@@ -437,14 +437,19 @@ class EllipsoidalPredictor:
         shapes_ = np.asarray(shapes).reshape(self.n_x, horizon, self.n_x).transpose(1, 0, 2)
         return np.asarray(centres), shapes_
 
+    def _numeric_step(self, p: ArrayLike, Q: ArrayLike, K: ArrayLike, k: ArrayLike
+                      ) -> tuple[NDArray[np.float64], ...]:
+        """``p`` (n_x,), ``Q`` (n_x, n_x) symmetric PSD, ``K`` (n_u, n_x), ``k`` (n_u,),
+        validated, for the numeric one-step methods."""
+        return (as_vector(p, "p", self.n_x),
+                check_symmetric_psd(as_matrix(Q, "Q", self.n_x, self.n_x), "Q"),
+                as_matrix(K, "K", self.n_u, self.n_x), as_vector(k, "k", self.n_u))
+
     def propagate(self, p: ArrayLike, Q: ArrayLike, K: ArrayLike, k: ArrayLike,
                   theta: ArrayLike | None = None) -> tuple[NDArray[np.float64],
                                                            NDArray[np.float64]]:
         """Validated numeric one step, shapes (n_x,) and (n_x, n_x); see :meth:`one_step`."""
-        p_ = as_vector(p, "p", self.n_x)
-        Q_ = check_symmetric_psd(as_matrix(Q, "Q", self.n_x, self.n_x), "Q")
-        K_ = as_matrix(K, "K", self.n_u, self.n_x)
-        k_ = as_vector(k, "k", self.n_u)
+        p_, Q_, K_, k_ = self._numeric_step(p, Q, K, k)
         p_next, Q_next = self.one_step(p_, Q_, K_, k_, self._theta(theta))
         return np.asarray(p_next).ravel(), np.asarray(Q_next)
 
@@ -475,10 +480,8 @@ class EllipsoidalPredictor:
             the Euclidean ``l`` for every output when the constants are Euclidean, and
             with a metric 0 for an output whose constants are both zero.
         """
-        p_ = as_vector(p, "p", self.n_x)
-        Q_ = ca.DM(check_symmetric_psd(as_matrix(Q, "Q", self.n_x, self.n_x), "Q"))
-        K_ = ca.DM(as_matrix(K, "K", self.n_u, self.n_x))
-        k_ = as_vector(k, "k", self.n_u)
+        p_, Q_, K_, k_ = self._numeric_step(p, Q, K, k)
+        Q_, K_ = ca.DM(Q_), ca.DM(K_)
         _, std, _ = self._residual(np.concatenate([p_, k_]), self._theta(theta))
         prior_curvature, mean_curvature = self._term_constants
         euclidean = float(self._radius(Q_, K_))

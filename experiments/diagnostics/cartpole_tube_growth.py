@@ -62,6 +62,7 @@ def tube_growth(run: RunDir, seed: int, horizon: int, state: np.ndarray
     controller = cartpole_episodes.make_controller(config, unit, plant, gp,
                                                    lipschitz_from(setup))
     predictor, gains = controller.predictor, controller.gains
+    safe_set = controller.config.safe_set
     k = np.zeros((plant.n_u, horizon))
     centres, shapes = predictor.predict(state, k, gains)
     steps, terminal_margins = [], []
@@ -74,9 +75,9 @@ def tube_growth(run: RunDir, seed: int, horizon: int, state: np.ndarray
                                               k[:, t])
             row.update({name: float(terms[name].max()) for name in TERMS})
         steps.append(row)
-        margins = controller.problem.tube.margins(list(centres.T[:t + 1]), list(shapes[:t + 1]),
-                                                  k[:, :t + 1], list(gains[:t + 1]))
-        terminal_margins.append(float(margins["terminal"].min()))
+        # Horizon t + 1 ends with this step; its terminal constraint is the safe set.
+        terminal_margins.append(float(safe_set.ellipsoid_margins(centres[:, t],
+                                                                 shapes[t]).min()))
     return steps, terminal_margins
 
 
