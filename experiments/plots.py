@@ -207,31 +207,83 @@ def _controller_style(config: dict[str, Any], controller: dict[str, Any]) -> dic
             "linestyle": styles[config["perf_horizons"].index(controller["H"]) % len(styles)]}
 
 
-def _cartpole_curves(ax: Any, run: RunDir, config: dict[str, Any], label: str = "",
-                     controllers: list[dict[str, Any]] | None = None) -> None:
-    for c in finished_controllers(run, config) if controllers is None else controllers:
-        costs = np.array([run.load_unit(f"{c['prefix']}-s{s}")["cost"]
-                          for s in config["seeds"]])
-        episodes = np.arange(1, costs.shape[1] + 1)
-        ax.plot(episodes, costs.mean(0), ms=3, label=f"{label} {c['label']}".strip(),
-                **_controller_style(config, c))
+def _seed_units(run: RunDir, config: dict[str, Any], controller: dict[str, Any]
+                ) -> list[dict[str, np.ndarray]]:
+    """The metrics of every seed of a finished ``controller``."""
+    return [run.load_unit(f"{controller['prefix']}-s{s}") for s in config["seeds"]]
+
+
+def _plot_mean_cost(ax: Any, units: list[dict[str, np.ndarray]], label: str,
+                    style: dict[str, Any]) -> None:
+    """One curve: the cost of each episode, mean over the seeds' ``units``."""
+    costs = np.array([u["cost"] for u in units])
+    ax.plot(np.arange(1, costs.shape[1] + 1), costs.mean(0), ms=3, label=label, **style)
+
+
+def _cost_axes(ax: Any) -> None:
     ax.set_xlabel("episode")
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_ylabel("cost")
 
 
+def _cartpole_curves(ax: Any, run: RunDir, config: dict[str, Any], label: str = "") -> None:
+    """Every finished controller of ``run`` into one axis (the overlay of several runs)."""
+    for c in finished_controllers(run, config):
+        _plot_mean_cost(ax, _seed_units(run, config, c), f"{label} {c['label']}".strip(),
+                        _controller_style(config, c))
+    _cost_axes(ax)
+
+
+def _cost_panels(config: dict[str, Any]) -> list[tuple[str, list[dict[str, Any]]]]:
+    """The cost figure's panels: one per SafeMPC safety horizon, then one for cautious
+    MPC, each as (title, its controllers)."""
+    controllers = _controllers(config)
+    panels = [(f"SafeMPC, T = {T}", [c for c in controllers if not c["cautious"]
+                                     and c["T"] == T]) for T in config["horizons"]]
+    cautious = [c for c in controllers if c["cautious"]]
+    return panels + ([("cautious MPC", cautious)] if cautious else [])
+
+
 def _cartpole_cost(run: RunDir, config: dict[str, Any]) -> tuple[Any, str]:
-    fig, ax = plt.subplots(figsize=(8.5, 4.5))
-    controllers = finished_controllers(run, config)
-    _cartpole_curves(ax, run, config, controllers=controllers)
-    ax.set_title("Cart-pole: cost per episode (mean over seeds)"
-                 + _partial_note(config, len(controllers)))
+    """Cost per episode, one panel per SafeMPC horizon T (a curve per performance horizon
+    H) and one for cautious MPC (a curve per horizon), on one shared log axis. A curve
+    whose controller never applied a new plan says "backup only"; a panel whose
+    controllers have not finished yet says so."""
+    panels = _cost_panels(config)
+    columns = min(3, len(panels))
+    rows = -(-len(panels) // columns)
+    fig, axes = plt.subplots(rows, columns, figsize=(3.6 * columns + 0.6, 2.9 * rows + 0.5),
+                             sharex=True, sharey=True, squeeze=False)
+    finished = {c["prefix"] for c in finished_controllers(run, config)}
+    for ax, (title, controllers) in zip(axes.flat, panels):
+        for i, c in enumerate(controllers):
+            if c["prefix"] not in finished:
+                continue
+            units = _seed_units(run, config, c)
+            label = f"horizon {c['T']}" if c["cautious"] else f"H = {c['H']}"
+            if not any(u["n_plan"].sum() for u in units):
+                label += " (backup only)"
+            _plot_mean_cost(ax, units, label, {"color": f"C{i % 10}", "marker": "o",
+                                               "linestyle": "-"})
+        ax.set_title(title, fontsize=10)
+        if ax.lines:
+            ax.legend(fontsize=7)
+        else:
+            ax.text(0.5, 0.5, "not finished yet", transform=ax.transAxes, ha="center",
+                    va="center", color="0.5")
+        _cost_axes(ax)
+        ax.label_outer()
+    for ax in list(axes.flat)[len(panels):]:
+        ax.set_visible(False)
+    ax = axes.flat[0]
     ax.set_yscale("log")   # costs span 200 to above 10,000 between controllers
     plain = FuncFormatter(lambda value, _: f"{value:,.0f}")
     ax.yaxis.set_major_formatter(plain)
     ax.yaxis.set_minor_formatter(plain)
-    ax.tick_params(axis="y", which="minor", labelsize=7)
-    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
+    for ax in axes.flat:
+        ax.tick_params(axis="y", which="minor", labelsize=7)
+    fig.suptitle("Cart-pole: cost per episode (mean over seeds)"
+                 + _partial_note(config, len(finished)))
     return fig, "cartpole_cost"
 
 
@@ -239,7 +291,7 @@ def _cartpole_failures(run: RunDir, config: dict[str, Any]) -> tuple[Any, str]:
     names, failed, total = [], [], []
     controllers = finished_controllers(run, config)
     for c in controllers:
-        units = [run.load_unit(f"{c['prefix']}-s{s}") for s in config["seeds"]]
+        units = _seed_units(run, config, c)
         names.append(c["label"])
         failed.append(sum(int(u["failure"].sum()) for u in units))
         total.append(sum(u["failure"].size for u in units))

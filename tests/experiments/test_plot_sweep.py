@@ -13,12 +13,14 @@ import sys
 import time
 from pathlib import Path
 
+import matplotlib.pyplot as plt
+import numpy as np
 import pytest
 
 from experiments import cartpole_episodes, plots, runner, static_exploration, status
 from experiments.cli import main
 from experiments.config import resolve
-from experiments.results import RunDir
+from experiments.results import RunDir, atomic_save_npz, load_npz
 from experiments.runner import load_config
 from experiments.status import run_progress
 from experiments.sweep import start_sweep
@@ -54,6 +56,31 @@ def test_plot_draws_the_finished_controllers_of_an_unfinished_cartpole_run(quick
     for name in ("cartpole_cost", "cartpole_failures"):
         assert (run_path / f"{name}.png").stat().st_size > 1000
     assert plots._partial_note(config, len(finished)) == " (1 of 2 controllers finished)"
+    fig, _ = plots._cartpole_cost(run, config)
+    safempc, cautious = [ax for ax in fig.axes if ax.get_visible()]
+    assert [safempc.get_title(), cautious.get_title()] == ["SafeMPC, T = 1", "cautious MPC"]
+    assert [line.get_label() for line in safempc.get_lines()] == ["H = 0"]
+    assert not cautious.get_lines()
+    assert [t.get_text() for t in cautious.texts] == ["not finished yet"]
+    assert fig.get_suptitle().endswith("(1 of 2 controllers finished)")
+    plt.close(fig)
+
+
+def test_the_cost_figure_marks_a_controller_that_never_planned(quick_run, tmp_path) -> None:
+    """A copy of the quick run whose SafeMPC unit is rewritten as if every step had
+    applied the backup: its curve is labelled "backup only", and cautious MPC's is not."""
+    run_path = tmp_path / "backup-only"
+    shutil.copytree(quick_run("cartpole"), run_path)
+    (unit,) = run_path.glob("units/safempc-*.npz")
+    metrics = load_npz(unit)
+    metrics["n_plan"] = np.zeros_like(metrics["n_plan"])
+    atomic_save_npz(unit, metrics)
+    run = RunDir(run_path)
+    fig, _ = plots._cartpole_cost(run, run.read_json("config.json"))
+    labels = [[line.get_label() for line in ax.get_lines()] for ax in fig.axes]
+    assert labels == [["H = 0 (backup only)"], ["horizon 5"]]
+    assert fig.get_suptitle() == "Cart-pole: cost per episode (mean over seeds)"
+    plt.close(fig)
 
 
 def test_sweep_runs_the_grid_in_two_workers(tmp_path: Path) -> None:
