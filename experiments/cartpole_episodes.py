@@ -232,8 +232,9 @@ def summary_row(config: Config, unit: dict[str, Any], u: dict[str, np.ndarray]
 
 def controller_rows(config: Config, finished: Finished) -> list[dict[str, Any]]:
     """One row per controller over its finished seeds: failed episodes (summed), the cost
-    of the first and the last episode (means over seeds), the share of steps that applied
-    a new plan, and the solve-time median and 90th percentile over all its solves.
+    of the first and the last episode (means over seeds), the shares of steps whose input
+    came from a new plan, from the previous plan (shifted) and from the backup (the three
+    add up to 1), and the solve-time median and 90th percentile over all its solves.
 
     Parameters
     ----------
@@ -256,6 +257,8 @@ def controller_rows(config: Config, finished: Finished) -> list[dict[str, Any]]:
                      "first_cost": float(np.mean([u["cost"][0] for u in us])),
                      "final_cost": float(np.mean([u["cost"][-1] for u in us])),
                      "plan_share": float(sum(u["n_plan"].sum() for u in us) / steps),
+                     "shifted_share": float(sum(u["n_shifted"].sum() for u in us) / steps),
+                     "backup_share": float(sum(u["n_backup"].sum() for u in us) / steps),
                      "solve_ms_median": float(np.median(times)),
                      "solve_ms_p90": float(np.percentile(times, 90))})
     return rows

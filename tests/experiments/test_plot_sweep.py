@@ -182,7 +182,10 @@ def test_status_of_an_unfinished_and_of_a_finished_run(quick_run, cli, tmp_path,
         assert row["failed_episodes"] == sum(r["failed_episodes"] for r in units)
         assert math.isclose(row["final_cost"], sum(r["final_cost"] for r in units) / len(units))
         steps = row["episodes"] * cartpole_episodes.QUICK["episode_length"]
-        assert math.isclose(row["plan_share"] * steps, sum(r["n_plan"] for r in units))
+        for source in ("plan", "shifted", "backup"):
+            assert math.isclose(row[f"{source}_share"] * steps,
+                                sum(r[f"n_{source}"] for r in units))
+        assert math.isclose(row["plan_share"] + row["shifted_share"] + row["backup_share"], 1)
     assert main(["status", str(done)]) == 0
     out = capsys.readouterr().out
     assert "2 of 2 units finished" in out and "per controller" in out
