@@ -45,7 +45,10 @@ def plot_run(run: RunDir) -> list[Path]:
 
 
 def overlay(runs: Sequence[RunDir], out: str | Path) -> list[Path]:
-    """Overlay the main curve of several runs (grouped by experiment) into ``out``."""
+    """Overlay the main curve of several runs (grouped by experiment) into ``out``.
+
+    An experiment with a single run among ``runs`` gets no overlay: its own figures
+    (:func:`plot_run`) show the same curves."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     groups: dict[str, list[RunDir]] = {}
@@ -53,6 +56,8 @@ def overlay(runs: Sequence[RunDir], out: str | Path) -> list[Path]:
         groups.setdefault(run.meta["experiment"], []).append(run)
     paths = []
     for kind, members in groups.items():
+        if len(members) < 2:
+            continue
         fig, ax = plt.subplots(figsize=(7, 4.5))
         for run in members:
             _OVERLAYS[kind](ax, run, run.read_json("config.json"), run.path.name)

@@ -55,6 +55,7 @@ def test_plot_draws_the_finished_controllers_of_an_unfinished_cartpole_run(quick
     assert main(["plot", str(run_path)]) == 0
     for name in ("cartpole_cost", "cartpole_failures"):
         assert (run_path / f"{name}.png").stat().st_size > 1000
+    assert not list(run_path.glob("overlay-*"))   # one run: nothing to overlay
     assert plots._partial_note(config, len(finished)) == " (1 of 2 controllers finished)"
     fig, _ = plots._cartpole_cost(run, config)
     safempc, cautious = [ax for ax in fig.axes if ax.get_visible()]
