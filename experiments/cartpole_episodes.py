@@ -30,7 +30,7 @@ from experiments.runner import Progress
 from experiments.units import unit_key
 
 __all__ = ["Config", "QUICK", "ITERATIONS_FIELD", "units", "prepare_seed", "run_unit",
-           "collect", "summary_row", "controller_rows", "INPUT_MAP"]
+           "collect", "summary_row", "controller_rows", "markdown_table", "INPUT_MAP"]
 
 #: Keeps (x', theta, theta', u) of z = (x, x', theta, theta', u).
 INPUT_MAP = np.hstack([np.zeros((4, 1)), np.eye(4)])
@@ -262,3 +262,32 @@ def controller_rows(config: Config, finished: Finished) -> list[dict[str, Any]]:
                      "solve_ms_median": float(np.median(times)),
                      "solve_ms_p90": float(np.percentile(times, 90))})
     return rows
+
+
+def markdown_table(config: Config, finished: Finished) -> str:
+    """The per-controller results as a Markdown table (the top-level README's), one row
+    per controller whose seeds have all finished: failed episodes, the cost of the first
+    and the last episode (means over seeds, rounded once from the full values), and how
+    many steps applied a new plan, the previous plan and the backup.
+
+    Parameters
+    ----------
+    config : Config
+    finished : list of (unit, metrics)
+        Finished units (all of them, or those of an unfinished run).
+    """
+    complete = [r for r in controller_rows(config, finished) if r["seeds"] == r["of_seeds"]]
+    episodes = len(config.seeds) * config.episodes
+    lines = [f"| controller | failed episodes (of {episodes}) | cost, episode 1 | cost, "
+             f"episode {config.episodes} | steps (of {episodes * config.episode_length:,}) "
+             "applying a new plan / the previous plan / the backup |",
+             "|---|---|---|---|---|"]
+    for r in complete:
+        name = (f"SafeMPC T = {r['horizon']}, H = {r['perf_horizon']}"
+                if r["controller"] == "safempc" else f"cautious MPC, horizon {r['horizon']}")
+        steps = r["episodes"] * config.episode_length
+        counts = " / ".join(f"{round(r[f'{source}_share'] * steps):,}"
+                            for source in ("plan", "shifted", "backup"))
+        lines.append(f"| {name} | {r['failed_episodes']} | {r['first_cost']:,.0f} | "
+                     f"{r['final_cost']:,.0f} | {counts} |")
+    return "\n".join(lines)

@@ -30,7 +30,7 @@ from experiments import plots
 from experiments.config import ConfigError, parse_assignment, resolve, to_toml
 from experiments.results import RunDir, expand_sweeps
 from experiments.runner import EXPERIMENTS, Interrupted, execute, experiment, start_run
-from experiments.status import describe_status
+from experiments.status import describe_status, markdown_status
 from experiments.sweep import expand_grid, format_table, run_sweep, start_sweep
 
 __all__ = ["main", "build_parser", "resolve_config"]
@@ -122,6 +122,8 @@ def build_parser() -> argparse.ArgumentParser:
     status = commands.add_parser("status", help="progress and finished results of runs "
                                                 "(also while they run)")
     status.add_argument("runs", nargs="+", help="run or sweep directories")
+    status.add_argument("--markdown", action="store_true",
+                        help="a cart-pole run's per-controller results as a Markdown table")
     plot = commands.add_parser("plot", help="redraw runs and overlay several")
     plot.add_argument("runs", nargs="+", help="run or sweep directories")
     plot.add_argument("--out", help="directory of the overlay figures (default: the first "
@@ -190,7 +192,8 @@ def _run_command(args: argparse.Namespace, argv: list[str]) -> int:
     target: RunDir | None = None   # the run or sweep that a Ctrl-C leaves to resume
     try:
         if args.command == "status":
-            print("\n\n".join(describe_status(run) for run in expand_sweeps(args.runs)))
+            describe = markdown_status if args.markdown else describe_status
+            print("\n\n".join(describe(run) for run in expand_sweeps(args.runs)))
             return 0
         if args.command == "plot":
             runs = expand_sweeps(args.runs)

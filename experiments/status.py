@@ -4,18 +4,20 @@
 (finished units and checkpoints), so it is safe beside a running sweep. It prints how many
 units have finished, when a running invocation started, which units are in progress (with
 their completed iterations or episodes) and the summary rows of the finished units; for the
-cart-pole also one row per controller.
+cart-pole also one row per controller. ``--markdown`` prints a cart-pole run's
+per-controller results as the Markdown table of the top-level README instead.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
+from experiments.config import ConfigError
 from experiments.results import RunDir, load_npz, seconds_since
 from experiments.runner import load_config, wall_seconds
 from experiments.sweep import format_table
 
-__all__ = ["run_progress", "describe_status"]
+__all__ = ["run_progress", "describe_status", "markdown_status"]
 
 
 def run_progress(run: RunDir) -> dict[str, Any]:
@@ -72,6 +74,23 @@ def describe_status(run: RunDir) -> str:
     elif loaded:
         lines += ["", format_table([module.summary_row(config, u, m) for u, m in loaded])]
     return "\n".join(lines)
+
+
+def markdown_status(run: RunDir) -> str:
+    """The Markdown table of ``run``'s finished controllers (a cart-pole run).
+
+    Raises
+    ------
+    ConfigError
+        If ``run``'s experiment has no per-controller table (static, dynamic).
+    """
+    progress = run_progress(run)
+    module = progress["module"]
+    if not hasattr(module, "markdown_table"):
+        raise ConfigError(f"{run.path}: --markdown takes cart-pole runs; this is a "
+                         f"{run.meta['experiment']} run (drop --markdown for its table)")
+    loaded = [(unit, run.load_unit(unit["key"])) for unit in progress["finished"]]
+    return module.markdown_table(progress["config"], loaded)
 
 
 def _duration(seconds: float) -> str:

@@ -192,6 +192,38 @@ def test_status_of_an_unfinished_and_of_a_finished_run(quick_run, cli, tmp_path,
     assert "2 of 2 units finished" in out and "per controller" in out
 
 
+def test_status_markdown_prints_the_readme_table_of_a_cartpole_run(quick_run, capsys
+                                                                   ) -> None:
+    """One row per controller, holding its full-precision row rounded once, with the step
+    counts adding up to all steps; a static run is refused with a clear message."""
+    done = quick_run("cartpole")
+    capsys.readouterr()
+    assert main(["status", "--markdown", str(done)]) == 0
+    header, rule, *lines = capsys.readouterr().out.strip().splitlines()
+    quick = cartpole_episodes.QUICK
+    episodes = len(quick["seeds"]) * quick["episodes"]
+    steps = episodes * quick["episode_length"]
+    assert header.startswith(f"| controller | failed episodes (of {episodes}) |")
+    assert f"(of {steps:,})" in header and rule == "|---|---|---|---|---|"
+    rows = json.loads((done / "summary.json").read_text())["controllers"]
+    assert len(lines) == len(rows) == 2
+    for line, row in zip(lines, rows):
+        name, failed, first, final, counts = [c.strip() for c in line.strip("|").split("|")]
+        assert name == {"safempc": f"SafeMPC T = {row['horizon']}, "
+                                   f"H = {row['perf_horizon']}",
+                        "cautious": f"cautious MPC, horizon {row['horizon']}"}[
+                                       row["controller"]]
+        assert int(failed) == row["failed_episodes"]
+        assert float(first.replace(",", "")) == round(row["first_cost"])
+        assert float(final.replace(",", "")) == round(row["final_cost"])
+        plan, shifted, backup = (int(c.replace(",", "")) for c in counts.split(" / "))
+        assert plan + shifted + backup == steps
+        assert plan == round(row["plan_share"] * steps)
+    static = quick_run("static")
+    assert main(["status", "--markdown", str(static)]) == 2
+    assert "--markdown takes cart-pole runs; this is a static run" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("seconds, text", [(12.34, "12.3 s"), (250.0, "4 min 10 s"),
                                            (7530.0, "2 h 05 min"), (3600.0, "1 h 00 min")])
 def test_durations_read_as_a_person_writes_them(seconds: float, text: str) -> None:
