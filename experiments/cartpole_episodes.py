@@ -275,8 +275,16 @@ def markdown_table(config: Config, finished: Finished) -> str:
     config : Config
     finished : list of (unit, metrics)
         Finished units (all of them, or those of an unfinished run).
+
+    Returns
+    -------
+    str
+        The table: a header, a rule and a row per complete controller, in the order of
+        :func:`units`; or a one-line note if no controller has finished all its seeds.
     """
     complete = [r for r in controller_rows(config, finished) if r["seeds"] == r["of_seeds"]]
+    if not complete:
+        return "(no controller has finished all its seeds yet)"
     episodes = len(config.seeds) * config.episodes
     lines = [f"| controller | failed episodes (of {episodes}) | cost, episode 1 | cost, "
              f"episode {config.episodes} | steps (of {episodes * config.episode_length:,}) "

@@ -192,8 +192,14 @@ def _run_command(args: argparse.Namespace, argv: list[str]) -> int:
     target: RunDir | None = None   # the run or sweep that a Ctrl-C leaves to resume
     try:
         if args.command == "status":
-            describe = markdown_status if args.markdown else describe_status
-            print("\n\n".join(describe(run) for run in expand_sweeps(args.runs)))
+            runs = expand_sweeps(args.runs)
+            if args.markdown:   # several tables: each under its run's name
+                tables = [markdown_status(run) for run in runs]
+                print("\n\n".join(tables if len(runs) == 1 else
+                                   (f"{run.path.name}:\n\n{table}"
+                                    for run, table in zip(runs, tables))))
+            else:
+                print("\n\n".join(describe_status(run) for run in runs))
             return 0
         if args.command == "plot":
             runs = expand_sweeps(args.runs)

@@ -50,7 +50,6 @@ def overlay(runs: Sequence[RunDir], out: str | Path) -> list[Path]:
     An experiment with a single run among ``runs`` gets no overlay: its own figures
     (:func:`plot_run`) show the same curves."""
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     groups: dict[str, list[RunDir]] = {}
     for run in runs:
         groups.setdefault(run.meta["experiment"], []).append(run)
@@ -58,6 +57,7 @@ def overlay(runs: Sequence[RunDir], out: str | Path) -> list[Path]:
     for kind, members in groups.items():
         if len(members) < 2:
             continue
+        out.mkdir(parents=True, exist_ok=True)
         fig, ax = plt.subplots(figsize=(7, 4.5))
         for run in members:
             _OVERLAYS[kind](ax, run, run.read_json("config.json"), run.path.name)
@@ -200,16 +200,19 @@ def _partial_note(config: dict[str, Any], done: int) -> str:
     return "" if done == total else f" ({done} of {total} controllers finished)"
 
 
+_LINE_STYLES = ("-", "--", ":", "-.")
+
+
 def _controller_style(config: dict[str, Any], controller: dict[str, Any]) -> dict[str, Any]:
     """Colour by safety horizon, line style by performance horizon; cautious MPC in
     shades of grey with square markers (24 curves stay tellable apart)."""
-    styles = ("-", "--", ":", "-.")
     if controller["cautious"]:
         shade = 0.15 + 0.55 * config["cautious_horizons"].index(controller["T"]) / max(
             1, len(config["cautious_horizons"]) - 1)
         return {"color": str(shade), "marker": "s", "linestyle": "-"}
     return {"color": f"C{config['horizons'].index(controller['T']) % 10}", "marker": "o",
-            "linestyle": styles[config["perf_horizons"].index(controller["H"]) % len(styles)]}
+            "linestyle": _LINE_STYLES[config["perf_horizons"].index(controller["H"])
+                                      % len(_LINE_STYLES)]}
 
 
 def _seed_units(run: RunDir, config: dict[str, Any], controller: dict[str, Any]
@@ -268,18 +271,27 @@ def _cartpole_cost(run: RunDir, config: dict[str, Any]) -> tuple[Any, str]:
             label = f"horizon {c['T']}" if c["cautious"] else f"H = {c['H']}"
             if not any(u["n_plan"].sum() for u in units):
                 label += " (backup only)"
-            _plot_mean_cost(ax, units, label, {"color": f"C{i % 10}", "marker": "o",
-                                               "linestyle": "-"})
+            style = {"color": f"C{i % 10}", "marker": "o",
+                     "linestyle": _LINE_STYLES[i // 10 % len(_LINE_STYLES)]}
+            _plot_mean_cost(ax, units, label, style)
         ax.set_title(title, fontsize=10)
         if ax.lines:
             ax.legend(fontsize=7)
         else:
             ax.text(0.5, 0.5, "not finished yet", transform=ax.transAxes, ha="center",
                     va="center", color="0.5")
+    for j, ax in enumerate(axes.flat):
+        if j >= len(panels):
+            ax.set_visible(False)
+            continue
         _cost_axes(ax)
-        ax.label_outer()
-    for ax in list(axes.flat)[len(panels):]:
-        ax.set_visible(False)
+        # Labels on the outer panels: x on each panel with no panel below it (also above
+        # an empty cell of the last row), y on the first column.
+        bottom, left = j + columns >= len(panels), j % columns == 0
+        ax.xaxis.set_tick_params(which="both", labelbottom=bottom)
+        ax.yaxis.set_tick_params(which="both", labelleft=left)
+        ax.set_xlabel("episode" if bottom else "")
+        ax.set_ylabel("cost" if left else "")
     ax = axes.flat[0]
     ax.set_yscale("log")   # costs span 200 to above 10,000 between controllers
     plain = FuncFormatter(lambda value, _: f"{value:,.0f}")

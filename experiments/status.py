@@ -79,6 +79,16 @@ def describe_status(run: RunDir) -> str:
 def markdown_status(run: RunDir) -> str:
     """The Markdown table of ``run``'s finished controllers (a cart-pole run).
 
+    Parameters
+    ----------
+    run : RunDir
+        A cart-pole run, finished or not.
+
+    Returns
+    -------
+    str
+        ``cartpole_episodes.markdown_table`` of its finished units.
+
     Raises
     ------
     ConfigError

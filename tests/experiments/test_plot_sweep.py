@@ -36,10 +36,14 @@ def test_plot_redraws_and_overlays(quick_run, cli, tmp_path) -> None:
     assert (first / "static_information_gain.png").is_file()
     assert (first / "static_samples.png").is_file()
     assert (out / "overlay-static.png").stat().st_size > 1000
+    alone = tmp_path / "alone"
+    assert main(["plot", str(second), "--out", str(alone)]) == 0
+    assert not alone.exists()   # one run: no overlay, and no directory made for it
 
 
 def test_plot_draws_the_finished_controllers_of_an_unfinished_cartpole_run(quick_run,
-                                                                         tmp_path) -> None:
+                                                                         tmp_path,
+                                                                         capsys) -> None:
     """A copy of a finished quick run with the cautious unit removed stands for a sweep
     still running: only SafeMPC is drawn, and the titles say 1 of 2."""
     run_path = tmp_path / "partial"
@@ -57,6 +61,9 @@ def test_plot_draws_the_finished_controllers_of_an_unfinished_cartpole_run(quick
         assert (run_path / f"{name}.png").stat().st_size > 1000
     assert not list(run_path.glob("overlay-*"))   # one run: nothing to overlay
     assert plots._partial_note(config, len(finished)) == " (1 of 2 controllers finished)"
+    assert main(["status", "--markdown", str(run_path)]) == 0   # only complete controllers
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| ")]
+    assert [row.split(" | ")[0] for row in rows[1:]] == ["| SafeMPC T = 1, H = 0"]
     fig, _ = plots._cartpole_cost(run, config)
     safempc, cautious = [ax for ax in fig.axes if ax.get_visible()]
     assert [safempc.get_title(), cautious.get_title()] == ["SafeMPC, T = 1", "cautious MPC"]
@@ -170,6 +177,8 @@ def test_status_of_an_unfinished_and_of_a_finished_run(quick_run, cli, tmp_path,
     out = capsys.readouterr().out
     assert "0 of 2 units finished, 1 in progress" in out
     assert "over 1 invocation\n" in out
+    assert main(["status", "--markdown", str(run)]) == 0
+    assert capsys.readouterr().out == "(no controller has finished all its seeds yet)\n"
 
     done = quick_run("cartpole")
     summary = json.loads((done / "summary.json").read_text())
@@ -205,9 +214,12 @@ def test_status_markdown_prints_the_readme_table_of_a_cartpole_run(quick_run, ca
     steps = episodes * quick["episode_length"]
     assert header.startswith(f"| controller | failed episodes (of {episodes}) |")
     assert f"(of {steps:,})" in header and rule == "|---|---|---|---|---|"
-    rows = json.loads((done / "summary.json").read_text())["controllers"]
+    summary = json.loads((done / "summary.json").read_text())
+    rows = summary["controllers"]
     assert len(lines) == len(rows) == 2
     for line, row in zip(lines, rows):
+        units = [u for u in summary["rows"] if (u["controller"], u["horizon"],
+                 u["perf_horizon"]) == (row["controller"], row["horizon"], row["perf_horizon"])]
         name, failed, first, final, counts = [c.strip() for c in line.strip("|").split("|")]
         assert name == {"safempc": f"SafeMPC T = {row['horizon']}, "
                                    f"H = {row['perf_horizon']}",
@@ -218,10 +230,31 @@ def test_status_markdown_prints_the_readme_table_of_a_cartpole_run(quick_run, ca
         assert float(final.replace(",", "")) == round(row["final_cost"])
         plan, shifted, backup = (int(c.replace(",", "")) for c in counts.split(" / "))
         assert plan + shifted + backup == steps
-        assert plan == round(row["plan_share"] * steps)
+        assert (plan, shifted, backup) == tuple(sum(u[f"n_{source}"] for u in units)
+                                                for source in ("plan", "shifted", "backup"))
+    assert main(["status", "--markdown", str(done), str(done)]) == 0   # each under its name
+    out = capsys.readouterr().out
+    assert out.count(f"{done.name}:\n\n| controller |") == 2
     static = quick_run("static")
     assert main(["status", "--markdown", str(static)]) == 2
     assert "--markdown takes cart-pole runs; this is a static run" in capsys.readouterr().err
+
+
+def test_the_cost_figure_labels_the_outer_panels(quick_run) -> None:
+    """Five panels in a 2 x 3 grid (no cautious MPC): the x axis is labelled on each panel
+    with none below it, the top-right one included, and the y axis on the first column."""
+    run = RunDir(quick_run("cartpole"))
+    config = run.read_json("config.json") | {"horizons": [1, 2, 3, 4, 5],
+                                              "cautious_horizons": []}
+    fig, _ = plots._cartpole_cost(run, config)
+    shown = [ax for ax in fig.axes if ax.get_visible()]
+    assert [ax.get_title() for ax in shown] == [f"SafeMPC, T = {T}" for T in range(1, 6)]
+    assert [ax.get_xlabel() for ax in shown] == ["", "", "episode", "episode", "episode"]
+    assert [ax.xaxis.get_major_ticks()[0].label1.get_visible() for ax in shown] == [
+        False, False, True, True, True]
+    assert [ax.get_ylabel() for ax in shown] == ["cost", "", "", "cost", ""]
+    assert len(fig.axes) == 6 and not fig.axes[5].get_visible()
+    plt.close(fig)
 
 
 @pytest.mark.parametrize("seconds, text", [(12.34, "12.3 s"), (250.0, "4 min 10 s"),
