@@ -228,10 +228,14 @@ def _plot_mean_cost(ax: Any, units: list[dict[str, np.ndarray]], label: str,
     ax.plot(np.arange(1, costs.shape[1] + 1), costs.mean(0), ms=3, label=label, **style)
 
 
-def _cost_axes(ax: Any) -> None:
-    ax.set_xlabel("episode")
+def _cost_axes(ax: Any, bottom: bool = True, left: bool = True) -> None:
+    """Integer episodes; the labels (and tick labels) only on a ``bottom`` / ``left``
+    panel."""
     ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-    ax.set_ylabel("cost")
+    ax.xaxis.set_tick_params(which="both", labelbottom=bottom)
+    ax.yaxis.set_tick_params(which="both", labelleft=left)
+    ax.set_xlabel("episode" if bottom else "")
+    ax.set_ylabel("cost" if left else "")
 
 
 def _cartpole_curves(ax: Any, run: RunDir, config: dict[str, Any], label: str = "") -> None:
@@ -284,14 +288,9 @@ def _cartpole_cost(run: RunDir, config: dict[str, Any]) -> tuple[Any, str]:
         if j >= len(panels):
             ax.set_visible(False)
             continue
-        _cost_axes(ax)
         # Labels on the outer panels: x on each panel with no panel below it (also above
         # an empty cell of the last row), y on the first column.
-        bottom, left = j + columns >= len(panels), j % columns == 0
-        ax.xaxis.set_tick_params(which="both", labelbottom=bottom)
-        ax.yaxis.set_tick_params(which="both", labelleft=left)
-        ax.set_xlabel("episode" if bottom else "")
-        ax.set_ylabel("cost" if left else "")
+        _cost_axes(ax, bottom=j + columns >= len(panels), left=j % columns == 0)
     ax = axes.flat[0]
     ax.set_yscale("log")   # costs span 200 to above 10,000 between controllers
     plain = FuncFormatter(lambda value, _: f"{value:,.0f}")

@@ -67,7 +67,7 @@ def describe_status(run: RunDir) -> str:
     for unit, completed in progress["in_progress"]:
         lines.append(f"  in progress: {unit['key']} ({completed} of {total} "
                      f"{module.ITERATIONS_FIELD})")
-    loaded = [(unit, run.load_unit(unit["key"])) for unit in finished]
+    loaded = _finished_metrics(run, progress)
     if loaded and hasattr(module, "controller_rows"):   # many seeds: one row per controller
         lines += ["", "per controller, over its finished seeds:",
                   format_table(module.controller_rows(config, loaded))]
@@ -99,8 +99,12 @@ def markdown_status(run: RunDir) -> str:
     if not hasattr(module, "markdown_table"):
         raise ConfigError(f"{run.path}: --markdown takes cart-pole runs; this is a "
                          f"{run.meta['experiment']} run (drop --markdown for its table)")
-    loaded = [(unit, run.load_unit(unit["key"])) for unit in progress["finished"]]
-    return module.markdown_table(progress["config"], loaded)
+    return module.markdown_table(progress["config"], _finished_metrics(run, progress))
+
+
+def _finished_metrics(run: RunDir, progress: dict[str, Any]) -> list[tuple[dict, dict]]:
+    """``(unit, metrics)`` of every finished unit in ``progress`` (:func:`run_progress`)."""
+    return [(unit, run.load_unit(unit["key"])) for unit in progress["finished"]]
 
 
 def _duration(seconds: float) -> str:
