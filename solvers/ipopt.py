@@ -11,6 +11,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from solvers.interrupts import signals_reraised
 from solvers.problem import NLPProblem, SolveResult, SolverInputError
 
 __all__ = ["IpoptOptions", "IpoptSolver"]
@@ -148,6 +149,13 @@ class IpoptSolver:
         SolveResult
             Never raises for a numerical failure: an exception inside Ipopt or a
             non-finite solution is a result with ``success=False``.
+
+        Raises
+        ------
+        KeyboardInterrupt
+            Ctrl-C during the solve (more generally, what a Python SIGINT or SIGTERM
+            handler raised during it; see :mod:`solvers.interrupts`), which CasADi would
+            otherwise turn into a failed solve.
         """
         prob = self.problem
         args = {
@@ -165,13 +173,17 @@ class IpoptSolver:
             solver = self._warm
         self.n_solves += 1
         start = time.perf_counter()
-        try:
-            out = solver(**args)
-        except Exception as error:  # noqa: BLE001 - any solver failure is a result
-            elapsed = time.perf_counter() - start
-            return replace(_failed(prob, f"exception: {error}", elapsed),
-                           warm_started=solver is self._warm)
+        # CasADi turns Ctrl-C inside Ipopt into a failed solve; signals_reraised raises it.
+        failure: Exception | None = None
+        with signals_reraised():
+            try:
+                out = solver(**args)
+            except Exception as error:  # noqa: BLE001 - any solver failure is a result
+                failure = error
         elapsed = time.perf_counter() - start
+        if failure is not None:
+            return replace(_failed(prob, f"exception: {failure}", elapsed),
+                           warm_started=solver is self._warm)
         stats = solver.stats()
         x = _flat(out["x"])
         result_f = float(out["f"])
