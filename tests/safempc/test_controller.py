@@ -241,6 +241,21 @@ def test_a_solver_that_raises_is_a_fallback_not_a_crash() -> None:
     np.testing.assert_allclose(u, backup(x))
 
 
+def test_ctrl_c_in_a_solve_reaches_the_callers_loop() -> None:
+    """Ctrl-C is not a failed solve: no fallback, the caller's loop sees it
+    (IpoptSolver raises it from inside Ipopt, tests/solvers/test_interrupts.py)."""
+    def interrupted(problem):
+        class Solver:
+            def solve(self, *args, **kwargs):
+                raise KeyboardInterrupt
+        return Solver()
+
+    controller = SafeMPC(_config(2), LinearModel(A, B), ConstantResidual(2, 1), _Backup(),
+                         solver=interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        controller.step(np.array([0.2, 0.1]))
+
+
 def test_user_objective_receives_named_symbols() -> None:
     """A callable objective: push the last centre's velocity towards 0.3; the solution
     must do what the objective asks (known answer up to Ipopt's tolerance)."""
