@@ -109,6 +109,42 @@ def test_sweep_runs_the_grid_in_two_workers(tmp_path: Path) -> None:
         assert (sweep / child / "static_information_gain.png").is_file()
 
 
+def _signal_at_first_checkpoint(arguments: list[str], checkpoints: str, out: Path,
+                                signum: int, reason: str) -> tuple[int, str]:
+    """Start ``python -m experiments ARGUMENTS --out OUT --quiet`` in its own session,
+    send ``signum`` to it (not to its workers) once a checkpoint matching ``checkpoints``
+    exists under ``out``, and return its exit code and standard error. Fails if it ended
+    before the signal or does not end within 30 s of it."""
+    root = Path(__file__).resolve().parents[2]
+    command = [sys.executable, "-m", "experiments", *arguments, "--out", str(out), "--quiet"]
+    # A child inherits an ignored SIGINT, and Python then raises no KeyboardInterrupt:
+    # a test suite started as a background job of a shell (``pytest &``, which POSIX
+    # starts with SIGINT ignored) saw the run ignore Ctrl-C and finish with exit code 0.
+    # A handler, unlike SIG_IGN, is reset to the default when the child starts.
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        process = subprocess.Popen(command, cwd=root, start_new_session=True,
+                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    deadline = time.monotonic() + 120
+    while not list(out.glob(checkpoints)) and time.monotonic() < deadline:
+        if process.poll() is not None:
+            break
+        time.sleep(0.2)
+    assert process.poll() is None, "the run ended before it could be interrupted"
+    os.kill(process.pid, signum)
+    sent = time.monotonic()
+    try:
+        stdout, err = process.communicate(timeout=30)
+    except subprocess.TimeoutExpired:
+        os.killpg(process.pid, signal.SIGKILL)
+        raise AssertionError(f"the run did not stop within 30 s of {reason}")
+    # What a failure needs to be read: when it ended and what it printed.
+    return process.returncode, (f"{err}\n--- ended {time.monotonic() - sent:.1f} s after "
+                                f"{reason}; stdout:\n{stdout}")
+
+
 @pytest.mark.parametrize("signum, code, reason", [(signal.SIGINT, 130, "Ctrl-C"),
                                                   (signal.SIGTERM, 143, "SIGTERM")])
 def test_a_signal_stops_a_parallel_sweep_at_once_and_it_resumes(
@@ -122,25 +158,10 @@ def test_a_signal_stops_a_parallel_sweep_at_once_and_it_resumes(
     executor, waited for every queued unit. The test reproduces that deterministically by
     sending the signal to the parent only. SIGTERM is what ``kill``, batch schedulers and
     CI send; it used to kill the parent outright (exit -15), with no resume hint."""
-    root = Path(__file__).resolve().parents[2]
-    command = [sys.executable, "-m", "experiments", "sweep", "cartpole", "--quick",
-               "--seeds", "0,1", "--iterations", "6", "--workers", "2",
-               "--out", str(tmp_path), "--quiet"]
-    process = subprocess.Popen(command, cwd=root, start_new_session=True,
-                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 120
-    while not list(tmp_path.glob("*/*/checkpoints/*.npz")) and time.monotonic() < deadline:
-        if process.poll() is not None:
-            break
-        time.sleep(0.2)
-    assert process.poll() is None, "the sweep ended before it could be interrupted"
-    os.kill(process.pid, signum)
-    try:
-        _, err = process.communicate(timeout=30)
-    except subprocess.TimeoutExpired:
-        os.killpg(process.pid, signal.SIGKILL)
-        raise AssertionError(f"the sweep did not stop within 30 s of {reason}")
-    assert process.returncode == code, err
+    returncode, err = _signal_at_first_checkpoint(
+        ["sweep", "cartpole", "--quick", "--seeds", "0,1", "--iterations", "6",
+         "--workers", "2"], "*/*/checkpoints/*.npz", tmp_path, signum, reason)
+    assert returncode == code, err
     assert f"interrupted ({reason})" in err
     (sweep,) = tmp_path.iterdir()
     # The workers were stopped, not left to finish the queue (that would complete all 4).
@@ -154,6 +175,22 @@ def test_a_signal_stops_a_parallel_sweep_at_once_and_it_resumes(
     rows = json.loads((sweep / "table.json").read_text())
     assert {(r["controller"], r["seed"]) for r in rows} == {
         (c, s) for c in ("safempc", "cautious") for s in (0, 1)}
+
+
+def test_ctrl_c_stops_a_single_process_run_even_inside_ipopt(tmp_path: Path) -> None:
+    """In a run without workers Ctrl-C lands inside Ipopt most of the time, where CasADi
+    turned it into a failed solve that the controller answered with its fallback: the run
+    went on to its end with exit code 0 (measured: 3 of 4 tries by hand, 2 of 10 runs of
+    this test, where the signal lands in Python code more often). Now it stops at once.
+    The deterministic check of the mechanism is tests/solvers/test_interrupts.py."""
+    returncode, err = _signal_at_first_checkpoint(
+        ["cartpole", "--quick", "--iterations", "30"], "*/checkpoints/*.npz", tmp_path,
+        signal.SIGINT, "Ctrl-C")
+    assert returncode == 130, err
+    assert "interrupted (Ctrl-C)" in err
+    (run,) = tmp_path.iterdir()
+    assert json.loads((run / "meta.json").read_text())["status"] == "stopped"
+    assert f"--resume {run}" in err
 
 
 def test_an_infinite_grid_value_is_kept_in_the_sweep_metadata(tmp_path: Path) -> None:
