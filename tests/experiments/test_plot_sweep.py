@@ -153,9 +153,9 @@ def test_a_signal_stops_a_parallel_sweep_at_once_and_it_resumes(
     the signal, its workers stopped rather than left to finish the queue, and the sweep
     then resumes to completion.
 
-    A worker that is inside Ipopt survives a SIGINT (CasADi turns it into a failed
-    solve), which is how a real sweep hung: the parent, in a concurrent.futures
-    executor, waited for every queued unit. The test reproduces that deterministically by
+    A worker that was inside Ipopt survived a SIGINT (CasADi turned it into a failed
+    solve; workers now ignore SIGINT), which is how a real sweep hung: the parent, in a
+    concurrent.futures executor, waited for every queued unit. The test reproduces that deterministically by
     sending the signal to the parent only. SIGTERM is what ``kill``, batch schedulers and
     CI send; it used to kill the parent outright (exit -15), with no resume hint."""
     returncode, err = _signal_at_first_checkpoint(
@@ -178,11 +178,11 @@ def test_a_signal_stops_a_parallel_sweep_at_once_and_it_resumes(
 
 
 def test_ctrl_c_stops_a_single_process_run_even_inside_ipopt(tmp_path: Path) -> None:
-    """In a run without workers Ctrl-C lands inside Ipopt most of the time, where CasADi
-    turned it into a failed solve that the controller answered with its fallback: the run
-    went on to its end with exit code 0 (measured: 3 of 4 tries by hand, 2 of 10 runs of
-    this test, where the signal lands in Python code more often). Now it stops at once.
-    The deterministic check of the mechanism is tests/solvers/test_interrupts.py."""
+    """In a run without workers Ctrl-C often lands inside Ipopt, where CasADi turned it
+    into a failed solve that the controller answered with its fallback: the run went on to
+    its end with exit code 0 (before cc3bd06, measured: 3 of 4 tries by hand, 2 of 10 runs
+    of this test). Now it stops at once. The deterministic check of the mechanism is
+    tests/solvers/test_interrupts.py."""
     returncode, err = _signal_at_first_checkpoint(
         ["cartpole", "--quick", "--iterations", "30"], "*/checkpoints/*.npz", tmp_path,
         signal.SIGINT, "Ctrl-C")
