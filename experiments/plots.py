@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -194,6 +195,15 @@ def finished_controllers(run: RunDir, config: dict[str, Any]) -> list[dict[str, 
             if all(run.unit_done(f"{c['prefix']}-s{s}") for s in config["seeds"])]
 
 
+def _two_and_five(value: float, _position: int) -> str:
+    """A minor log tick's label at 2 and 5 times a power of ten, none elsewhere: over two
+    decades and more, labels at every minor tick run into each other."""
+    if value <= 0:
+        return ""
+    lead = round(value / 10 ** math.floor(math.log10(value)))
+    return f"{value:,.0f}" if lead in (2, 5) else ""
+
+
 def _partial_note(config: dict[str, Any], done: int) -> str:
     """The title suffix of a run with ``done`` of its controllers finished."""
     total = len(_controllers(config))
@@ -293,9 +303,8 @@ def _cartpole_cost(run: RunDir, config: dict[str, Any]) -> tuple[Any, str]:
         _cost_axes(ax, bottom=j + columns >= len(panels), left=j % columns == 0)
     ax = axes.flat[0]
     ax.set_yscale("log")   # costs span 200 to above 10,000 between controllers
-    plain = FuncFormatter(lambda value, _: f"{value:,.0f}")
-    ax.yaxis.set_major_formatter(plain)
-    ax.yaxis.set_minor_formatter(plain)
+    ax.yaxis.set_major_formatter(FuncFormatter(lambda value, _: f"{value:,.0f}"))
+    ax.yaxis.set_minor_formatter(FuncFormatter(_two_and_five))
     for ax in axes.flat:
         ax.tick_params(axis="y", which="minor", labelsize=7)
     fig.suptitle("Cart-pole: cost per episode (mean over seeds)"

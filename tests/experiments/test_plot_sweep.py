@@ -344,3 +344,10 @@ def test_status_into_a_closed_pipe_ends_quietly(quick_run) -> None:
     os.close(write)
     assert done.returncode == 141, done.stderr
     assert "Traceback" not in done.stderr
+
+
+@pytest.mark.parametrize("value, label", [(200, "200"), (500, "500"), (2000, "2,000"),
+                                          (50000, "50,000"), (300, ""), (7000, ""),
+                                          (900, ""), (0, "")])
+def test_minor_cost_ticks_are_labelled_at_two_and_five_only(value: float, label: str) -> None:
+    assert plots._two_and_five(value, 0) == label
