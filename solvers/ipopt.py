@@ -173,17 +173,16 @@ class IpoptSolver:
             solver = self._warm
         self.n_solves += 1
         start = time.perf_counter()
-        # CasADi turns Ctrl-C inside Ipopt into a failed solve; signals_reraised raises it.
-        failure: Exception | None = None
-        with signals_reraised():
-            try:
+        try:
+            # CasADi turns Ctrl-C inside Ipopt into a failed solve (or an exception in its
+            # place); signals_reraised raises the KeyboardInterrupt, which passes below.
+            with signals_reraised():
                 out = solver(**args)
-            except Exception as error:  # noqa: BLE001 - any solver failure is a result
-                failure = error
-        elapsed = time.perf_counter() - start
-        if failure is not None:
-            return replace(_failed(prob, f"exception: {failure}", elapsed),
+        except Exception as error:  # noqa: BLE001 - any solver failure is a result
+            elapsed = time.perf_counter() - start
+            return replace(_failed(prob, f"exception: {error}", elapsed),
                            warm_started=solver is self._warm)
+        elapsed = time.perf_counter() - start
         stats = solver.stats()
         x = _flat(out["x"])
         result_f = float(out["f"])
