@@ -155,9 +155,10 @@ def test_a_signal_stops_a_parallel_sweep_at_once_and_it_resumes(
 
     A worker that was inside Ipopt survived a SIGINT (CasADi turned it into a failed
     solve; workers now ignore SIGINT), which is how a real sweep hung: the parent, in a
-    concurrent.futures executor, waited for every queued unit. The test reproduces that deterministically by
-    sending the signal to the parent only. SIGTERM is what ``kill``, batch schedulers and
-    CI send; it used to kill the parent outright (exit -15), with no resume hint."""
+    concurrent.futures executor, waited for every queued unit. The test reproduces that
+    deterministically by sending the signal to the parent only. SIGTERM is what ``kill``,
+    batch schedulers and CI send; it used to kill the parent outright (exit -15), with no
+    resume hint."""
     returncode, err = _signal_at_first_checkpoint(
         ["sweep", "cartpole", "--quick", "--seeds", "0,1", "--iterations", "6",
          "--workers", "2"], "*/*/checkpoints/*.npz", tmp_path, signum, reason)
