@@ -204,6 +204,13 @@ def _two_and_five(value: float, _position: int) -> str:
     return f"{value:,.0f}" if lead in (2, 5) else ""
 
 
+def _log_headroom(ax: Any, fraction: float) -> None:
+    """Raise the top of ``ax``'s log y-axis so that its top ``fraction`` of the height
+    holds no data (room for legends)."""
+    low, high = ax.get_ylim()
+    ax.set_ylim(low, high * (high / low) ** (fraction / (1 - fraction)))
+
+
 def _partial_note(config: dict[str, Any], done: int) -> str:
     """The title suffix of a run with ``done`` of its controllers finished."""
     total = len(_controllers(config))
@@ -289,9 +296,7 @@ def _cartpole_cost(run: RunDir, config: dict[str, Any]) -> tuple[Any, str]:
                      "linestyle": _LINE_STYLES[i // 10 % len(_LINE_STYLES)]}
             _plot_mean_cost(ax, units, label, style)
         ax.set_title(title, fontsize=10)
-        if ax.lines:
-            ax.legend(fontsize=7)
-        else:
+        if not ax.lines:
             ax.text(0.5, 0.5, "not finished yet", transform=ax.transAxes, ha="center",
                     va="center", color="0.5")
     for j, ax in enumerate(axes.flat):
@@ -305,8 +310,11 @@ def _cartpole_cost(run: RunDir, config: dict[str, Any]) -> tuple[Any, str]:
     ax.set_yscale("log")   # costs span 200 to above 10,000 between controllers
     ax.yaxis.set_major_formatter(FuncFormatter(lambda value, _: f"{value:,.0f}"))
     ax.yaxis.set_minor_formatter(FuncFormatter(_two_and_five))
+    _log_headroom(ax, fraction=0.2)
     for ax in axes.flat:
         ax.tick_params(axis="y", which="minor", labelsize=7)
+        if ax.lines:   # in the band kept free of data: curves can fill a whole panel
+            ax.legend(fontsize=7, ncol=2, loc="upper right")
     fig.suptitle("Cart-pole: cost per episode (mean over seeds)"
                  + _partial_note(config, len(finished)))
     return fig, "cartpole_cost"

@@ -352,3 +352,28 @@ def test_status_into_a_closed_pipe_ends_quietly(quick_run) -> None:
                                           (900, ""), (0, "")])
 def test_minor_cost_ticks_are_labelled_at_two_and_five_only(value: float, label: str) -> None:
     assert plots._two_and_five(value, 0) == label
+
+
+def test_every_legend_of_the_cost_figure_sits_above_all_curves(quick_run, tmp_path
+                                                               ) -> None:
+    """A copy of the quick run whose cautious cost climbs from far below SafeMPC's to far
+    above it, one diagonal across its panel: each panel's legend lies wholly above the
+    highest plotted point, so it covers no point and no line (a straight segment lies
+    within its end points' heights)."""
+    run_path = tmp_path / "diagonal"
+    shutil.copytree(quick_run("cartpole"), run_path)
+    (unit,) = run_path.glob("units/cautious-*.npz")
+    metrics = load_npz(unit)
+    metrics["cost"] = np.broadcast_to(np.geomspace(10.0, 1e5, metrics["cost"].shape[-1]),
+                                      metrics["cost"].shape).copy()
+    atomic_save_npz(unit, metrics)
+    run = RunDir(run_path)
+    fig, _ = plots._cartpole_cost(run, run.read_json("config.json"))
+    fig.canvas.draw()
+    panels = [ax for ax in fig.axes if ax.get_lines()]
+    assert len(panels) == 2
+    for ax in panels:
+        top = max(ax.transData.transform(line.get_xydata())[:, 1].max()
+                  for line in ax.get_lines())
+        assert ax.get_legend().get_window_extent().y0 > top, ax.get_title()
+    plt.close(fig)
