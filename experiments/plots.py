@@ -20,6 +20,7 @@ from matplotlib.ticker import FuncFormatter, MaxNLocator  # noqa: E402
 import numpy as np  # noqa: E402
 
 import safempc as sm  # noqa: E402
+from safempc.plotting import add_headroom  # noqa: E402
 from experiments.results import RunDir, atomic_write_bytes, load_npz  # noqa: E402
 
 __all__ = ["plot_run", "overlay", "finished_controllers"]
@@ -204,13 +205,6 @@ def _two_and_five(value: float, _position: int) -> str:
     return f"{value:,.0f}" if lead in (2, 5) else ""
 
 
-def _log_headroom(ax: Any, fraction: float) -> None:
-    """Raise the top of ``ax``'s log y-axis so that its top ``fraction`` of the height
-    holds no data (room for legends)."""
-    low, high = ax.get_ylim()
-    ax.set_ylim(low, high * (high / low) ** (fraction / (1 - fraction)))
-
-
 def _partial_note(config: dict[str, Any], done: int) -> str:
     """The title suffix of a run with ``done`` of its controllers finished."""
     total = len(_controllers(config))
@@ -310,7 +304,7 @@ def _cartpole_cost(run: RunDir, config: dict[str, Any]) -> tuple[Any, str]:
     ax.set_yscale("log")   # costs span 200 to above 10,000 between controllers
     ax.yaxis.set_major_formatter(FuncFormatter(lambda value, _: f"{value:,.0f}"))
     ax.yaxis.set_minor_formatter(FuncFormatter(_two_and_five))
-    _log_headroom(ax, fraction=0.2)
+    add_headroom(ax, fraction=0.2)
     for ax in axes.flat:
         ax.tick_params(axis="y", which="minor", labelsize=7)
         if ax.lines:   # in the band kept free of data: curves can fill a whole panel

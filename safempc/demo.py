@@ -120,7 +120,7 @@ def plot(result: DemoResult, path: str | Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from safempc.plotting import plot_polytope, plot_tube
+    from safempc.plotting import add_headroom, plot_polytope, plot_tube
 
     record, controller = result.record, result.controller
     fig, (ax_phase, ax_time) = plt.subplots(1, 2, figsize=(11, 4.5))
@@ -135,15 +135,17 @@ def plot(result: DemoResult, path: str | Path) -> Path:
     ax_phase.set_xlabel(r"$\theta$ [rad]")
     ax_phase.set_ylabel(r"$\dot\theta$ [rad/s]")
     ax_phase.set_title("Phase plane: trajectory, safe set, last tube")
-    ax_phase.legend(loc="upper right", fontsize=8)
     t = np.arange(record.n_steps)
+    n_missed = np.count_nonzero(~record.feasible)
     ax_time.step(t, record.inputs[:, 0], where="post", label="u [N m]")
     ax_time.plot(t, record.states[:-1, 0], label=r"$\theta$ [rad]")
-    ax_time.scatter(t[~record.feasible], np.zeros(np.count_nonzero(~record.feasible)),
-                    marker="x", color="tab:red", s=12, label="no new plan")
+    ax_time.scatter(t[~record.feasible], np.zeros(n_missed), marker="x", color="tab:red",
+                    s=12, label=f"no new plan ({n_missed} steps)")
     ax_time.set_xlabel("step")
     ax_time.set_title("Inputs and angle")
-    ax_time.legend(fontsize=8)
+    for ax in (ax_phase, ax_time):   # one row of legend, above every curve
+        add_headroom(ax, fraction=0.15)
+        ax.legend(loc="upper center", ncol=3, fontsize=8)
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path, dpi=120)

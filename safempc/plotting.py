@@ -14,7 +14,7 @@ from numpy.typing import ArrayLike, NDArray
 from models.exceptions import DimensionError
 from safempc.polytope import Polytope
 
-__all__ = ["plot_tube", "plot_polytope", "ellipse_outline"]
+__all__ = ["plot_tube", "plot_polytope", "ellipse_outline", "add_headroom"]
 
 
 def ellipse_outline(center: ArrayLike, shape: ArrayLike,
@@ -125,3 +125,26 @@ def plot_tube(ax: Any, centres: ArrayLike | Sequence[ArrayLike],
     ax.set_xlabel(f"x[{i}]")
     ax.set_ylabel(f"x[{j}]")
     return artists
+
+
+def add_headroom(ax: Any, fraction: float) -> None:
+    """Raise the top of ``ax``'s y-axis so that its top ``fraction`` of the height holds
+    no data: a band where a legend covers nothing, however the curves fill the axis.
+
+    Call it after the data are drawn and the scale is set; on a log axis the band is a
+    ``fraction`` of the height on the log scale. Shared y-axes are raised together.
+
+    Parameters
+    ----------
+    ax : matplotlib Axes
+    fraction : float
+        Share of the axis height kept free, in [0, 1).
+    """
+    if not 0.0 <= fraction < 1.0:
+        raise ValueError(f"fraction must lie in [0, 1), got {fraction}")
+    low, high = ax.get_ylim()
+    grow = fraction / (1.0 - fraction)
+    if ax.get_yscale() == "log":
+        ax.set_ylim(low, high * (high / low) ** grow)
+    else:
+        ax.set_ylim(low, high + (high - low) * grow)

@@ -12,7 +12,7 @@ import pytest
 from models.exceptions import DimensionError, NonFiniteError, ParameterError
 from safempc.ellipsoid import Ellipsoid, affine_image, box_to_ellipsoid_shape, \
     feedback_input_ellipsoid, halfspace_margins, minkowski_shape, minkowski_sum
-from safempc.plotting import ellipse_outline, plot_tube
+from safempc.plotting import add_headroom, ellipse_outline, plot_tube
 from safempc.polytope import Polytope
 
 matplotlib.use("Agg")
@@ -195,3 +195,23 @@ def test_plot_tube_draws_projected_boundaries_and_safe_set() -> None:
     plt.close(fig)
     outline = ellipse_outline([0, 0], np.diag([4.0, 1.0]), 9)
     np.testing.assert_allclose(np.sum(outline ** 2 / [4.0, 1.0], axis=1), 1.0)
+
+
+@pytest.mark.parametrize("scale, data, top", [("linear", (0.0, 1.0), 1.25),
+                                              ("log", (1.0, 100.0), 100.0 * 100.0 ** 0.25)])
+def test_headroom_frees_the_top_fraction_of_the_axis(scale: str, data: tuple[float, float],
+                                                     top: float) -> None:
+    """Data filling [low, high]: after ``add_headroom(ax, 0.2)`` the axis reaches
+    ``top``, so the data end at 80 % of its height (on the log scale for a log axis)."""
+    fig, ax = plt.subplots()
+    ax.plot([0, 1], data)
+    ax.set_yscale(scale)
+    ax.set_ylim(*data)
+    add_headroom(ax, 0.2)
+    assert ax.get_ylim() == pytest.approx((data[0], top))
+    height = ax.transData.transform([[0, data[0]], [0, data[1]], [0, top]])[:, 1]
+    assert (height[1] - height[0]) / (height[2] - height[0]) == pytest.approx(0.8)
+    for bad in (-0.1, 1.0):
+        with pytest.raises(ValueError, match=r"fraction must lie in \[0, 1\)"):
+            add_headroom(ax, bad)
+    plt.close(fig)

@@ -1,0 +1,36 @@
+"""The ``python -m safempc`` demo: a short run prints its summary and writes its plot."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+import pytest
+
+from safempc import demo
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+
+def test_a_short_demo_prints_its_summary_and_writes_a_plot(tmp_path: Path, capsys,
+                                                           monkeypatch) -> None:
+    """Four steps at T = 2: the summary counts them, nothing is violated, and in both
+    panels of the plot the legend sits above every drawn point."""
+    figures = []
+    monkeypatch.setattr(plt, "close", figures.append)   # keep the figure to inspect it
+    path = tmp_path / "demo.png"
+    assert demo.main(["--horizon", "2", "--steps", "4", "--plot", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("SafeMPC on the inverted pendulum: T = 2, 4 steps, seed 0")
+    assert "constraint violations  0" in out
+    assert f"plot                   {path}" in out
+    assert path.stat().st_size > 1000
+    (fig,) = figures
+    fig.canvas.draw()
+    for ax in fig.axes:
+        points = [line.get_xydata() for line in ax.get_lines()]
+        top = max(ax.transData.transform(xy)[:, 1].max() for xy in points if len(xy))
+        assert ax.get_legend().get_window_extent().y0 > top, ax.get_title()
+    monkeypatch.undo()
+    plt.close(fig)
