@@ -196,13 +196,18 @@ def finished_controllers(run: RunDir, config: dict[str, Any]) -> list[dict[str, 
             if all(run.unit_done(f"{c['prefix']}-s{s}") for s in config["seeds"])]
 
 
-def _two_and_five(value: float, _position: int) -> str:
-    """A minor log tick's label at 2 and 5 times a power of ten, none elsewhere: over two
-    decades and more, labels at every minor tick run into each other."""
+def _minor_cost_label(value: float, _position: int) -> str:
+    """A minor log tick's label: at 2 and 5 times a power of ten, and none at the other
+    digits (over two decades and more, labels at every one run into each other). A tick
+    that is no digit times a power of ten (125, 130) is one of the linear ticks that
+    matplotlib falls back to on an axis narrower than one such step: each is labelled,
+    or the axis would have no number at all."""
     if value <= 0:
         return ""
-    lead = round(value / 10 ** math.floor(math.log10(value)))
-    return f"{value:,.0f}" if lead in (2, 5) else ""
+    lead = value / 10 ** math.floor(math.log10(value))
+    if not math.isclose(lead, round(lead), abs_tol=1e-9):
+        return f"{value:,.6g}"   # 117.5 stays 117.5
+    return f"{value:,.0f}" if round(lead) in (2, 5) else ""
 
 
 def _partial_note(config: dict[str, Any], done: int) -> str:
@@ -303,7 +308,7 @@ def _cartpole_cost(run: RunDir, config: dict[str, Any]) -> tuple[Any, str]:
     ax = axes.flat[0]
     ax.set_yscale("log")   # costs span 200 to above 10,000 between controllers
     ax.yaxis.set_major_formatter(FuncFormatter(lambda value, _: f"{value:,.0f}"))
-    ax.yaxis.set_minor_formatter(FuncFormatter(_two_and_five))
+    ax.yaxis.set_minor_formatter(FuncFormatter(_minor_cost_label))
     add_headroom(ax, fraction=0.2)
     for ax in axes.flat:
         ax.tick_params(axis="y", which="minor", labelsize=7)

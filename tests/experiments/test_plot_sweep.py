@@ -349,9 +349,26 @@ def test_status_into_a_closed_pipe_ends_quietly(quick_run) -> None:
 
 @pytest.mark.parametrize("value, label", [(200, "200"), (500, "500"), (2000, "2,000"),
                                           (50000, "50,000"), (300, ""), (7000, ""),
-                                          (900, ""), (0, "")])
-def test_minor_cost_ticks_are_labelled_at_two_and_five_only(value: float, label: str) -> None:
-    assert plots._two_and_five(value, 0) == label
+                                          (900, ""), (0, ""), (125, "125"), (117.5, "117.5"),
+                                          (2400, "2,400")])
+def test_minor_cost_ticks_are_labelled_at_two_and_five_and_between_digits(value: float,
+                                                                         label: str) -> None:
+    assert plots._minor_cost_label(value, 0) == label
+
+
+def test_a_cost_axis_narrower_than_a_decade_step_still_has_numbers(quick_run) -> None:
+    """The quick run's costs (118 to 133) hold no power of ten and no digit times one:
+    the y axis still shows at least two numbers, from matplotlib's linear fallback."""
+    run = RunDir(quick_run("cartpole"))
+    fig, _ = plots._cartpole_cost(run, run.read_json("config.json"))
+    fig.canvas.draw()
+    ax = fig.axes[0]
+    low, high = ax.get_ylim()
+    assert high / low < 2   # the case in question
+    shown = [t.get_text() for t in ax.get_yticklabels(minor=True) + ax.get_yticklabels()
+             if t.get_text() and low <= t.get_position()[1] <= high]
+    assert len(shown) >= 2, shown
+    plt.close(fig)
 
 
 def test_every_legend_of_the_cost_figure_sits_above_all_curves(quick_run, tmp_path
