@@ -129,6 +129,10 @@ def _dynamic_gains(run: RunDir, config: dict[str, Any], setting: str) -> np.ndar
                       for s in config["seeds"]] for T in config["horizons"]])
 
 
+#: The step of dynamic exploration's inner bar (the source's early reading).
+_EARLY_STEP = 50
+
+
 def _dynamic_bars(run: RunDir, config: dict[str, Any]) -> tuple[Any, str]:
     horizons, settings = config["horizons"], config["settings"]
     fig, ax = plt.subplots(figsize=(7, 4))
@@ -137,13 +141,15 @@ def _dynamic_bars(run: RunDir, config: dict[str, Any]) -> tuple[Any, str]:
                "performance": ("tab:orange", "navajowhite")}
     for i, setting in enumerate(settings):
         gains = _dynamic_gains(run, config, setting).mean(axis=1)
-        early = gains[:, min(50, gains.shape[1] - 1)]
+        steps = gains.shape[1] - 1
         x = np.arange(len(horizons)) + (i - (len(settings) - 1) / 2) * width
         dark, light = colours[setting]
-        ax.bar(x, gains[:, -1], width, color=light,
-               label=f"{setting}: after {gains.shape[1] - 1}")
-        ax.bar(x, early, width * 0.6, color=dark,
-               label=f"{setting}: after {min(50, gains.shape[1] - 1)}")
+        early = steps > _EARLY_STEP   # a run of at most 50 steps has one bar: its last
+        ax.bar(x, gains[:, -1], width, color=light if early else dark,
+               label=f"{setting}: after {steps}")
+        if early:
+            ax.bar(x, gains[:, _EARLY_STEP], width * 0.6, color=dark,
+                   label=f"{setting}: after {_EARLY_STEP}")
     ax.set_xticks(np.arange(len(horizons)), [f"T={T}" for T in horizons])
     ax.set_ylabel("information gain [nats]")
     ax.set_title("Dynamic exploration")

@@ -394,3 +394,29 @@ def test_every_legend_of_the_cost_figure_sits_above_all_curves(quick_run, tmp_pa
                   for line in ax.get_lines())
         assert ax.get_legend().get_window_extent().y0 > top, ax.get_title()
     plt.close(fig)
+
+
+def test_the_dynamic_bars_show_step_50_only_when_the_run_is_longer(quick_run, tmp_path
+                                                                   ) -> None:
+    """The quick dynamic run (10 steps) has one bar per setting and horizon, labelled once;
+    a copy whose gains run to step 60 adds the inner bar at step 50, of that height."""
+    run = RunDir(quick_run("dynamic"))
+    config = run.read_json("config.json")
+    fig, _ = plots._dynamic_bars(run, config)
+    labels = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
+    assert labels == ["exploration: after 10", "performance: after 10"]
+    plt.close(fig)
+    long_path = tmp_path / "long"
+    shutil.copytree(run.path, long_path)
+    for unit in long_path.glob("units/*.npz"):
+        metrics = load_npz(unit)
+        metrics["information_gain"] = np.linspace(0.0, 60.0, 61)   # gain = step
+        atomic_save_npz(unit, metrics)
+    fig, _ = plots._dynamic_bars(RunDir(long_path), config)
+    ax = fig.axes[0]
+    labels = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert labels == ["exploration: after 60", "exploration: after 50",
+                      "performance: after 60", "performance: after 50"]
+    heights = sorted({round(bar.get_height(), 9) for bar in ax.patches})
+    assert heights == [50.0, 60.0]
+    plt.close(fig)
