@@ -1,4 +1,5 @@
-"""Matplotlib drawing of tubes: 2-D projections of ellipsoids, centres and the safe set.
+"""Matplotlib drawing of tubes: 2-D projections of ellipsoids, centres and the safe set;
+and ``add_headroom``, a band at the top of an axis where a legend covers no data.
 
 The projection of ``E(p, Q)`` onto coordinates ``(i, j)`` is ``E(p[[i, j]], Q[[i, j]][:,
 [i, j]])``. Works with any backend (tests use Agg); nothing is shown.
