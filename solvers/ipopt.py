@@ -178,16 +178,17 @@ class IpoptSolver:
             # place); signals_reraised raises the KeyboardInterrupt, which passes below.
             with signals_reraised():
                 out = solver(**args)
+                elapsed = time.perf_counter() - start
+                # The conversions stay in the block: a signal that lands inside one of
+                # CasADi's __array__ calls surfaces as a SystemError, not as itself.
+                stats = solver.stats()
+                x, g = _flat(out["x"]), _flat(out["g"])
+                result_f = float(out["f"])
+                lam_x, lam_g = _flat(out["lam_x"]), _flat(out["lam_g"])
         except Exception as error:  # noqa: BLE001 - any solver failure is a result
             elapsed = time.perf_counter() - start
             return replace(_failed(prob, f"exception: {error}", elapsed),
                            warm_started=solver is self._warm)
-        elapsed = time.perf_counter() - start
-        stats = solver.stats()
-        x = _flat(out["x"])
-        result_f = float(out["f"])
-        g = _flat(out["g"])
-        lam_x, lam_g = _flat(out["lam_x"]), _flat(out["lam_g"])
         success = bool(stats.get("success", False))
         status = str(stats.get("return_status", "unknown"))
         if not (np.all(np.isfinite(x)) and np.isfinite(result_f) and np.all(np.isfinite(g))):

@@ -143,3 +143,28 @@ def test_ctrl_c_inside_ipopt_reaches_the_caller() -> None:
     assert time.monotonic() - start < 10, "Ctrl-C was lost"
     # Where it was raised: inside solve (the loop's own bytecode is a tiny share).
     assert inside_solve
+
+
+def test_ctrl_c_while_the_solution_is_converted_reaches_the_caller(monkeypatch) -> None:
+    """A SIGINT that lands inside CasADi's ``DM.__array__`` after the solve comes out of
+    NumPy as ``SystemError`` (seen once in CI); ``solve`` raises the KeyboardInterrupt."""
+    from solvers import ipopt
+
+    real_flat, calls = ipopt._flat, []
+
+    def interrupted_flat(value):
+        calls.append(1)
+        if len(calls) == 2:   # the second conversion, as in the CI failure
+            try:
+                signal.raise_signal(signal.SIGINT)
+            except KeyboardInterrupt as interrupt:
+                raise SystemError("returned a result with an exception set") from interrupt
+        return real_flat(value)
+
+    problem = _slow_problem(5)
+    solver = IpoptSolver(problem)
+    monkeypatch.setattr(ipopt, "_flat", interrupted_flat)
+    with pytest.raises(KeyboardInterrupt):
+        solver.solve([0.1] * 5, [1.0], [-10] * 5, [10] * 5, [0], [50])
+    monkeypatch.setattr(ipopt, "_flat", real_flat)
+    assert solver.solve([0.1] * 5, [1.0], [-10] * 5, [10] * 5, [0], [50]).success
