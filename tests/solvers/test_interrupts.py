@@ -166,5 +166,5 @@ def test_ctrl_c_while_the_solution_is_converted_reaches_the_caller(monkeypatch) 
     monkeypatch.setattr(ipopt, "_flat", interrupted_flat)
     with pytest.raises(KeyboardInterrupt):
         solver.solve([0.1] * 5, [1.0], [-10] * 5, [10] * 5, [0], [50])
-    monkeypatch.setattr(ipopt, "_flat", real_flat)
+    monkeypatch.undo()
     assert solver.solve([0.1] * 5, [1.0], [-10] * 5, [10] * 5, [0], [50]).success
