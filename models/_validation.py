@@ -11,7 +11,7 @@ from typing import Any, Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from models.exceptions import DimensionError, NonFiniteError, ParameterError
+from .exceptions import DimensionError, NonFiniteError, ParameterError
 
 __all__ = [
     "as_array",

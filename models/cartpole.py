@@ -20,8 +20,8 @@ from typing import Any, Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from models._validation import check_nonnegative, check_positive
-from models.plant import Operations, Plant, frozen_array
+from ._validation import check_nonnegative, check_positive
+from .plant import Operations, Plant, frozen_array
 
 __all__ = ["CartPoleParameters", "CartPole"]
 

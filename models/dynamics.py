@@ -14,8 +14,8 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from models._validation import as_array, as_matrix, as_vector, check_nonnegative
-from models.exceptions import DimensionError, ParameterError
+from ._validation import as_array, as_matrix, as_vector, check_nonnegative
+from .exceptions import DimensionError, ParameterError
 
 __all__ = ["PriorModel", "LinearModel", "NonlinearModel", "Symbolic"]
 

@@ -3,7 +3,7 @@
 One independent exact GP per output on ``z = (x, u)`` (optionally mapped by a fixed matrix
 ``P``), hyperparameters from GPyTorch's exact marginal likelihood or fixed by the user, and
 an export to one fused CasADi function whose data all live in the parameter vector
-``theta`` (layout in :mod:`models.gp_export`), so that new data never change the NLP graph.
+``theta`` (layout in :mod:`safempc.models.gp_export`), so that new data never change the NLP graph.
 """
 
 from __future__ import annotations
@@ -15,16 +15,16 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from models._validation import as_array, as_matrix, check_positive
-from models.exceptions import DimensionError, NotFittedError, ParameterError
-from models.gp_export import (VARIANCE_FLOOR, ThetaLayout, build_functions, extend_factors,
+from ._validation import as_array, as_matrix, check_positive
+from .exceptions import DimensionError, NotFittedError, ParameterError
+from .gp_export import (VARIANCE_FLOOR, ThetaLayout, build_functions, extend_factors,
                               lipschitz_maxima, pack_theta, posterior_factors)
-from models.gp_metric import (LIPSCHITZ_METRICS, check_metric_name, gram, metric_factors,
+from .gp_metric import (LIPSCHITZ_METRICS, check_metric_name, gram, metric_factors,
                               std_lipschitz_bound)
-from models.kernels import (KERNELS, GPHyperparameters, kernel_columns,
+from .kernels import (KERNELS, GPHyperparameters, kernel_columns,
                             kernel_diagonal, kernel_matrix, learn_hyperparameters)
-from models.residual import LipschitzConstants
-from models.selection import greedy_max_variance
+from .residual import LipschitzConstants
+from .selection import greedy_max_variance
 
 __all__ = ["GPResidualModel", "GPHyperparameters", "residual_data", "LIPSCHITZ_METRICS"]
 
@@ -43,7 +43,7 @@ def residual_data(states: ArrayLike, inputs: ArrayLike, next_states: ArrayLike,
     next_states : array_like, shape (N, n_x)
     prior : callable
         Batched prior ``h(X, U) -> X_next``, shape (N, n_x) (e.g. a
-        :class:`models.dynamics.PriorModel`).
+        :class:`safempc.models.dynamics.PriorModel`).
 
     Returns
     -------
@@ -62,7 +62,7 @@ def residual_data(states: ArrayLike, inputs: ArrayLike, next_states: ArrayLike,
 class GPResidualModel:
     """Independent exact GPs of the residual ``g(z)``, ``z = (x, u)``, one per output.
 
-    Satisfies :class:`models.residual.ResidualModel`. ``__init__`` stores settings only;
+    Satisfies :class:`safempc.models.residual.ResidualModel`. ``__init__`` stores settings only;
     they are checked by :meth:`fit`.
 
     Parameters
@@ -73,7 +73,7 @@ class GPResidualModel:
         Add a linear kernel ``v z^T z'`` (the method's experiments use linear + Matern).
     max_points : int, default 150
         Training-set size kept (greedy maximum variance beyond it, see
-        :mod:`models.selection`) and number of slots in ``theta``.
+        :mod:`safempc.models.selection`) and number of slots in ``theta``.
     noise_lower_bound : float, default 1e-6
         Smallest noise variance on the standardised target scale: a GPyTorch constraint
         when fitting, and a requirement on fixed hyperparameters.
@@ -250,7 +250,7 @@ class GPResidualModel:
 
     @property
     def theta_layout(self) -> ThetaLayout:
-        """Where each quantity sits in ``theta`` (see :mod:`models.gp_export`)."""
+        """Where each quantity sits in ``theta`` (see :mod:`safempc.models.gp_export`)."""
         self._require_fitted()
         return ThetaLayout(self._map.shape[0], self.max_points, self.n_outputs)
 
@@ -265,7 +265,7 @@ class GPResidualModel:
         Shapes (n_outputs,1), (n_outputs,1), (n_outputs,n_inputs). The same object on every
         call while the structure (widths, kernel, linear, max_points, input map) is
         unchanged. ``std = target_scale * sqrt(clamped + STD_EPS)``, an upper bound of the
-        exact posterior std (module :mod:`models.gp_export`).
+        exact posterior std (module :mod:`safempc.models.gp_export`).
         """
         return self._export()[1]
 

@@ -37,8 +37,8 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg import cho_solve, lapack
 
-from models.exceptions import ParameterError
-from models.kernels import GPHyperparameters, casadi_kernel_terms
+from .exceptions import ParameterError
+from .kernels import GPHyperparameters, casadi_kernel_terms
 
 __all__ = ["VARIANCE_FLOOR", "STD_EPS", "ThetaLayout", "posterior_factors", "extend_factors",
            "pack_theta", "build_functions",

@@ -14,8 +14,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from models.exceptions import ParameterError
-from models.kernels import GPHyperparameters
+from .exceptions import ParameterError
+from .kernels import GPHyperparameters
 
 __all__ = ["LIPSCHITZ_METRICS", "check_metric_name", "kernel_rates", "metric_factors",
            "gram", "std_lipschitz_bound"]

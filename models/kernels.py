@@ -31,8 +31,8 @@ import numpy as np
 import torch
 from numpy.typing import ArrayLike, NDArray
 
-from models._validation import as_array, as_vector
-from models.exceptions import DimensionError, ParameterError
+from ._validation import as_array, as_vector
+from .exceptions import DimensionError, ParameterError
 
 __all__ = ["KernelName", "KERNELS", "DISTANCE_EPS", "GPHyperparameters", "kernel_matrix",
            "kernel_columns", "kernel_diagonal", "casadi_kernel_terms", "gpytorch_model",

@@ -25,9 +25,9 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 
-from models._validation import as_array, as_vector, check_nonnegative, check_positive
-from models.dynamics import LinearModel, Symbolic
-from models.exceptions import DimensionError, ParameterError
+from ._validation import as_array, as_vector, check_nonnegative, check_positive
+from .dynamics import LinearModel, Symbolic
+from .exceptions import DimensionError, ParameterError
 
 __all__ = ["Plant", "Operations", "NUMPY_OPERATIONS", "CASADI_OPERATIONS",
            "zoh_discretize", "halfspaces_from_polygon", "frozen_array"]

@@ -13,8 +13,8 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from models._validation import as_array, as_vector, check_symmetric_psd
-from models.exceptions import DimensionError, ParameterError
+from ._validation import as_array, as_vector, check_symmetric_psd
+from .exceptions import DimensionError, ParameterError
 
 __all__ = ["ResidualModel", "LipschitzConstants"]
 

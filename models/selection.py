@@ -14,8 +14,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from models.exceptions import ParameterError
-from models.kernels import GPHyperparameters, kernel_diagonal, kernel_matrix
+from .exceptions import ParameterError
+from .kernels import GPHyperparameters, kernel_diagonal, kernel_matrix
 
 __all__ = ["greedy_max_variance"]
 

@@ -11,9 +11,9 @@ from typing import Any, Callable
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from models._validation import as_array, as_vector, check_nonnegative
-from models.exceptions import ParameterError
-from models.gp import residual_data
+from ._validation import as_array, as_vector, check_nonnegative
+from .exceptions import ParameterError
+from .gp import residual_data
 
 __all__ = ["random_transitions", "policy_transitions"]
 
@@ -27,7 +27,7 @@ def random_transitions(plant: Any, half_widths: ArrayLike, n: int, rng: np.rando
 
     Parameters
     ----------
-    plant : models.plant.Plant
+    plant : safempc.models.plant.Plant
         Stepped with ``rng`` (so with its process noise).
     half_widths : array_like, shape (n_x + n_u,)
     n : int
@@ -55,7 +55,7 @@ def policy_transitions(plant: Any, policy: Callable[[Array], Array], states: Arr
 
     Parameters
     ----------
-    plant : models.plant.Plant
+    plant : safempc.models.plant.Plant
     policy : callable
         Batched ``u = policy(X)``, e.g. the backup controller.
     states : array_like, shape (N, n_x)

@@ -8,13 +8,19 @@ closed-loop simulator, and the geometry underneath.
 from __future__ import annotations
 
 from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
 
-from models.cartpole import CartPole, CartPoleParameters
-from models.dynamics import LinearModel, NonlinearModel, PriorModel
-from models.gp import LIPSCHITZ_METRICS, GPHyperparameters, GPResidualModel, residual_data
-from models.pendulum import InvertedPendulum, PendulumParameters
-from models.residual import LipschitzConstants, ResidualModel
-from models.transitions import policy_transitions, random_transitions
+from safempc import _checkout
+
+_checkout.install(Path(__file__).resolve().parent)  # before the leaves are imported
+
+from safempc.models.cartpole import CartPole, CartPoleParameters
+from safempc.models.dynamics import LinearModel, NonlinearModel, PriorModel
+from safempc.models.gp import (LIPSCHITZ_METRICS, GPHyperparameters, GPResidualModel,
+                               residual_data)
+from safempc.models.pendulum import InvertedPendulum, PendulumParameters
+from safempc.models.residual import LipschitzConstants, ResidualModel
+from safempc.models.transitions import policy_transitions, random_transitions
 from safempc.backup import LQRBackup
 from safempc.cautious import CautiousMPC, CautiousPredictor
 from safempc.config import PerformanceTrajectory, SafeMPCConfig, TrackingCost
@@ -37,7 +43,7 @@ from safempc.predictor import EllipsoidalPredictor
 from safempc.safe_set import SafeSetReport, largest_verified_scale, verify_safe_set
 from safempc.simulation import SimulationRecord, simulate
 from safempc.tightening import TubeConstraints
-from solvers import IpoptOptions
+from safempc.solvers import IpoptOptions
 
 try:
     __version__ = version("safempc")

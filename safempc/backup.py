@@ -12,9 +12,9 @@ import control
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from models._validation import as_array, as_matrix, as_vector, check_symmetric_psd
-from models.exceptions import DimensionError, ParameterError
-from models.plant import Plant
+from safempc.models._validation import as_array, as_matrix, as_vector, check_symmetric_psd
+from safempc.models.exceptions import DimensionError, ParameterError
+from safempc.models.plant import Plant
 
 __all__ = ["LQRBackup"]
 
@@ -96,7 +96,7 @@ class LQRBackup:
 
         Parameters
         ----------
-        plant : models.plant.Plant
+        plant : safempc.models.plant.Plant
         Q : array_like, shape (n_x, n_x), optional
             Default: ``plant.default_lqr_weights[0]``.
         R : array_like, shape (n_u, n_u), optional

@@ -23,10 +23,10 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike
 
-from models._validation import as_matrix, check_positive, check_symmetric_psd
-from models.dynamics import PriorModel
-from models.exceptions import DimensionError
-from models.residual import ResidualModel
+from safempc.models._validation import as_matrix, check_positive, check_symmetric_psd
+from safempc.models.dynamics import PriorModel
+from safempc.models.exceptions import DimensionError
+from safempc.models.residual import ResidualModel
 from safempc.controller import SafeMPC
 from safempc.predictor import call_inline, rollout_function
 

@@ -11,11 +11,11 @@ from typing import Any, Callable, Union
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from models._validation import as_array, as_matrix, as_vector, check_positive
-from models.exceptions import DimensionError, ParameterError
-from models.residual import LipschitzConstants
+from safempc.models._validation import as_array, as_matrix, as_vector, check_positive
+from safempc.models.exceptions import DimensionError, ParameterError
+from safempc.models.residual import LipschitzConstants
 from safempc.polytope import Polytope
-from solvers import IpoptOptions
+from safempc.solvers import IpoptOptions
 
 __all__ = ["PerformanceTrajectory", "TrackingCost", "SafeMPCConfig", "Objective"]
 
@@ -237,7 +237,7 @@ class SafeMPCConfig:
 
         Parameters
         ----------
-        plant : models.plant.Plant
+        plant : safempc.models.plant.Plant
             Provides ``safe_set`` and ``state_constraints`` as ``(H, h)`` arrays and
             ``input_lower`` / ``input_upper``.
         horizon : int

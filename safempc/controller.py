@@ -9,17 +9,17 @@ import control
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from models._validation import as_array, as_vector
-from models.dynamics import PriorModel
-from models.exceptions import DimensionError, ParameterError
-from models.residual import ResidualModel
+from safempc.models._validation import as_array, as_vector
+from safempc.models.dynamics import PriorModel
+from safempc.models.exceptions import DimensionError, ParameterError
+from safempc.models.residual import ResidualModel
 from safempc.config import SafeMPCConfig
 from safempc.exceptions import PlanningError
 from safempc.nlp import SafeMPCProblem
 from safempc.plan import InputSource, Plan, StepInfo
 from safempc.predictor import EllipsoidalPredictor
 from safempc.safe_set import check_safe_set_inside
-from solvers import IpoptSolver, NLPProblem, NLPSolver, SolveResult
+from safempc.solvers import IpoptSolver, NLPProblem, NLPSolver, SolveResult
 
 __all__ = ["SafeMPC", "BackupController", "SolverFactory"]
 
@@ -46,7 +46,7 @@ class SafeMPC:
         The known model ``h``.
     model : ResidualModel
         The learned residual ``g``; :meth:`update_model` needs it to have
-        ``add(z, y)`` (as :class:`models.gp.GPResidualModel` has).
+        ``add(z, y)`` (as :class:`safempc.models.gp.GPResidualModel` has).
     backup : callable
         ``backup(x) -> u``, the controller under which ``safe_set`` is safe (5.10).
         Its ``Q`` and ``R`` weights give the default feedback gains.

@@ -16,9 +16,9 @@ from typing import Sequence
 
 import numpy as np
 
-from models.gp import GPResidualModel
-from models.pendulum import InvertedPendulum
-from models.transitions import policy_transitions, random_transitions
+from safempc.models.gp import GPResidualModel
+from safempc.models.pendulum import InvertedPendulum
+from safempc.models.transitions import policy_transitions, random_transitions
 from safempc.backup import LQRBackup
 from safempc.config import SafeMPCConfig
 from safempc.controller import SafeMPC

@@ -59,7 +59,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
-from models.exceptions import ParameterError
+from safempc.models.exceptions import ParameterError
 
 __all__ = [
     "EIGENVALUE_BOUNDS",

@@ -23,8 +23,8 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from models._validation import as_matrix, as_vector, check_symmetric_psd
-from models.exceptions import DimensionError
+from safempc.models._validation import as_matrix, as_vector, check_symmetric_psd
+from safempc.models.exceptions import DimensionError
 
 __all__ = [
     "Ellipsoid",

@@ -7,7 +7,7 @@ they were raised. All derive from :class:`SafeMPCError` and a built-in exception
 
 from __future__ import annotations
 
-from models.exceptions import (
+from safempc.models.exceptions import (
     DimensionError,
     NonFiniteError,
     NotFittedError,

@@ -17,13 +17,13 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
-from models.dynamics import PriorModel
-from models.residual import ResidualModel
+from safempc.models.dynamics import PriorModel
+from safempc.models.residual import ResidualModel
 from safempc.config import SafeMPCConfig
 from safempc.objectives import TrajectorySymbols, build_objective
 from safempc.predictor import EllipsoidalPredictor, call_inline
 from safempc.tightening import TubeConstraints
-from solvers import NLPProblem
+from safempc.solvers import NLPProblem
 
 __all__ = ["SafeMPCProblem", "Solution"]
 

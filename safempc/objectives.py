@@ -12,7 +12,7 @@ from typing import Callable
 
 import casadi as ca
 
-from models.exceptions import ParameterError
+from safempc.models.exceptions import ParameterError
 from safempc.config import SafeMPCConfig, TrackingCost
 
 __all__ = ["TrajectorySymbols", "build_objective", "exploration", "initial_std",

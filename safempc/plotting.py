@@ -12,7 +12,7 @@ from typing import Any, Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from models.exceptions import DimensionError
+from safempc.models.exceptions import DimensionError
 from safempc.polytope import Polytope
 
 __all__ = ["plot_tube", "plot_polytope", "ellipse_outline", "add_headroom"]

@@ -9,8 +9,8 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import linprog
 from scipy.spatial import ConvexHull, QhullError
 
-from models._validation import as_matrix, as_vector, check_symmetric_psd
-from models.exceptions import DimensionError, ParameterError
+from safempc.models._validation import as_matrix, as_vector, check_symmetric_psd
+from safempc.models.exceptions import DimensionError, ParameterError
 
 __all__ = ["Polytope"]
 

@@ -13,7 +13,7 @@ From ``R = E(p, Q)`` under ``u = K (x - p) + k``, linearised at ``a = (p, k)``::
     R+  = E(p+, G Q G^T) (+) E(0, n diag(d^2))   [(+) noise]
 
 When the Lipschitz constants hold in metrics ``||.||_j`` (``M_j``, see
-:class:`models.residual.LipschitzConstants`), output ``j`` uses its own reach radius
+:class:`safempc.models.residual.LipschitzConstants`), output ``j`` uses its own reach radius
 ``l_j = sqrt(lambda_max_bound(Q S^T M_j S))``, ``S = [I; K]``, in the mean and std terms::
 
     d_j = L_dh_j / 2 * l^2 + L_dmu_j / 2 * l_j^2 + beta (sigma_j(a) + L_sigma_j l_j)
@@ -31,11 +31,11 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from models._validation import as_array, as_matrix, as_vector, check_positive, \
+from safempc.models._validation import as_array, as_matrix, as_vector, check_positive, \
     check_symmetric_psd
-from models.dynamics import PriorModel
-from models.exceptions import DimensionError, NonFiniteError, ParameterError
-from models.residual import LipschitzConstants, ResidualModel
+from safempc.models.dynamics import PriorModel
+from safempc.models.exceptions import DimensionError, NonFiniteError, ParameterError
+from safempc.models.residual import LipschitzConstants, ResidualModel
 from safempc.eigen_bounds import DEFAULT_EIGENVALUE_BOUND, check_bound_name, \
     lambda_max_upper_bound
 from safempc.ellipsoid import box_to_ellipsoid_shape, minkowski_shape

@@ -15,8 +15,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from models.exceptions import DimensionError, ParameterError
-from models.plant import Plant
+from safempc.models.exceptions import DimensionError, ParameterError
+from safempc.models.plant import Plant
 from safempc.backup import LQRBackup
 from safempc.polytope import Polytope
 
@@ -95,7 +95,7 @@ def verify_safe_set(plant: Plant, backup: LQRBackup, safe_set: Polytope,
 
     Parameters
     ----------
-    plant : models.plant.Plant
+    plant : safempc.models.plant.Plant
         The true plant; simulated without noise.
     backup : LQRBackup
         The backup controller, saturated to its input bounds.

@@ -10,8 +10,8 @@ from typing import Any, Callable, Protocol
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from models._validation import as_vector
-from models.exceptions import ParameterError
+from safempc.models._validation import as_vector
+from safempc.models.exceptions import ParameterError
 
 __all__ = ["SimulationRecord", "simulate"]
 

@@ -21,7 +21,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from models.exceptions import DimensionError, ParameterError
+from safempc.models.exceptions import DimensionError, ParameterError
 from safempc.ellipsoid import EPS_MARGIN, halfspace_margins
 from safempc.polytope import Polytope
 

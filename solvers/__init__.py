@@ -3,8 +3,8 @@
 A leaf package: it never imports ``safempc`` or ``models``.
 """
 
-from solvers.ipopt import IpoptOptions, IpoptSolver
-from solvers.problem import NLPProblem, NLPSolver, SolveResult, SolverInputError
+from .ipopt import IpoptOptions, IpoptSolver
+from .problem import NLPProblem, NLPSolver, SolveResult, SolverInputError
 
 __all__ = ["IpoptOptions", "IpoptSolver", "NLPProblem", "NLPSolver", "SolveResult",
            "SolverInputError"]

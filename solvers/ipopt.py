@@ -11,8 +11,8 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from solvers.interrupts import signals_reraised
-from solvers.problem import NLPProblem, SolveResult, SolverInputError
+from .interrupts import signals_reraised
+from .problem import NLPProblem, SolveResult, SolverInputError
 
 __all__ = ["IpoptOptions", "IpoptSolver"]
 
@@ -154,7 +154,7 @@ class IpoptSolver:
         ------
         KeyboardInterrupt
             Ctrl-C during the solve (more generally, what a Python SIGINT or SIGTERM
-            handler raised during it; see :mod:`solvers.interrupts`), which CasADi would
+            handler raised during it; see :mod:`safempc.solvers.interrupts`), which CasADi would
             otherwise turn into a failed solve.
         """
         prob = self.problem

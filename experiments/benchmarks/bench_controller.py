@@ -49,7 +49,7 @@ import numpy as np  # noqa: E402
 
 from safempc.plan import InputSource  # noqa: E402
 from safempc.simulation import simulate  # noqa: E402
-from solvers import IpoptOptions, SolveResult  # noqa: E402
+from safempc.solvers import IpoptOptions, SolveResult  # noqa: E402
 
 HORIZONS = (1, 2, 3, 4, 5)
 COLD_EVERY = 10

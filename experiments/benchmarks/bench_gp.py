@@ -28,8 +28,8 @@ import gpytorch
 import numpy as np
 import torch
 
-from models.gp import GPHyperparameters, GPResidualModel
-from models.kernels import gpytorch_model
+from safempc.models.gp import GPHyperparameters, GPResidualModel
+from safempc.models.kernels import gpytorch_model
 
 REPEATS = 15
 STAGES = 20

@@ -18,9 +18,9 @@ from typing import Callable
 import casadi as ca
 import numpy as np
 
-from models.cartpole import CartPole
-from models.gp import GPResidualModel
-from models.residual import LipschitzConstants
+from safempc.models.cartpole import CartPole
+from safempc.models.gp import GPResidualModel
+from safempc.models.residual import LipschitzConstants
 from safempc.eigen_bounds import EIGENVALUE_BOUNDS
 from safempc.predictor import EllipsoidalPredictor
 
@@ -80,7 +80,7 @@ def bench(name: str, plant, half: np.ndarray) -> None:  # type: ignore[no-untype
 
 
 def main() -> None:
-    from models.pendulum import InvertedPendulum
+    from safempc.models.pendulum import InvertedPendulum
 
     print("median [interquartile range] over", REPEATS, "evaluations; build = graph "
           "construction in Python")

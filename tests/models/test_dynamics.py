@@ -8,8 +8,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from models.dynamics import LinearModel, NonlinearModel
-from models.exceptions import DimensionError, NonFiniteError, ParameterError
+from safempc.models.dynamics import LinearModel, NonlinearModel
+from safempc.models.exceptions import DimensionError, NonFiniteError, ParameterError
 
 DT = 0.1
 A = np.array([[1.0, 0.1, 0.0], [0.2, 0.9, 0.1], [0.0, -0.3, 1.1]])
@@ -165,7 +165,7 @@ def test_nonlinear_model_bad_construction() -> None:
 def test_a_nonlinear_subclass_without_gradient_lipschitz_is_refused() -> None:
     """The curvature of h enters the safety tube; a user subclass of PriorModel that
     forgets it used to get 0 silently. Only an affine h may leave it out."""
-    from models.dynamics import PriorModel
+    from safempc.models.dynamics import PriorModel
 
     class Pendulum(PriorModel):
         def __init__(self) -> None:

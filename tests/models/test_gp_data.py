@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from models.dynamics import LinearModel
-from models.gp import GPHyperparameters, GPResidualModel, residual_data
-from models.selection import greedy_max_variance
+from safempc.models.dynamics import LinearModel
+from safempc.models.gp import GPHyperparameters, GPResidualModel, residual_data
+from safempc.models.selection import greedy_max_variance
 
 
 def _data(n: int, width: int = 3, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from models.exceptions import DimensionError, NonFiniteError, NotFittedError, ParameterError
-from models.gp import GPHyperparameters, GPResidualModel
+from safempc.models.exceptions import DimensionError, NonFiniteError, NotFittedError, ParameterError
+from safempc.models.gp import GPHyperparameters, GPResidualModel
 
 HYP = GPHyperparameters([[0.5, 0.5, 0.5]], [1.0], [1e-3])
 

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-import models.kernels
-from models.gp import GPHyperparameters, GPResidualModel
-from models.residual import ResidualModel
+import safempc.models.kernels
+from safempc.models.gp import GPHyperparameters, GPResidualModel
+from safempc.models.residual import ResidualModel
 
 CASES = [(kernel, linear, width) for kernel in ("rbf", "matern52")
          for linear in (False, True) for width in (3, 5)]
@@ -177,7 +177,7 @@ def test_matern_derivatives_finite_at_training_inputs(linear: bool) -> None:
 
 
 def test_distance_eps_is_what_keeps_matern_hessians_finite(monkeypatch) -> None:
-    monkeypatch.setattr(models.kernels, "DISTANCE_EPS", 0.0)
+    monkeypatch.setattr(safempc.models.kernels, "DISTANCE_EPS", 0.0)
     gp = _model("matern52", False, 3)
     z = ca.MX.sym("z", 3)
     mean, std, _ = gp.casadi_function()(z, gp.parameter_vector())

@@ -9,11 +9,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 
-from models.cartpole import CartPole, CartPoleParameters
-from models.dynamics import LinearModel
-from models.exceptions import DimensionError, NonFiniteError, ParameterError
-from models.pendulum import PendulumParameters, InvertedPendulum
-from models.plant import halfspaces_from_polygon, zoh_discretize
+from safempc.models.cartpole import CartPole, CartPoleParameters
+from safempc.models.dynamics import LinearModel
+from safempc.models.exceptions import DimensionError, NonFiniteError, ParameterError
+from safempc.models.pendulum import PendulumParameters, InvertedPendulum
+from safempc.models.plant import halfspaces_from_polygon, zoh_discretize
 from safempc.polytope import Polytope
 
 PLANTS = [InvertedPendulum, CartPole]

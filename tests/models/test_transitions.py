@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from models.exceptions import DimensionError, ParameterError
-from models.pendulum import InvertedPendulum
-from models.transitions import policy_transitions, random_transitions
+from safempc.models.exceptions import DimensionError, ParameterError
+from safempc.models.pendulum import InvertedPendulum
+from safempc.models.transitions import policy_transitions, random_transitions
 
 
 def test_random_transitions_are_residuals_of_the_prior_in_the_box() -> None:

@@ -21,12 +21,12 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from models.cartpole import CartPole
-from models.gp import GPHyperparameters, GPResidualModel
-from models.pendulum import InvertedPendulum
-from models.plant import Plant
-from models.residual import LipschitzConstants
-from models.transitions import policy_transitions, random_transitions
+from safempc.models.cartpole import CartPole
+from safempc.models.gp import GPHyperparameters, GPResidualModel
+from safempc.models.pendulum import InvertedPendulum
+from safempc.models.plant import Plant
+from safempc.models.residual import LipschitzConstants
+from safempc.models.transitions import policy_transitions, random_transitions
 from safempc.backup import LQRBackup
 from safempc.config import SafeMPCConfig, TrackingCost
 from safempc.controller import SafeMPC

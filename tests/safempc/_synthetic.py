@@ -30,8 +30,8 @@ import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
-from models.dynamics import LinearModel, NonlinearModel, PriorModel
-from models.residual import LipschitzConstants
+from safempc.models.dynamics import LinearModel, NonlinearModel, PriorModel
+from safempc.models.residual import LipschitzConstants
 
 
 class SyntheticResidual:

@@ -8,8 +8,8 @@ import scipy.linalg
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from models.cartpole import CartPole
-from models.pendulum import InvertedPendulum
+from safempc.models.cartpole import CartPole
+from safempc.models.pendulum import InvertedPendulum
 from safempc.backup import LQRBackup
 from safempc.exceptions import DimensionError, NonFiniteError, ParameterError
 

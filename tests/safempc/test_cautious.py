@@ -7,8 +7,8 @@ import pytest
 
 import safempc as sm
 from _residuals import ConstantResidual
-from models.dynamics import LinearModel
-from models.residual import LipschitzConstants
+from safempc.models.dynamics import LinearModel
+from safempc.models.residual import LipschitzConstants
 from safempc.plan import InputSource
 
 A = np.array([[1.0, 0.1], [0.0, 1.0]])

@@ -30,7 +30,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from models.plant import Plant
+from safempc.models.plant import Plant
 from safempc.backup import LQRBackup
 from safempc.plan import InputSource, Plan
 from safempc.polytope import Polytope

@@ -8,11 +8,11 @@ import pytest
 import scipy.linalg
 
 import safempc as sm
-from models.dynamics import LinearModel
-from models.residual import LipschitzConstants
+from safempc.models.dynamics import LinearModel
+from safempc.models.residual import LipschitzConstants
 from safempc.controller import SafeMPC
 from safempc.plan import InputSource
-from solvers import IpoptOptions, IpoptSolver, SolveResult
+from safempc.solvers import IpoptOptions, IpoptSolver, SolveResult
 from _residuals import ConstantResidual
 
 A = np.array([[1.0, 0.1], [0.0, 1.0]])

@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from models.exceptions import ParameterError
+from safempc.models.exceptions import ParameterError
 from safempc.eigen_bounds import DEFAULT_EIGENVALUE_BOUND, EIGENVALUE_BOUNDS, \
     lambda_max_upper_bound, schatten_bound
 

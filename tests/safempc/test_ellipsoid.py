@@ -9,7 +9,7 @@ import matplotlib
 import numpy as np
 import pytest
 
-from models.exceptions import DimensionError, NonFiniteError, ParameterError
+from safempc.models.exceptions import DimensionError, NonFiniteError, ParameterError
 from safempc.ellipsoid import Ellipsoid, affine_image, box_to_ellipsoid_shape, \
     feedback_input_ellipsoid, halfspace_margins, minkowski_shape, minkowski_sum
 from safempc.plotting import add_headroom, ellipse_outline, plot_tube

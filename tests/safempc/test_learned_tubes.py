@@ -26,9 +26,9 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-pendulum = pytest.importorskip("models.pendulum")
-cartpole = pytest.importorskip("models.cartpole")
-gp = pytest.importorskip("models.gp")
+pendulum = pytest.importorskip("safempc.models.pendulum")
+cartpole = pytest.importorskip("safempc.models.cartpole")
+gp = pytest.importorskip("safempc.models.gp")
 
 from safempc.ellipsoid import Ellipsoid  # noqa: E402
 from safempc.predictor import EllipsoidalPredictor  # noqa: E402

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 from _synthetic import SyntheticResidual, linear_system, sine_system
 
-from models.dynamics import LinearModel
-from models.exceptions import DimensionError, NonFiniteError, ParameterError
-from models.residual import LipschitzConstants, ResidualModel
+from safempc.models.dynamics import LinearModel
+from safempc.models.exceptions import DimensionError, NonFiniteError, ParameterError
+from safempc.models.residual import LipschitzConstants, ResidualModel
 from safempc.predictor import EllipsoidalPredictor
 
 

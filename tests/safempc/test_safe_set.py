@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from models.cartpole import SAFE_SET_SOURCE_H, SAFE_SET_SOURCE_h, CartPole
-from models.pendulum import InvertedPendulum, PendulumParameters
+from safempc.models.cartpole import SAFE_SET_SOURCE_H, SAFE_SET_SOURCE_h, CartPole
+from safempc.models.pendulum import InvertedPendulum, PendulumParameters
 from safempc.backup import LQRBackup
 from safempc.exceptions import DimensionError, ParameterError
 from safempc.polytope import Polytope

@@ -20,7 +20,7 @@ from _synthetic import SyntheticResidual, System, linear_system, normalized_dist
     sine_system
 
 import safempc.predictor as predictor_module
-from models.dynamics import LinearModel
+from safempc.models.dynamics import LinearModel
 from safempc.eigen_bounds import EIGENVALUE_BOUNDS, lambda_max_upper_bound
 from safempc.ellipsoid import Ellipsoid
 from safempc.predictor import EllipsoidalPredictor

@@ -6,7 +6,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from models.exceptions import DimensionError, ParameterError
+from safempc.models.exceptions import DimensionError, ParameterError
 from safempc.ellipsoid import Ellipsoid
 from safempc.polytope import Polytope
 from safempc.tightening import TubeConstraints, halfspace_margins, input_margins, \

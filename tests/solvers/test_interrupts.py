@@ -12,8 +12,8 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from solvers import IpoptSolver, NLPProblem
-from solvers.interrupts import signals_reraised
+from safempc.solvers import IpoptSolver, NLPProblem
+from safempc.solvers.interrupts import signals_reraised
 
 
 @pytest.fixture(autouse=True)
@@ -148,7 +148,7 @@ def test_ctrl_c_inside_ipopt_reaches_the_caller() -> None:
 def test_ctrl_c_while_the_solution_is_converted_reaches_the_caller(monkeypatch) -> None:
     """A SIGINT that lands inside CasADi's ``DM.__array__`` after the solve comes out of
     NumPy as ``SystemError`` (seen once in CI); ``solve`` raises the KeyboardInterrupt."""
-    from solvers import ipopt
+    from safempc.solvers import ipopt
 
     real_flat, calls = ipopt._flat, []
 

@@ -7,7 +7,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from solvers import IpoptOptions, IpoptSolver, NLPProblem, SolverInputError
+from safempc.solvers import IpoptOptions, IpoptSolver, NLPProblem, SolverInputError
 
 
 def _projection_problem() -> NLPProblem:
