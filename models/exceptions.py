@@ -1,11 +1,15 @@
-"""The exception hierarchy of the safempc distribution.
+"""The exception hierarchy of safempc and its models.
 
-Every error raised for bad input derives from :class:`SafeMPCError` and from the
-built-in exception a caller would expect (``ValueError`` for a wrong value,
-``RuntimeError`` for a call in the wrong state), as python-control does.
+Every error that ``safempc`` and ``safempc.models`` raise for bad input derives from
+:class:`SafeMPCError` and from the built-in exception a caller would expect
+(``ValueError`` for a wrong value, ``RuntimeError`` for a call in the wrong state), as
+python-control does.
 
-The classes live in ``models`` because ``models`` is the leaf package that the others
-may import; :mod:`safempc.exceptions` re-exports them, and users catch them from there.
+The classes live in ``models`` because ``models`` is a leaf package that the core may
+import; :mod:`safempc.exceptions` re-exports them, and users catch them from there.
+``safempc.solvers`` is a leaf too and may not import ``models``: its
+:class:`safempc.solvers.SolverInputError` derives from ``ValueError`` only, not from
+:class:`SafeMPCError`.
 """
 
 from __future__ import annotations
@@ -20,7 +24,7 @@ __all__ = [
 
 
 class SafeMPCError(Exception):
-    """Base class of every error raised by safempc, models and solvers."""
+    """Base class of the errors raised by safempc and safempc.models."""
 
 
 class DimensionError(SafeMPCError, ValueError):

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from enum import Enum
 
 import numpy as np
@@ -74,7 +74,8 @@ class StepInfo:
     Attributes
     ----------
     feasible : bool
-        A new plan was found: the solver succeeded and every margin re-checked >= -tol.
+        A new plan was found: the solver succeeded and every margin, re-evaluated
+        numerically, is >= 0.
     solver_success : bool
         The solver's own success flag.
     status : str
@@ -104,4 +105,3 @@ class StepInfo:
     min_margin: float
     clipped: bool = False
     objective: float = float("nan")
-    extra: dict = field(default_factory=dict, compare=False)

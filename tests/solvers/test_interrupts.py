@@ -112,7 +112,7 @@ def test_outside_the_main_thread_nothing_changes() -> None:
 
 
 def _slow_problem(n: int = 200) -> NLPProblem:
-    """A problem that takes Ipopt milliseconds per solve (6 ms here)."""
+    """A problem that takes Ipopt milliseconds per solve."""
     x = ca.SX.sym("x", n)
     p = ca.SX.sym("p")
     return NLPProblem(x=x, p=p, f=ca.sum1((x - p) ** 4) + ca.sum1(ca.sin(x) ** 2),
