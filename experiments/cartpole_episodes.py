@@ -3,8 +3,8 @@
 Each episode starts near ``start`` (a small uniform spread) and lasts ``episode_length``
 steps; the task is a quadratic tracking cost towards ``target`` (close to the wall
 ``x <= 3``, a state constraint). After every episode the GP gets the episode's
-transitions as one batch (``gp.add``, then ``controller.refresh_model_parameters()``); the
-episode itself runs with ``learn=False`` and starts from a reset controller (no plan, no
+transitions as one batch (``gp.add``; the controller reads the GP's parameters at every
+solve); the episode itself runs with ``learn=False`` and starts from a reset controller (no plan, no
 warm start). The GP sees ``(x', theta, theta', u)``: the residual does not depend on the
 cart position.
 
@@ -140,7 +140,7 @@ def stage_cost(config: Config, states: np.ndarray, inputs: np.ndarray) -> float:
 
 
 def make_controller(config: Config, unit: dict[str, Any], plant: sm.CartPole,
-                    gp: sm.GPResidualModel, lipschitz: sm.LipschitzConstants) -> sm.SafeMPC:
+                    gp: sm.GPResidualModel, lipschitz: sm.LipschitzConstants) -> sm.TubeMPC:
     """The unit's SafeMPC or CautiousMPC."""
     prior, backup = plant.prior(), sm.LQRBackup.for_plant(plant)
     T, H = unit["horizon"], unit["perf_horizon"]
@@ -151,13 +151,14 @@ def make_controller(config: Config, unit: dict[str, Any], plant: sm.CartPole,
     gains = None  # 1: the controller's default, the prior's LQR gain
     if config.feedback_gain_scale != 1.0:
         gains = config.feedback_gain_scale * sm.default_gain(prior, backup)
-    mpc_config = sm.SafeMPCConfig.for_plant(plant, horizon=T, lipschitz=lipschitz,
-                                            beta=config.beta, objective="tracking",
-                                            tracking=tracking, performance=performance,
-                                            feedback_gains=gains,
-                                            solver=config.solver_options())
-    kind = sm.SafeMPC if unit["controller"] == "safempc" else sm.CautiousMPC
-    return kind(mpc_config, prior, gp, backup)
+    settings = dict(beta=config.beta, objective="tracking", tracking=tracking,
+                    performance=performance, feedback_gains=gains,
+                    solver=config.solver_options())
+    if unit["controller"] == "safempc":
+        return sm.SafeMPC(sm.SafeMPCConfig.for_plant(plant, horizon=T, lipschitz=lipschitz,
+                                                     **settings), prior, gp, backup)
+    return sm.CautiousMPC(sm.CautiousMPCConfig.for_plant(plant, horizon=T, **settings),
+                          prior, gp, backup)
 
 
 def run_unit(config: Config, unit: dict[str, Any], run: RunDir, progress: Progress) -> None:
@@ -191,7 +192,6 @@ def run_unit(config: Config, unit: dict[str, Any], run: RunDir, progress: Progre
         for name in ("plan", "shifted", "backup"):
             m[f"n_{name}"][e] = counts.get(name, 0)
         gp.add(*_batch(record.states, record.inputs, prior))
-        controller.refresh_model_parameters()
         run.save_checkpoint(key, m, e + 1, rng)
         progress.tick(cost=m["cost"][e], failures=float(m["failure"][:e + 1].sum()))
     run.save_unit(key, m)

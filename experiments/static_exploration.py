@@ -124,7 +124,6 @@ def run_unit(config: Config, unit: dict[str, Any], run: RunDir, progress: Progre
             x_next = np.asarray(plant.step(x0, u0, rng), float).reshape(n_x)
             residual = x_next - np.asarray(prior(x0, u0), float).reshape(n_x)
             gp.add(np.hstack([x0, u0])[None], residual[None])
-            controller.refresh_model_parameters()
             m["sampled"][i] = True
             m["x0"][i], m["u0"][i], m["x_next"][i], m["residual"][i] = x0, u0, x_next, residual
             m["objective"][i] = best_objective

@@ -23,8 +23,9 @@ from safempc.models.residual import LipschitzConstants, ResidualModel
 from safempc.models.transitions import policy_transitions, random_transitions
 from safempc.backup import LQRBackup
 from safempc.cautious import CautiousMPC, CautiousPredictor
-from safempc.config import PerformanceTrajectory, SafeMPCConfig, TrackingCost
-from safempc.controller import SafeMPC, default_gain
+from safempc.config import (CautiousMPCConfig, MPCConfig, PerformanceTrajectory, SafeMPCConfig,
+                            TrackingCost)
+from safempc.controller import SafeMPC, TubeMPC, default_gain
 from safempc.eigen_bounds import EIGENVALUE_BOUNDS, lambda_max_upper_bound
 from safempc.ellipsoid import Ellipsoid, box_to_ellipsoid_shape
 from safempc.exceptions import (
@@ -60,8 +61,9 @@ __all__ = [
     "policy_transitions",
     "ResidualModel", "LipschitzConstants",
     # controllers
-    "SafeMPCConfig", "TrackingCost", "PerformanceTrajectory", "SafeMPC", "CautiousMPC",
-    "CautiousPredictor", "LQRBackup", "default_gain", "IpoptOptions", "TrajectorySymbols",
+    "MPCConfig", "SafeMPCConfig", "CautiousMPCConfig", "TrackingCost", "PerformanceTrajectory",
+    "TubeMPC", "SafeMPC", "CautiousMPC", "CautiousPredictor", "LQRBackup", "default_gain",
+    "IpoptOptions", "TrajectorySymbols",
     "Plan", "StepInfo", "InputSource",
     # simulation and safe sets
     "simulate", "SimulationRecord", "verify_safe_set", "SafeSetReport",

@@ -10,24 +10,22 @@ mean of the learned model and propagates its uncertainty by linearisation,
 and tightens the constraints with ``beta`` standard deviations of the predicted
 uncertainty, ``H m_t + beta sqrt(H S_t H^T) <= h``, with **no** terminal safe set. Written as
 ellipsoids, the tightened constraints are exactly the tube constraints on
-``E(m_t, beta^2 S_t)``, so the baseline reuses the SafeMPC problem with this predictor and
-without the terminal constraint. It gives no safety guarantee: the linearised covariance is
-not an outer bound, and nothing ensures a return path.
+``E(m_t, beta^2 S_t)``, so the baseline is the same controller (:class:`TubeMPC`) with
+this predictor and without the terminal constraint. It gives no safety guarantee: the
+linearised covariance is not an outer bound, and nothing ensures a return path.
 """
 
 from __future__ import annotations
 
-from functools import lru_cache
-
 import casadi as ca
-import numpy as np
 from numpy.typing import ArrayLike
 
 from safempc.models._validation import as_matrix, check_positive, check_symmetric_psd
 from safempc.models.dynamics import PriorModel
-from safempc.models.exceptions import DimensionError
+from safempc.models.exceptions import DimensionError, ParameterError
 from safempc.models.residual import ResidualModel
-from safempc.controller import SafeMPC
+from safempc.config import CautiousMPCConfig
+from safempc.controller import BackupController, SolverFactory, TubeMPC, check_models
 from safempc.predictor import call_inline, rollout_function
 
 __all__ = ["CautiousPredictor", "CautiousMPC"]
@@ -60,6 +58,7 @@ class CautiousPredictor:
         self._noise = ca.DM.zeros(n_x, n_x) if noise_covariance is None else ca.DM(
             check_symmetric_psd(as_matrix(noise_covariance, "noise_covariance", n_x, n_x),
                                 "noise_covariance"))
+        self._rollouts: dict[int, ca.Function] = {}
 
     @property
     def n_x(self) -> int:
@@ -103,24 +102,52 @@ class CautiousPredictor:
             stds.append(sigma)
         return centres, shapes, stds
 
-    @lru_cache(maxsize=None)
     def rollout_function(self, horizon: int) -> ca.Function:
         """``(x0, k (n_u, T), K (n_u, n_x T), theta) -> (centres (n_x, T), shapes
-        (n_x, n_x T))`` for numeric evaluation."""
-        return rollout_function(self, horizon, f"cautious_rollout_{horizon}")
+        (n_x, n_x T))`` for numeric evaluation; built once per horizon and kept by this
+        predictor."""
+        horizon = int(horizon)
+        if horizon < 1:
+            raise ParameterError(f"horizon must be >= 1, got {horizon}")
+        if horizon not in self._rollouts:
+            self._rollouts[horizon] = rollout_function(self, horizon,
+                                                       f"cautious_rollout_{horizon}")
+        return self._rollouts[horizon]
 
 
-class CautiousMPC(SafeMPC):
-    """The cautious-MPC baseline with the :class:`SafeMPC` interface and fallback.
+class CautiousMPC(TubeMPC):
+    """The cautious-MPC baseline: a :class:`TubeMPC` with the :class:`CautiousPredictor`
+    and no terminal set.
 
-    Takes the same configuration; its ``safe_set`` is ignored (no terminal constraint)
-    and its Lipschitz constants are not used. On failure it applies the shifted previous
-    plan and then the backup, like SafeMPC, but without SafeMPC's guarantee.
+    On failure it applies the shifted previous plan and then the backup, as SafeMPC does,
+    but without SafeMPC's guarantee.
+
+    Parameters
+    ----------
+    config : CautiousMPCConfig
+        Its ``beta`` and ``noise_covariance`` set the predictor; it has no safe set and
+        no Lipschitz constants.
+    prior : PriorModel
+    model : ResidualModel
+    backup : callable
+        ``backup(x) -> u``, applied when no plan is left; its ``Q`` and ``R`` weights give
+        the default feedback gains.
+    solver : callable, optional
+        ``solver(problem) -> NLPSolver``; default Ipopt with ``config.solver``.
+
+    Raises
+    ------
+    ParameterError
+        ``config`` is not a :class:`CautiousMPCConfig`.
+    DimensionError
+        The prior or the model does not fit the configuration.
     """
 
-    uses_terminal_set = False
-
-    def _make_predictor(self):
-        config = self.config
-        return CautiousPredictor(self.prior, self.model, config.beta,
-                                 noise_covariance=config.noise_shape)
+    def __init__(self, config: CautiousMPCConfig, prior: PriorModel, model: ResidualModel,
+                 backup: BackupController, solver: SolverFactory | None = None) -> None:
+        if not isinstance(config, CautiousMPCConfig):
+            raise ParameterError("config must be a CautiousMPCConfig")
+        check_models(config, prior, model)
+        predictor = CautiousPredictor(prior, model, config.beta,
+                                      noise_covariance=config.noise_covariance)
+        super().__init__(config, prior, model, backup, predictor, solver)

@@ -1,6 +1,8 @@
-"""Frozen, validated configuration of the SafeMPC problem (5.11)-(5.12).
+"""Frozen, validated configurations of the tube MPC problems: SafeMPC (5.11)-(5.12) and
+the cautious-MPC baseline.
 
-A configuration describes the problem; :class:`safempc.SafeMPC` compiles it once.
+A configuration describes the problem; the controller (:class:`safempc.SafeMPC`,
+:class:`safempc.CautiousMPC`) compiles it once.
 """
 
 from __future__ import annotations
@@ -9,21 +11,24 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Union
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import NDArray
 
-from safempc.models._validation import as_array, as_matrix, as_vector, check_positive
+from safempc.models._validation import as_array, as_matrix, as_vector, check_positive, \
+    check_symmetric_psd
 from safempc.models.exceptions import DimensionError, ParameterError
 from safempc.models.residual import LipschitzConstants
 from safempc.polytope import Polytope
 from safempc.solvers import IpoptOptions
 
-__all__ = ["PerformanceTrajectory", "TrackingCost", "SafeMPCConfig", "Objective"]
+__all__ = ["PerformanceTrajectory", "TrackingCost", "MPCConfig", "SafeMPCConfig",
+           "CautiousMPCConfig", "Objective", "OBJECTIVES"]
 
-#: An objective: a name ("exploration", "exploration_performance", "tracking") or a
+#: An objective: a name (one of :data:`OBJECTIVES`) or a
 #: callable receiving :class:`safempc.objectives.TrajectorySymbols` and returning a CasADi
 #: scalar to MINIMISE.
 Objective = Union[str, Callable[..., object]]
 
+#: The objectives known by name.
 OBJECTIVES = ("exploration", "initial_std", "exploration_performance", "tracking")
 
 
@@ -105,22 +110,20 @@ class TrackingCost:
         object.__setattr__(self, "target", target)
 
 
-@dataclass(frozen=True)
-class SafeMPCConfig:
-    """The SafeMPC problem.
+@dataclass(frozen=True, kw_only=True)
+class MPCConfig:
+    """What every tube MPC of this package shares: horizon, constraints, objective, solver.
+
+    The base of :class:`SafeMPCConfig` and :class:`CautiousMPCConfig`, which add what
+    their predictor needs and fix the state dimension :attr:`n_x`; it is not used on its
+    own. All fields are keyword-only.
 
     Parameters
     ----------
     horizon : int
-        Safety horizon T >= 1.
-    safe_set : Polytope
-        Terminal safe set X_safe (5.9), where the backup controller is known to be safe.
-        It must lie in ``state_constraints``, which :class:`safempc.SafeMPC` checks: the
-        last tube ellipsoid R_T is kept in X_safe only, so X_safe is what keeps it in X.
+        Horizon T >= 1 of the tube.
     input_constraints : Polytope
         Input set U; build a box with ``Polytope.from_box``.
-    lipschitz : LipschitzConstants
-        Lipschitz constants of the residual model's std and mean gradient (per output).
     beta : float, default 2.0
         Confidence scaling of the residual model.
     state_constraints : Polytope, optional
@@ -130,7 +133,7 @@ class SafeMPCConfig:
         gain of the prior model with the backup's weights, the same at every step. They
         are NLP parameters, not decision variables.
     objective : str or callable, default "exploration"
-        "exploration" maximises the summed std along the safety trajectory;
+        "exploration" maximises the summed std along the tube's centres;
         "initial_std" maximises ``||sigma(x0, u0)||`` (5.14), for static exploration;
         "exploration_performance" the summed std along the performance trajectory minus
         its deviation penalty; "tracking" minimises :attr:`tracking`. A callable receives
@@ -140,15 +143,10 @@ class SafeMPCConfig:
         Required by "tracking"; available to a callable objective.
     performance : PerformanceTrajectory, optional
         Plan a performance trajectory too (5.12).
-    eigenvalue_bound : str, optional
-        Upper bound of the largest eigenvalue in the reach radius (see
-        :mod:`safempc.eigen_bounds`); default: that module's default.
-    noise_shape : array_like, shape (n_x, n_x), optional
-        Ellipsoid bounding additive process noise at the confidence the user wants.
     initial_state_set : Polytope, optional
         Make the initial state a decision variable constrained to this set (static
         exploration: the system can be reset to any state). Use
-        :meth:`safempc.SafeMPC.plan`; ``step`` needs a measured state and refuses.
+        :meth:`safempc.TubeMPC.plan_once`; ``step`` needs a measured state and refuses.
     solver : IpoptOptions, optional
     margin_tolerance : float, default 1e-6
         Every tube constraint of the NLP is tightened by this back-off, so that a solution
@@ -159,43 +157,42 @@ class SafeMPCConfig:
     """
 
     horizon: int
-    safe_set: Polytope
     input_constraints: Polytope
-    lipschitz: LipschitzConstants
     beta: float = 2.0
     state_constraints: Polytope | None = None
     feedback_gains: NDArray[np.float64] | None = None
     objective: Objective = "exploration"
     tracking: TrackingCost | None = None
     performance: PerformanceTrajectory | None = None
-    eigenvalue_bound: str | None = None
-    noise_shape: NDArray[np.float64] | None = None
     initial_state_set: Polytope | None = None
     solver: IpoptOptions = field(default_factory=IpoptOptions)
     margin_tolerance: float = 1e-6
     strict: bool = False
 
     def __post_init__(self) -> None:
+        raise TypeError("MPCConfig is the shared base; use SafeMPCConfig or "
+                        "CautiousMPCConfig")
+
+    def _check_shared_types(self) -> None:
+        """Checks that need no state dimension."""
         if int(self.horizon) < 1:
             raise ParameterError(f"horizon must be >= 1, got {self.horizon}")
         object.__setattr__(self, "horizon", int(self.horizon))
         check_positive(self.beta, "beta")
         check_positive(self.margin_tolerance, "margin_tolerance")
-        for name in ("safe_set", "input_constraints"):
-            if not isinstance(getattr(self, name), Polytope):
-                raise ParameterError(f"{name} must be a Polytope")
-        if self.state_constraints is not None and not isinstance(self.state_constraints,
-                                                                 Polytope):
-            raise ParameterError("state_constraints must be a Polytope or None")
-        if not isinstance(self.lipschitz, LipschitzConstants):
-            raise ParameterError("lipschitz must be a LipschitzConstants")
-        n_x = self.safe_set.dim
+        if not isinstance(self.input_constraints, Polytope):
+            raise ParameterError("input_constraints must be a Polytope")
+        for name in ("state_constraints", "initial_state_set"):
+            if getattr(self, name) is not None and not isinstance(getattr(self, name),
+                                                                  Polytope):
+                raise ParameterError(f"{name} must be a Polytope or None")
+
+    def _check_shared(self) -> None:
+        """Checks of the shared fields against :attr:`n_x`."""
+        n_x = self.n_x
         if self.state_constraints is not None and self.state_constraints.dim != n_x:
             raise DimensionError(f"state_constraints has dimension "
-                                 f"{self.state_constraints.dim}, safe_set {n_x}")
-        if self.lipschitz.n_outputs != n_x:
-            raise DimensionError(f"lipschitz has {self.lipschitz.n_outputs} outputs, the "
-                                 f"state has {n_x}")
+                                 f"{self.state_constraints.dim}, the state {n_x}")
         if self.feedback_gains is not None:
             gains = as_array(self.feedback_gains, "feedback_gains")
             if gains.ndim == 2:
@@ -219,13 +216,72 @@ class SafeMPCConfig:
             raise ParameterError("objective must be a name or a callable")
         if self.performance is not None and self.performance.shared_inputs > self.horizon:
             raise ParameterError(f"performance.shared_inputs ({self.performance.shared_inputs})"
-                                 f" must not exceed the safety horizon ({self.horizon})")
-        if self.initial_state_set is not None:
-            if not isinstance(self.initial_state_set, Polytope):
-                raise ParameterError("initial_state_set must be a Polytope or None")
-            if self.initial_state_set.dim != n_x or not self.initial_state_set.bounded:
-                raise ParameterError("initial_state_set must be a bounded polytope of the "
-                                     "state dimension")
+                                 f" must not exceed the horizon ({self.horizon})")
+        if self.initial_state_set is not None and (self.initial_state_set.dim != n_x
+                                                   or not self.initial_state_set.bounded):
+            raise ParameterError("initial_state_set must be a bounded polytope of the "
+                                 "state dimension")
+
+    @property
+    def n_x(self) -> int:
+        """State dimension."""
+        raise NotImplementedError
+
+    @property
+    def n_u(self) -> int:
+        """Input dimension."""
+        return self.input_constraints.dim
+
+    @property
+    def terminal_set(self) -> Polytope | None:
+        """The set the last tube set must lie in, or None (no terminal constraint)."""
+        return None
+
+
+def _plant_constraints(plant: Any) -> dict[str, Any]:
+    """The input box and state constraints of a plant, as configuration fields."""
+    state = plant.state_constraints
+    return {"input_constraints": Polytope.from_box(plant.input_lower, plant.input_upper),
+            "state_constraints": None if state is None else Polytope(*state, bounded=False)}
+
+
+@dataclass(frozen=True, kw_only=True)
+class SafeMPCConfig(MPCConfig):
+    """The SafeMPC problem: an outer-bound tube that ends in the safe set (5.11).
+
+    Parameters
+    ----------
+    **shared
+        The fields of :class:`MPCConfig`.
+    safe_set : Polytope
+        Terminal safe set X_safe (5.9), where the backup controller is known to be safe.
+        It must lie in ``state_constraints``, which :class:`safempc.SafeMPC` checks: the
+        last tube ellipsoid R_T is kept in X_safe only, so X_safe is what keeps it in X.
+    lipschitz : LipschitzConstants
+        Lipschitz constants of the residual model's std and mean gradient (per output).
+    eigenvalue_bound : str, optional
+        Upper bound of the largest eigenvalue in the reach radius (see
+        :mod:`safempc.eigen_bounds`); default: that module's default.
+    noise_shape : array_like, shape (n_x, n_x), optional
+        Ellipsoid bounding additive process noise at the confidence the user wants.
+    """
+
+    safe_set: Polytope
+    lipschitz: LipschitzConstants
+    eigenvalue_bound: str | None = None
+    noise_shape: NDArray[np.float64] | None = None
+
+    def __post_init__(self) -> None:
+        self._check_shared_types()
+        if not isinstance(self.safe_set, Polytope):
+            raise ParameterError("safe_set must be a Polytope")
+        if not isinstance(self.lipschitz, LipschitzConstants):
+            raise ParameterError("lipschitz must be a LipschitzConstants")
+        n_x = self.n_x
+        if self.lipschitz.n_outputs != n_x:
+            raise DimensionError(f"lipschitz has {self.lipschitz.n_outputs} outputs, the "
+                                 f"state has {n_x}")
+        self._check_shared()
         if self.noise_shape is not None:
             object.__setattr__(self, "noise_shape",
                                as_matrix(self.noise_shape, "noise_shape", n_x, n_x))
@@ -245,12 +301,8 @@ class SafeMPCConfig:
         **settings
             Any other field of :class:`SafeMPCConfig`.
         """
-        state = plant.state_constraints
-        defaults: dict[str, Any] = {
-            "safe_set": Polytope(*plant.safe_set),
-            "input_constraints": Polytope.from_box(plant.input_lower, plant.input_upper),
-            "state_constraints": None if state is None else Polytope(*state, bounded=False),
-        }
+        defaults: dict[str, Any] = {"safe_set": Polytope(*plant.safe_set),
+                                    **_plant_constraints(plant)}
         defaults.update(settings)
         return cls(horizon=horizon, lipschitz=lipschitz, **defaults)
 
@@ -260,6 +312,74 @@ class SafeMPCConfig:
         return self.safe_set.dim
 
     @property
-    def n_u(self) -> int:
-        """Input dimension."""
-        return self.input_constraints.dim
+    def terminal_set(self) -> Polytope:
+        """The safe set."""
+        return self.safe_set
+
+
+@dataclass(frozen=True, kw_only=True)
+class CautiousMPCConfig(MPCConfig):
+    """The cautious-MPC baseline's problem: a linearised-covariance tube with constraints
+    tightened by ``beta`` standard deviations and no terminal set
+    (:mod:`safempc.cautious`). It needs no safe set and no Lipschitz constants.
+
+    Parameters
+    ----------
+    **shared
+        The fields of :class:`MPCConfig`.
+    noise_covariance : array_like, shape (n_x, n_x), optional
+        Covariance of additive process noise, added to the predicted covariance at every
+        step (symmetric positive semi-definite). Default: none.
+    state_dim : int, optional
+        The state dimension. Needed only when none of ``state_constraints``,
+        ``initial_state_set`` and ``tracking`` fixes it; must agree with them.
+    """
+
+    noise_covariance: NDArray[np.float64] | None = None
+    state_dim: int | None = None
+
+    def __post_init__(self) -> None:
+        self._check_shared_types()
+        dims = {name: dim for name, dim in (
+            ("state_dim", None if self.state_dim is None else int(self.state_dim)),
+            ("state_constraints", getattr(self.state_constraints, "dim", None)),
+            ("initial_state_set", getattr(self.initial_state_set, "dim", None)),
+            ("tracking", None if self.tracking is None
+             else self.tracking.state_weight.shape[0])) if dim is not None}
+        if not dims:
+            raise ParameterError("state_dim is needed when none of state_constraints, "
+                                 "initial_state_set and tracking fixes the state dimension")
+        if len(set(dims.values())) > 1:
+            raise DimensionError(f"the state dimension differs between fields: {dims}")
+        n_x = next(iter(dims.values()))
+        if n_x < 1:
+            raise ParameterError(f"state_dim must be >= 1, got {n_x}")
+        object.__setattr__(self, "state_dim", n_x)
+        self._check_shared()
+        if self.noise_covariance is not None:
+            noise = as_matrix(self.noise_covariance, "noise_covariance", n_x, n_x)
+            object.__setattr__(self, "noise_covariance",
+                               check_symmetric_psd(noise, "noise_covariance"))
+
+    @classmethod
+    def for_plant(cls, plant: Any, horizon: int, **settings: Any) -> "CautiousMPCConfig":
+        """A configuration with the plant's state dimension, input box and state
+        constraints.
+
+        Parameters
+        ----------
+        plant : safempc.models.plant.Plant
+            Provides ``n_x``, ``state_constraints`` as ``(H, h)`` arrays or None and
+            ``input_lower`` / ``input_upper``.
+        horizon : int
+        **settings
+            Any other field of :class:`CautiousMPCConfig`.
+        """
+        defaults: dict[str, Any] = {"state_dim": int(plant.n_x), **_plant_constraints(plant)}
+        defaults.update(settings)
+        return cls(horizon=horizon, **defaults)
+
+    @property
+    def n_x(self) -> int:
+        """State dimension."""
+        return int(self.state_dim)  # type: ignore[arg-type]

@@ -1,4 +1,10 @@
-"""The SafeMPC controller: solve (5.11)/(5.12) every step, fall back as Algorithm 3 says."""
+"""The tube MPC controller: solve (5.11)/(5.12) every step, fall back as Algorithm 3 says.
+
+:class:`TubeMPC` is the one controller; it takes its tube predictor. :class:`SafeMPC`
+gives it the ellipsoidal outer-bound predictor and the safe set of a
+:class:`SafeMPCConfig`; :class:`safempc.CautiousMPC` gives it the cautious baseline's
+linearised covariance and no terminal set.
+"""
 
 from __future__ import annotations
 
@@ -13,15 +19,15 @@ from safempc.models._validation import as_array, as_vector
 from safempc.models.dynamics import PriorModel
 from safempc.models.exceptions import DimensionError, ParameterError
 from safempc.models.residual import ResidualModel
-from safempc.config import SafeMPCConfig
+from safempc.config import MPCConfig, SafeMPCConfig
 from safempc.exceptions import PlanningError
-from safempc.nlp import SafeMPCProblem
+from safempc.nlp import SafeMPCProblem, TubePredictor
 from safempc.plan import InputSource, Plan, StepInfo
 from safempc.predictor import EllipsoidalPredictor
 from safempc.safe_set import check_safe_set_inside
 from safempc.solvers import IpoptSolver, NLPProblem, NLPSolver, SolveResult
 
-__all__ = ["SafeMPC", "BackupController", "SolverFactory"]
+__all__ = ["TubeMPC", "SafeMPC", "BackupController", "SolverFactory", "default_gain"]
 
 
 class BackupController(Protocol):
@@ -34,31 +40,39 @@ class BackupController(Protocol):
 SolverFactory = Callable[[NLPProblem], NLPSolver]
 
 
-class SafeMPC:
-    """Safe learning-based MPC with an ellipsoidal confidence tube and a backup controller.
+class TubeMPC:
+    """Learning-based MPC over a confidence tube, with Algorithm 3's fallback.
 
-    The NLP is built once here; :meth:`step` only solves it for new numbers.
+    The NLP is built once here; :meth:`step` only solves it for new numbers. The
+    predictor decides what the tube is; the configuration's ``terminal_set`` whether it
+    must end in a safe set. Build it through :class:`SafeMPC` (the method, with its
+    guarantee) or :class:`safempc.CautiousMPC` (the baseline, without one).
 
     Parameters
     ----------
-    config : SafeMPCConfig
+    config : MPCConfig
+        A :class:`SafeMPCConfig` or :class:`safempc.CautiousMPCConfig`.
     prior : PriorModel
         The known model ``h``.
     model : ResidualModel
-        The learned residual ``g``; :meth:`update_model` needs it to have
-        ``add(z, y)`` (as :class:`safempc.models.gp.GPResidualModel` has).
+        The learned residual ``g``; its ``parameter_vector()`` is read at every solve, so
+        data added to it directly (e.g. ``gp.add``) enter the next plan.
+        :meth:`update_model` needs it to have ``add(z, y)`` (as
+        :class:`safempc.models.gp.GPResidualModel` has).
     backup : callable
-        ``backup(x) -> u``, the controller under which ``safe_set`` is safe (5.10).
+        ``backup(x) -> u``, the controller under which the terminal set is safe (5.10).
         Its ``Q`` and ``R`` weights give the default feedback gains.
+    predictor : TubePredictor
+        The tube's predictor, built on ``prior`` and ``model``.
     solver : callable, optional
         ``solver(problem) -> NLPSolver``; default Ipopt with ``config.solver``.
 
     Raises
     ------
     ParameterError
-        ``config.safe_set`` does not lie in ``config.state_constraints`` (5.9).
+        The terminal set does not lie in ``config.state_constraints`` (5.9).
     DimensionError
-        The prior or the model does not fit the configuration.
+        The prior, the model or the predictor does not fit the configuration.
 
     Attributes
     ----------
@@ -70,41 +84,35 @@ class SafeMPC:
         How many times the NLP was built (1 for the controller's lifetime).
     """
 
-    def __init__(self, config: SafeMPCConfig, prior: PriorModel, model: ResidualModel,
-                 backup: BackupController, solver: SolverFactory | None = None) -> None:
-        if not isinstance(config, SafeMPCConfig):
-            raise ParameterError("config must be a SafeMPCConfig")
-        n_x, n_u = config.n_x, config.n_u
-        if prior.n_x != n_x or prior.n_u != n_u:
-            raise DimensionError(f"prior has (n_x, n_u) = ({prior.n_x}, {prior.n_u}), the "
-                                 f"config ({n_x}, {n_u})")
-        if model.n_inputs != n_x + n_u or model.n_outputs != n_x:
-            raise DimensionError(f"model maps {model.n_inputs} -> {model.n_outputs}, needs "
-                                 f"{n_x + n_u} -> {n_x}")
-        if self.uses_terminal_set and config.state_constraints is not None:
-            check_safe_set_inside(config.safe_set, config.state_constraints)
+    def __init__(self, config: MPCConfig, prior: PriorModel, model: ResidualModel,
+                 backup: BackupController, predictor: TubePredictor,
+                 solver: SolverFactory | None = None) -> None:
+        check_models(config, prior, model)
+        if (predictor.n_x, predictor.n_u) != (config.n_x, config.n_u) or \
+                predictor.n_parameters != model.n_parameters:
+            raise DimensionError(
+                f"predictor has (n_x, n_u, n_parameters) = ({predictor.n_x}, "
+                f"{predictor.n_u}, {predictor.n_parameters}), needs ({config.n_x}, "
+                f"{config.n_u}, {model.n_parameters})")
+        if config.terminal_set is not None and config.state_constraints is not None:
+            check_safe_set_inside(config.terminal_set, config.state_constraints)
         self.config = config
         self.prior = prior
         self.model = model
         self.backup = backup
         self.gains = (config.feedback_gains if config.feedback_gains is not None
                       else np.repeat(default_gain(prior, backup)[None], config.horizon, 0))
-        self.predictor = self._make_predictor()
-        self.problem = SafeMPCProblem(config, prior, model, self.predictor,
-                                      terminal_set=self.uses_terminal_set)
+        self.predictor = predictor
+        self.problem = SafeMPCProblem(config, prior, model, predictor)
         factory = solver or (lambda nlp: IpoptSolver(nlp, config.solver))
         self.solver = factory(self.problem.nlp)
         self.n_builds = 1
-        self._rollout = self.predictor.rollout_function(config.horizon)
+        self._rollout = predictor.rollout_function(config.horizon)
         low, high = config.input_constraints.bounding_box()
         self._input_low, self._input_high = low, high
         self._target = (config.tracking.target.copy() if config.tracking is not None
-                        else np.zeros(n_x))
-        self._theta = np.asarray(model.parameter_vector(), dtype=float)
+                        else np.zeros(config.n_x))
         self.reset()
-
-    #: Whether the tube must end in the safe set (False for the cautious baseline).
-    uses_terminal_set = True
 
     # ---- public API ----------------------------------------------------------------
     def reset(self) -> None:
@@ -117,15 +125,6 @@ class SafeMPC:
     def set_target(self, target: ArrayLike) -> None:
         """Change the tracking target, shape (n_x,) (a parameter: no rebuild)."""
         self._target = as_vector(target, "target", self.config.n_x)
-
-    def refresh_model_parameters(self) -> None:
-        """Re-read the model's parameter vector after changing the model in place (e.g. a
-        refit of its hyperparameters)."""
-        theta = np.asarray(self.model.parameter_vector(), dtype=float)
-        if theta.shape != (self.model.n_parameters,):
-            raise DimensionError("the model's parameter vector changed length; a model with "
-                                 "a different structure needs a new controller")
-        self._theta = theta
 
     def update_model(self, x: ArrayLike, u: ArrayLike, x_next: ArrayLike) -> None:
         """Add the transition ``(x, u) -> x_next`` to the residual model.
@@ -146,7 +145,6 @@ class SafeMPC:
         if add is None:
             raise ParameterError("the residual model has no add(z, y) method")
         add(np.concatenate([xv, uv])[None], (nv - self.prior(xv, uv))[None])
-        self.refresh_model_parameters()
 
     def step(self, x: ArrayLike) -> NDArray[np.float64]:
         """The input to apply in state ``x`` (Algorithm 3).
@@ -165,10 +163,11 @@ class SafeMPC:
         """
         if self.problem.free_initial_state:
             raise ParameterError("this configuration optimises the initial state "
-                                 "(initial_state_set); use plan() instead of step()")
+                                 "(initial_state_set); use plan_once() instead of step()")
         state = as_vector(x, "x", self.config.n_x)
-        result = self._solve(state, self._warm_guess())
-        plan, reason = self._verify(state, result)
+        theta = self._model_parameters()
+        result = self._solve(state, theta, self._warm_guess())
+        plan, reason = self._verify(state, theta, result)
         if plan is not None:
             self.plan, self._plan_age, self._warm = plan, 0, result
             self.info = self._info(result, True, InputSource.PLAN, 0, plan.min_margin,
@@ -204,19 +203,22 @@ class SafeMPC:
         else:
             k = as_array(guess, "guess", shape=(self.config.horizon, self.config.n_u))
             start = self.problem.join(k, None, state)
-        result = self._solve(state, (start, None, None))
-        plan, reason = self._verify(state, result)
+        theta = self._model_parameters()
+        result = self._solve(state, theta, (start, None, None))
+        plan, reason = self._verify(state, theta, result)
         source = InputSource.PLAN if plan is not None else InputSource.BACKUP
         margin = plan.min_margin if plan is not None else np.nan
         return plan, self._info(result, plan is not None, source, 0, margin, reason)
 
     # ---- internals ----------------------------------------------------------------
-    def _make_predictor(self) -> EllipsoidalPredictor:
-        config = self.config
-        options = {} if config.eigenvalue_bound is None else {
-            "eigenvalue_bound": config.eigenvalue_bound}
-        return EllipsoidalPredictor(self.prior, self.model, config.lipschitz, config.beta,
-                                    noise_shape=config.noise_shape, **options)
+    def _model_parameters(self) -> NDArray[np.float64]:
+        """The model's parameter vector now (read at every solve: no stale copy)."""
+        theta = np.asarray(self.model.parameter_vector(), dtype=float)
+        if theta.shape != (self.model.n_parameters,):
+            raise DimensionError(f"the model's parameter vector has shape {theta.shape}, "
+                                 f"the NLP was built for ({self.model.n_parameters},); a "
+                                 f"model with a different structure needs a new controller")
+        return theta
 
     def _warm_guess(self) -> tuple[NDArray[np.float64], NDArray[np.float64],
                                    NDArray[np.float64]] | None:
@@ -229,15 +231,15 @@ class SafeMPC:
         w, lam_x, lam_g = warm.x, warm.lam_x, warm.lam_g
         for _ in range(self._plan_age + 1):
             w = problem.shift(w, tail)
-            lam_x = problem.shift(lam_x, np.zeros(self.config.n_u))
+            lam_x = problem.shift_bound_multipliers(lam_x)
             lam_g = problem.shift_constraint_multipliers(lam_g)
         return w, lam_x, lam_g
 
-    def _solve(self, state: NDArray[np.float64],
+    def _solve(self, state: NDArray[np.float64], theta: NDArray[np.float64],
                start: tuple[NDArray[np.float64], NDArray[np.float64] | None,
                             NDArray[np.float64] | None] | None) -> SolveResult:
         problem = self.problem
-        params = problem.parameters(state, self._theta, self.gains, self._target)
+        params = problem.parameters(state, theta, self.gains, self._target)
         x0, lam_x, lam_g = start if start is not None else (self._initial_guess(state),
                                                             None, None)
         begin = time.perf_counter()
@@ -263,8 +265,8 @@ class SafeMPC:
         inputs = np.asarray(inputs)
         return self.problem.join(inputs[:T], inputs[:H] if H else None, state)
 
-    def _verify(self, state: NDArray[np.float64], result: SolveResult
-                ) -> tuple[Plan | None, str]:
+    def _verify(self, state: NDArray[np.float64], theta: NDArray[np.float64],
+                result: SolveResult) -> tuple[Plan | None, str]:
         """A plan from the result, if the solver succeeded and every margin holds."""
         if not result.success:
             return None, result.status
@@ -276,7 +278,7 @@ class SafeMPC:
             if inside < 0:
                 return None, f"initial state outside its set by {-inside:.3g}"
         K_stack = np.hstack(list(self.gains))
-        centres, shapes = self._rollout(state, k.T, K_stack, self._theta)
+        centres, shapes = self._rollout(state, k.T, K_stack, theta)
         centres = np.asarray(centres).T                              # (T, n_x)
         n_x = self.config.n_x
         shapes = np.asarray(shapes).reshape(n_x, self.config.horizon, n_x).transpose(1, 0, 2)
@@ -308,6 +310,58 @@ class SafeMPC:
                         iterations=result.iterations, solve_time=result.solve_time,
                         source=source, plan_step=plan_step, min_margin=min_margin,
                         clipped=clipped, objective=result.f)
+
+
+class SafeMPC(TubeMPC):
+    """SafeMPC: the ellipsoidal outer-bound tube that ends in the safe set (Theorem 7).
+
+    A :class:`TubeMPC` whose predictor is :class:`safempc.EllipsoidalPredictor` with the
+    configuration's Lipschitz constants, ``beta``, eigenvalue bound and noise shape.
+
+    Parameters
+    ----------
+    config : SafeMPCConfig
+    prior, model, backup, solver
+        As for :class:`TubeMPC`.
+
+    Raises
+    ------
+    ParameterError
+        ``config`` is not a :class:`SafeMPCConfig`, or ``config.safe_set`` does not lie
+        in ``config.state_constraints`` (5.9).
+    DimensionError
+        The prior or the model does not fit the configuration.
+    """
+
+    def __init__(self, config: SafeMPCConfig, prior: PriorModel, model: ResidualModel,
+                 backup: BackupController, solver: SolverFactory | None = None) -> None:
+        if not isinstance(config, SafeMPCConfig):
+            raise ParameterError("config must be a SafeMPCConfig")
+        check_models(config, prior, model)
+        options = {} if config.eigenvalue_bound is None else {
+            "eigenvalue_bound": config.eigenvalue_bound}
+        predictor = EllipsoidalPredictor(prior, model, config.lipschitz, config.beta,
+                                         noise_shape=config.noise_shape, **options)
+        super().__init__(config, prior, model, backup, predictor, solver)
+
+
+def check_models(config: MPCConfig, prior: PriorModel, model: ResidualModel) -> None:
+    """Raise :class:`DimensionError` unless prior and model fit the configuration.
+
+    Raises
+    ------
+    ParameterError
+        ``config`` is not an :class:`MPCConfig`.
+    """
+    if not isinstance(config, MPCConfig):
+        raise ParameterError("config must be a SafeMPCConfig or a CautiousMPCConfig")
+    n_x, n_u = config.n_x, config.n_u
+    if prior.n_x != n_x or prior.n_u != n_u:
+        raise DimensionError(f"prior has (n_x, n_u) = ({prior.n_x}, {prior.n_u}), the "
+                             f"config ({n_x}, {n_u})")
+    if model.n_inputs != n_x + n_u or model.n_outputs != n_x:
+        raise DimensionError(f"model maps {model.n_inputs} -> {model.n_outputs}, needs "
+                             f"{n_x + n_u} -> {n_x}")
 
 
 def default_gain(prior: PriorModel, backup: BackupController) -> NDArray[np.float64]:

@@ -1,17 +1,25 @@
-"""The SafeMPC nonlinear program (5.11)-(5.12), built once as a parametric CasADi graph.
+"""The tube MPC nonlinear program (5.11)-(5.12), built once as a parametric CasADi graph.
 
-Decision variables ``w``: the safety trajectory's feed-forward inputs ``k_0 .. k_{T-1}``
-(single shooting over the ellipsoidal predictor), then, with a performance trajectory,
-its inputs ``u_perf_r .. u_perf_{H-1}`` (the first r are the shared ``k_t``).
+Its layout is owned by three :class:`safempc.layout.BlockLayout` objects:
 
-Parameters ``p``: the current state ``x0``, the residual model's parameter vector
-``theta``, the feedback gains ``K_0 .. K_{T-1}`` and the tracking target. New data, a new
-state or new gains change these numbers only; the graph is never rebuilt.
+- decision variables ``w`` (:attr:`SafeMPCProblem.variables`): ``"k"``, the safety
+  trajectory's feed-forward inputs ``k_0 .. k_{T-1}`` (single shooting over the tube
+  predictor); ``"u_perf"``, with a performance trajectory, its free inputs
+  ``u_perf_r .. u_perf_{H-1}`` (the first r are the shared ``k_t``); ``"x0"``, the initial
+  state when it is optimised (empty otherwise);
+- constraint rows ``g`` (:attr:`SafeMPCProblem.rows`): the tube's ``"state"``,
+  ``"input"`` and ``"terminal"`` blocks (:meth:`TubeConstraints.add_rows`), then
+  ``"perf_input"`` and ``"initial_state"``;
+- parameters ``p`` (:attr:`SafeMPCProblem.parameter_layout`): ``"x0"`` (empty when it is
+  optimised), the residual model's parameter vector ``"theta"``, the feedback gains ``"K"``
+  and the tracking ``"target"``. New data, a new state or new gains change these numbers
+  only; the graph is never rebuilt.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any, Protocol, Sequence
 
 import casadi as ca
 import numpy as np
@@ -19,13 +27,36 @@ from numpy.typing import NDArray
 
 from safempc.models.dynamics import PriorModel
 from safempc.models.residual import ResidualModel
-from safempc.config import SafeMPCConfig
+from safempc.config import MPCConfig
+from safempc.layout import BlockLayout
 from safempc.objectives import TrajectorySymbols, build_objective
-from safempc.predictor import EllipsoidalPredictor, call_inline
+from safempc.predictor import call_inline
 from safempc.tightening import TubeConstraints
 from safempc.solvers import NLPProblem
 
-__all__ = ["SafeMPCProblem", "Solution"]
+__all__ = ["SafeMPCProblem", "Solution", "TubePredictor"]
+
+
+class TubePredictor(Protocol):
+    """What the NLP and the controller need of a tube predictor
+    (:class:`safempc.EllipsoidalPredictor`, :class:`safempc.CautiousPredictor`)."""
+
+    @property
+    def n_x(self) -> int: ...
+
+    @property
+    def n_u(self) -> int: ...
+
+    @property
+    def n_parameters(self) -> int: ...
+
+    def rollout_with_std(self, x0: Any, k: Any, K: Sequence[Any], theta: Any
+                         ) -> tuple[list[Any], list[Any], list[Any]]:
+        """Centres, shapes and the model's std at the linearisation points, T each."""
+
+    def rollout_function(self, horizon: int) -> ca.Function:
+        """``(x0, k (n_u, T), K (n_u, n_x T), theta) -> (centres (n_x, T), shapes
+        (n_x, n_x T))``."""
 
 
 @dataclass(frozen=True)
@@ -48,21 +79,28 @@ class Solution:
 
 
 class SafeMPCProblem:
-    """Build the NLP of one SafeMPC configuration.
+    """Build the NLP of one tube MPC configuration.
 
     Parameters
     ----------
-    config : SafeMPCConfig
+    config : MPCConfig
+        Its ``terminal_set`` (the safe set of a :class:`SafeMPCConfig`, None for the
+        cautious baseline) constrains the last tube set (5.11e).
     prior : PriorModel
     model : ResidualModel
-    predictor : EllipsoidalPredictor
-        Or any predictor with its ``rollout`` interface (the cautious baseline's).
-    terminal_set : bool, default True
-        Constrain the last tube set to the safe set (5.11e).
+    predictor : TubePredictor
+
+    Attributes
+    ----------
+    variables, rows, parameter_layout : BlockLayout
+        The layouts of ``w`` (with ``lbx``/``ubx``), ``g`` (with ``lbg``/``ubg``) and ``p``.
+    tube : TubeConstraints
+    nlp : NLPProblem
+    symbols : TrajectorySymbols
     """
 
-    def __init__(self, config: SafeMPCConfig, prior: PriorModel, model: ResidualModel,
-                 predictor: EllipsoidalPredictor, terminal_set: bool = True) -> None:
+    def __init__(self, config: MPCConfig, prior: PriorModel, model: ResidualModel,
+                 predictor: TubePredictor) -> None:
         self.config = config
         self.predictor = predictor
         n_x, n_u, T = config.n_x, config.n_u, config.horizon
@@ -72,6 +110,24 @@ class SafeMPCProblem:
         self.perf_horizon = perf.horizon if perf is not None else 0
         self.n_free_perf = (perf.horizon - perf.shared_inputs) if perf is not None else 0
         self.free_initial_state = config.initial_state_set is not None
+        U, X0 = config.input_constraints, config.initial_state_set
+
+        # ---- layouts: decision variables (with their bounds: the bounding box of U,
+        # implied by u(R) in U and so exact-safe, and that of the initial-state set),
+        # parameters, and constraint rows (below, with the tube).
+        low, high = U.bounding_box()
+        x_low, x_high = X0.bounding_box() if X0 is not None else (np.zeros(0), np.zeros(0))
+        w_layout = BlockLayout()
+        w_layout.add("k", n_u, steps=T, lower=low, upper=high)
+        w_layout.add("u_perf", n_u, steps=self.n_free_perf, lower=low, upper=high)
+        w_layout.add("x0", x_low.shape[0], lower=x_low, upper=x_high)
+        self.variables = w_layout
+        p_layout = BlockLayout()
+        p_layout.add("x0", 0 if self.free_initial_state else n_x)
+        p_layout.add("theta", self.n_theta)
+        p_layout.add("K", n_u * n_x, steps=T)
+        p_layout.add("target", n_x)
+        self.parameter_layout = p_layout
 
         # ---- symbols
         k = ca.MX.sym("k", n_u, T)
@@ -86,9 +142,10 @@ class SafeMPCProblem:
         centres, shapes, std = predictor.rollout_with_std(x0, k, gains, theta)
         residual = model.casadi_function()
 
-        # ---- performance trajectory
+        # ---- performance trajectory; its inputs beyond the shared ones must be
+        # admissible inputs
         perf_states = perf_inputs = perf_std = None
-        constraint_parts, lower_parts, upper_parts = [], [], []
+        perf_rows: list[ca.MX] = []
         if perf is not None:
             perf_inputs = ca.horzcat(k[:, :perf.shared_inputs], v)
             perf_states, perf_std, applied = [x0], [], []
@@ -101,42 +158,23 @@ class SafeMPCProblem:
                 perf_states.append(prior.symbolic(m, u) + mean)
                 perf_std.append(sigma)
                 applied.append(u)
-            # The performance inputs beyond the shared ones must be admissible inputs.
-            U = config.input_constraints
-            for u in applied[perf.shared_inputs:]:
-                constraint_parts.append(ca.DM(U.h) - ca.mtimes(ca.DM(U.H), u))
-                lower_parts.append(np.zeros(U.n_rows))
-                upper_parts.append(np.full(U.n_rows, np.inf))
+            perf_rows = [ca.DM(U.h) - ca.mtimes(ca.DM(U.H), u)
+                         for u in applied[perf.shared_inputs:]]
 
-        # ---- a free initial state must lie in its set
-        if self.free_initial_state:
-            X0 = config.initial_state_set
-            constraint_parts.append(ca.DM(X0.h) - ca.mtimes(ca.DM(X0.H), x0))
-            lower_parts.append(np.full(X0.n_rows, config.margin_tolerance))
-            upper_parts.append(np.full(X0.n_rows, np.inf))
-
-        # ---- tube constraints (5.11c-e)
-        self.tube = TubeConstraints(config.state_constraints, config.input_constraints,
-                                    config.safe_set if terminal_set else None, n_x)
-        g_tube, lbg_tube, ubg_tube = self.tube.symbolic(centres, shapes, k, gains)
-        # Back off from every tube constraint by the margin tolerance, so that a solution
-        # within Ipopt's tolerances still has non-negative exact margins (re-checked).
-        lbg_tube = np.asarray(lbg_tube, float) + config.margin_tolerance
-        g = ca.vertcat(g_tube, *constraint_parts)
-        self.lbg = np.concatenate([np.asarray(lbg_tube, float).ravel(), *lower_parts])
-        self.ubg = np.concatenate([np.asarray(ubg_tube, float).ravel(), *upper_parts])
-        # Row blocks of g, in order: (rows per step, number of steps); a block of steps
-        # moves one step earlier when the plan is shifted.
-        tube = self.tube
-        n_state = 0 if tube.state is None else tube.state.n_rows
-        self._row_blocks = [
-            (n_state, (T - 1) if tube.terminal is not None else T),
-            (config.input_constraints.n_rows, T),
-            (0 if tube.terminal is None else tube.terminal.n_rows, 1),
-            (config.input_constraints.n_rows, self.n_free_perf),
-            (config.initial_state_set.n_rows if self.free_initial_state else 0, 1),
-        ]
-        assert sum(r * n for r, n in self._row_blocks) == self.lbg.shape[0]
+        # ---- constraint rows. Every tube constraint backs off by the margin tolerance,
+        # so that a solution within Ipopt's tolerances still has non-negative exact
+        # margins (re-checked); a free initial state must lie in its set.
+        self.tube = TubeConstraints(config.state_constraints, U, config.terminal_set, n_x)
+        rows = self.tube.add_rows(BlockLayout(), T, lower=config.margin_tolerance)
+        rows.add("perf_input", U.n_rows, steps=self.n_free_perf, lower=0.0)
+        rows.add("initial_state", X0.n_rows if X0 is not None else 0,
+                 lower=config.margin_tolerance)
+        self.rows = rows
+        g = rows.vertcat({
+            **self.tube.symbolic_parts(centres, shapes, k, gains),
+            "perf_input": perf_rows,
+            "initial_state": [] if X0 is None else [ca.DM(X0.h) - ca.mtimes(ca.DM(X0.H),
+                                                                             x0)]})
 
         deviation = None
         if perf is not None:
@@ -148,46 +186,53 @@ class SafeMPCProblem:
             target=target, tracking=config.tracking, deviation_weight=deviation)
         f = build_objective(config, self.symbols)
 
-        if self.free_initial_state:
-            w = ca.vertcat(ca.vec(k), ca.vec(v), x0)
-            p = ca.vertcat(theta, ca.vec(K_stack), target)
-        else:
-            w = ca.vertcat(ca.vec(k), ca.vec(v))
-            p = ca.vertcat(x0, theta, ca.vec(K_stack), target)
+        free_x0 = [x0] if self.free_initial_state else []
+        w = w_layout.vertcat({"k": ca.vec(k), "u_perf": ca.vec(v), "x0": free_x0})
+        p = p_layout.vertcat({"x0": [] if self.free_initial_state else [x0],
+                              "theta": theta, "K": ca.vec(K_stack), "target": target})
         self.nlp = NLPProblem(x=w, p=p, f=f, g=g)
 
-        # ---- bounds on w: the bounding box of U (implied by u(R) in U, so exact-safe),
-        # and that of the initial-state set.
-        low, high = config.input_constraints.bounding_box()
-        n_inputs = T + self.n_free_perf
-        self.lbx, self.ubx = np.tile(low, n_inputs), np.tile(high, n_inputs)
-        if self.free_initial_state:
-            x_low, x_high = config.initial_state_set.bounding_box()
-            self.lbx = np.concatenate([self.lbx, x_low])
-            self.ubx = np.concatenate([self.ubx, x_high])
+    @property
+    def lbx(self) -> NDArray[np.float64]:
+        """Lower bounds of ``w``, shape (n_w,)."""
+        return self.variables.lower
+
+    @property
+    def ubx(self) -> NDArray[np.float64]:
+        """Upper bounds of ``w``, shape (n_w,)."""
+        return self.variables.upper
+
+    @property
+    def lbg(self) -> NDArray[np.float64]:
+        """Lower bounds of ``g``, shape (n_g,)."""
+        return self.rows.lower
+
+    @property
+    def ubg(self) -> NDArray[np.float64]:
+        """Upper bounds of ``g``, shape (n_g,)."""
+        return self.rows.upper
 
     # ---- numbers in and out ----------------------------------------------------------
     def parameters(self, x0: NDArray[np.float64], theta: NDArray[np.float64],
                    gains: NDArray[np.float64], target: NDArray[np.float64]
                    ) -> NDArray[np.float64]:
-        """The parameter vector for state ``x0`` (n_x,), model parameters ``theta``,
-        gains (T, n_u, n_x) and tracking target (n_x,). With a free initial state,
-        ``x0`` is not a parameter and is ignored."""
-        K_stack = np.hstack(list(gains))  # (n_u, n_x * T)
-        parts = [theta, K_stack.ravel(order="F"), target]
-        return np.concatenate(parts if self.free_initial_state else [x0, *parts])
+        """The parameter vector for state ``x0`` (n_x,), model parameters ``theta``
+        (n_theta,), gains (T, n_u, n_x) and tracking target (n_x,). With a free initial
+        state, ``x0`` is not a parameter and is ignored."""
+        K_steps = [np.asarray(G, dtype=float).ravel(order="F") for G in gains]
+        return self.parameter_layout.join({
+            "x0": np.zeros(0) if self.free_initial_state else x0, "theta": theta,
+            "K": np.concatenate(K_steps), "target": target})
 
     def split(self, w: NDArray[np.float64]) -> Solution:
         """Split a decision vector into safety and performance inputs."""
-        n_u, T = self.n_u, self.horizon
-        w = np.asarray(w, dtype=float)
-        k = w[:n_u * T].reshape(T, n_u)
-        end = n_u * (T + self.n_free_perf)
+        parts = self.variables.split(w)
+        k = parts["k"]
         perf = None
         if self.config.performance is not None:
             r = self.config.performance.shared_inputs
-            perf = np.vstack([k[:r], w[n_u * T:end].reshape(self.n_free_perf, n_u)])
-        x0 = w[end:end + self.n_x].copy() if self.free_initial_state else None
+            perf = np.vstack([k[:r], parts["u_perf"]])
+        x0 = parts["x0"] if self.free_initial_state else None
         return Solution(k=k, perf_inputs=perf, x0=x0)
 
     def join(self, k: NDArray[np.float64], perf_inputs: NDArray[np.float64] | None = None,
@@ -195,33 +240,27 @@ class SafeMPCProblem:
         """The decision vector of safety inputs ``k`` (T, n_u), performance inputs
         (H, n_u) (the shared first r rows of ``perf_inputs`` are ignored) and, with a
         free initial state, ``x0`` (n_x,) (default: zeros)."""
-        parts = [np.asarray(k, float).reshape(-1)]
-        if self.config.performance is not None:
-            r = self.config.performance.shared_inputs
-            if perf_inputs is None:
-                perf_inputs = np.zeros((self.perf_horizon, self.n_u))
-            parts.append(np.asarray(perf_inputs, float)[r:].reshape(-1))
-        if self.free_initial_state:
-            parts.append(np.zeros(self.n_x) if x0 is None else np.asarray(x0, float))
-        return np.concatenate(parts)
-
-    def shift_constraint_multipliers(self, lam_g: NDArray[np.float64]) -> NDArray[np.float64]:
-        """Constraint multipliers shifted by one step (zeros for the new last step): the
-        warm start that matches :meth:`shift`."""
-        out, start = [], 0
-        for rows, steps in self._row_blocks:
-            block = np.asarray(lam_g[start:start + rows * steps]).reshape(steps, rows)
-            start += rows * steps
-            if steps > 1:
-                block = np.vstack([block[1:], np.zeros((1, rows))])
-            out.append(block.reshape(-1))
-        return np.concatenate(out)
+        parts = {"k": k}
+        if self.config.performance is not None and perf_inputs is not None:
+            parts["u_perf"] = np.asarray(perf_inputs, float)[
+                self.config.performance.shared_inputs:]
+        if self.free_initial_state and x0 is not None:
+            parts["x0"] = x0
+        return self.variables.join(parts)
 
     def shift(self, w: NDArray[np.float64], tail: NDArray[np.float64]) -> NDArray[np.float64]:
         """The decision vector shifted by one step, ``tail`` (n_u,) appended to both
-        trajectories: the warm start for the next step."""
-        sol = self.split(w)
-        k = np.vstack([sol.k[1:], tail[None]])
-        perf = None if sol.perf_inputs is None else np.vstack([sol.perf_inputs[1:], tail[None]])
-        return self.join(k, perf, sol.x0)
+        trajectories: the warm start for the next step. (The shared performance inputs
+        are the safety inputs, so the free ones shift by one step on their own.)"""
+        return self.variables.shift(w, {"k": tail, "u_perf": tail})
 
+    def shift_bound_multipliers(self, lam_x: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Bound multipliers shifted as :meth:`shift` shifts ``w``, zeros for the new
+        last step."""
+        return self.variables.shift(lam_x)
+
+    def shift_constraint_multipliers(self, lam_g: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Constraint multipliers shifted by one step (zeros for the new last step): the
+        warm start that matches :meth:`shift`. The multipliers of a row block with a
+        single step (e.g. the inputs at T = 1) are kept as they are."""
+        return self.rows.shift(lam_g, keep_single_steps=True)

@@ -13,7 +13,7 @@ from typing import Callable
 import casadi as ca
 
 from safempc.models.exceptions import ParameterError
-from safempc.config import SafeMPCConfig, TrackingCost
+from safempc.config import MPCConfig, TrackingCost
 
 __all__ = ["TrajectorySymbols", "build_objective", "exploration", "initial_std",
            "exploration_performance", "tracking"]
@@ -121,7 +121,7 @@ _BY_NAME: dict[str, Callable[[TrajectorySymbols], ca.MX]] = {
 }
 
 
-def build_objective(config: SafeMPCConfig, symbols: TrajectorySymbols) -> ca.MX:
+def build_objective(config: MPCConfig, symbols: TrajectorySymbols) -> ca.MX:
     """The configured objective as a CasADi scalar to minimise."""
     function = _BY_NAME[config.objective] if isinstance(config.objective, str) \
         else config.objective

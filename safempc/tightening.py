@@ -23,6 +23,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from safempc.models.exceptions import DimensionError, ParameterError
 from safempc.ellipsoid import EPS_MARGIN, halfspace_margins
+from safempc.layout import BlockLayout
 from safempc.polytope import Polytope
 
 __all__ = [
@@ -136,8 +137,7 @@ class TubeConstraints:
 
     Notes
     -----
-    Order of the rows of ``g``: state (t = 1..T-1, each ``state.n_rows``), inputs
-    (t = 0..T-1, each ``inputs.n_rows``), terminal (``terminal.n_rows``).
+    The rows of ``g`` are the blocks of :meth:`add_rows`.
     """
 
     state: Polytope | None
@@ -181,13 +181,32 @@ class TubeConstraints:
 
     def n_constraints(self, horizon: int) -> int:
         """Number of rows of ``g`` for a tube of ``horizon`` steps."""
-        n_state = 0 if self.state is None else self.state.n_rows * self._state_steps(horizon)
-        n_terminal = 0 if self.terminal is None else self.terminal.n_rows
-        return n_state + self.inputs.n_rows * horizon + n_terminal
+        return self.add_rows(BlockLayout(), horizon).size
 
-    def symbolic(self, centres: Expr | Sequence[Expr], shapes: Expr | Sequence[Expr],
-                 k: Expr, K: Expr | Sequence[Expr]) -> tuple[Expr, NDArray, NDArray]:
-        """All margins of a tube as one CasADi column, with bounds ``0 <= g <= inf``.
+    def add_rows(self, layout: BlockLayout, horizon: int, lower: float = 0.0) -> BlockLayout:
+        """Append the tube's row blocks to ``layout``, with bounds ``lower <= g <= inf``.
+
+        The blocks, named as the parts of :meth:`symbolic_parts` and :meth:`margins`:
+        ``"state"`` (``state.n_rows`` per step, one step per tube set it applies to, see
+        ``state``), ``"input"`` (``inputs.n_rows`` per step, t = 0..T-1) and
+        ``"terminal"`` (``terminal.n_rows``, not stepped). A missing polytope gives an
+        empty block.
+
+        Returns
+        -------
+        BlockLayout
+            ``layout`` itself.
+        """
+        n_state = 0 if self.state is None else self.state.n_rows
+        layout.add("state", n_state, steps=self._state_steps(horizon), lower=lower)
+        layout.add("input", self.inputs.n_rows, steps=horizon, lower=lower)
+        layout.add("terminal", 0 if self.terminal is None else self.terminal.n_rows,
+                   lower=lower)
+        return layout
+
+    def symbolic_parts(self, centres: Expr | Sequence[Expr], shapes: Expr | Sequence[Expr],
+                       k: Expr, K: Expr | Sequence[Expr]) -> dict[str, list[Expr]]:
+        """The margins of a tube by row block (see :meth:`add_rows`), one column per step.
 
         Parameters
         ----------
@@ -198,9 +217,8 @@ class TubeConstraints:
 
         Returns
         -------
-        g : shape (n_constraints, 1)
-        lbg : ndarray, shape (n_constraints,), zeros
-        ubg : ndarray, shape (n_constraints,), inf
+        dict
+            ``"state"``, ``"input"`` and ``"terminal"``, each a list of CasADi columns.
         """
         ps = _columns(centres, self.n_x, "centres")
         Qs = _blocks(shapes, self.n_x, self.n_x, "shapes")
@@ -210,18 +228,36 @@ class TubeConstraints:
         if not (len(Qs) == len(ks) == len(Ks) == horizon) or horizon < 1:
             raise DimensionError(f"centres, shapes, k and K must cover the same horizon, got "
                                  f"{len(ps)}, {len(Qs)}, {len(ks)}, {len(Ks)}")
-        rows: list[Expr] = []
+        state: list[Expr] = []
         if self.state is not None:
-            for t in range(self._state_steps(horizon)):
-                rows.append(halfspace_margins(self.state.H, self.state.h, ps[t], Qs[t]))
-        rows.append(point_input_margins(self.inputs.H, self.inputs.h, ks[0]))
-        for t in range(1, horizon):
-            rows.append(input_margins(self.inputs.H, self.inputs.h, Qs[t - 1], Ks[t], ks[t]))
-        if self.terminal is not None:
-            rows.append(halfspace_margins(self.terminal.H, self.terminal.h, ps[-1], Qs[-1]))
-        g = ca.vertcat(*rows)
-        n = g.shape[0]
-        return g, np.zeros(n), np.full(n, np.inf)
+            state = [halfspace_margins(self.state.H, self.state.h, ps[t], Qs[t])
+                     for t in range(self._state_steps(horizon))]
+        inputs = [point_input_margins(self.inputs.H, self.inputs.h, ks[0])]
+        inputs += [input_margins(self.inputs.H, self.inputs.h, Qs[t - 1], Ks[t], ks[t])
+                   for t in range(1, horizon)]
+        terminal = [] if self.terminal is None else [
+            halfspace_margins(self.terminal.H, self.terminal.h, ps[-1], Qs[-1])]
+        return {"state": state, "input": inputs, "terminal": terminal}
+
+    def symbolic(self, centres: Expr | Sequence[Expr], shapes: Expr | Sequence[Expr],
+                 k: Expr, K: Expr | Sequence[Expr]) -> tuple[Expr, NDArray, NDArray]:
+        """All margins of a tube as one CasADi column, with bounds ``0 <= g <= inf``.
+
+        Parameters
+        ----------
+        centres, shapes, k, K
+            As in :meth:`symbolic_parts`.
+
+        Returns
+        -------
+        g : shape (n_constraints, 1)
+            The blocks of :meth:`add_rows` in order.
+        lbg : ndarray, shape (n_constraints,), zeros
+        ubg : ndarray, shape (n_constraints,), inf
+        """
+        parts = self.symbolic_parts(centres, shapes, k, K)
+        layout = self.add_rows(BlockLayout(), len(parts["input"]))
+        return layout.vertcat(parts), layout.lower, layout.upper
 
     def margins(self, centres: ArrayLike, shapes: ArrayLike, k: ArrayLike,
                 K: ArrayLike) -> dict[str, NDArray[np.float64]]:

@@ -1,4 +1,5 @@
-"""SafeMPC: the LQR known answer, Algorithm 3's fallback chain, bad input, one build."""
+"""SafeMPC: the LQR known answer, Algorithm 3's fallback chain, bad input, one build,
+the warm start's shift, and the model's parameters read at every solve."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import scipy.linalg
 
 import safempc as sm
 from safempc.models.dynamics import LinearModel
+from safempc.models.gp import GPHyperparameters, GPResidualModel
 from safempc.models.residual import LipschitzConstants
 from safempc.controller import SafeMPC
 from safempc.plan import InputSource
@@ -216,7 +218,10 @@ def test_a_safe_set_that_leaves_the_state_constraints_is_refused() -> None:
     build(SafeMPC, 1.0, wall)                                  # X_safe touches the wall
     with pytest.raises(sm.ParameterError, match=r"reaches 0\.5 past row 0"):
         build(SafeMPC, 1.5, wall)
-    build(sm.CautiousMPC, 1.5, wall)
+    cautious = sm.CautiousMPCConfig(horizon=2, input_constraints=_config(2).input_constraints,
+                                    state_constraints=wall, objective="tracking",
+                                    tracking=_config(2).tracking)
+    sm.CautiousMPC(cautious, LinearModel(A, B), ConstantResidual(2, 1), _Backup())
     diagonal = sm.Polytope(np.array([[1.0, 1.0]]), np.array([1.0]), bounded=False)
     # The box [-0.6, 0.6]^2 lies in x1 <= 1 and x2 <= 1 but not in x1 + x2 <= 1: the
     # corner (0.6, 0.6) is (1.2 - 1) / sqrt(2) past it.
@@ -306,21 +311,25 @@ def test_free_initial_state_stays_in_its_set() -> None:
 
 
 def test_warm_start_is_shifted_once_per_step_since_the_last_plan() -> None:
-    """After fallback steps the warm start must be the last solution shifted by the
-    number of steps since it was found, not by one step every time (regression)."""
+    """After fallback steps the warm start (w and both multipliers) must be the last
+    solution shifted by the number of steps since it was found, not by one step every
+    time (regression)."""
     horizon = 4
     backup = _Backup()
     factory = _FailAfter(n_ok=1)
-    guesses: list[np.ndarray] = []
+    guesses: list[tuple[np.ndarray, ...]] = []
+    results: list[SolveResult] = []
 
     def recording(problem):
         solver = factory(problem)
         inner = solver.solve
 
         class Solver:
-            def solve(self, x0, *args, **kwargs) -> SolveResult:
-                guesses.append(np.array(x0, dtype=float))
-                return inner(x0, *args, **kwargs)
+            def solve(self, x0, p, lbx, ubx, lbg, ubg, lam_x0=None, lam_g0=None
+                      ) -> SolveResult:
+                guesses.append((np.array(x0, dtype=float), lam_x0, lam_g0))
+                results.append(inner(x0, p, lbx, ubx, lbg, ubg, lam_x0, lam_g0))
+                return results[-1]
 
         return Solver()
 
@@ -329,14 +338,20 @@ def test_warm_start_is_shifted_once_per_step_since_the_last_plan() -> None:
     x = np.array([0.5, -0.3])
     u = controller.step(x)
     plan, problem = controller.plan, controller.problem
-    w = problem.join(plan.k)
+    first = results[0]
+    w, lam_x, lam_g = problem.join(plan.k), first.lam_x, first.lam_g
+    assert np.any(lam_g[:-1] != lam_g[1:])  # a shift would be visible
     tail = backup(plan.centres[-1])
     for age in range(1, horizon):
         x = A @ x + B @ u
         u = controller.step(x)
         assert controller.info.source is InputSource.SHIFTED
         w = problem.shift(w, tail)
-        np.testing.assert_allclose(guesses[age], w, atol=1e-12)
+        lam_x = problem.shift_bound_multipliers(lam_x)
+        lam_g = problem.shift_constraint_multipliers(lam_g)
+        np.testing.assert_allclose(guesses[age][0], w, atol=1e-12)
+        np.testing.assert_array_equal(guesses[age][1], lam_x)
+        np.testing.assert_array_equal(guesses[age][2], lam_g)
 
 
 def test_default_gain_is_the_discrete_lqr_gain_of_the_prior() -> None:
@@ -348,3 +363,43 @@ def test_default_gain_is_the_discrete_lqr_gain_of_the_prior() -> None:
 def test_default_gain_needs_the_backup_weights() -> None:
     with pytest.raises(sm.ParameterError, match="no Q and R"):
         sm.default_gain(LinearModel(A, B), lambda x: np.zeros(1))
+
+
+def test_data_added_to_the_gp_directly_enter_the_next_solve() -> None:
+    """No copy of the model's parameters behind its back: after ``gp.add`` (nothing called
+    on the controller) the next solve gets the GP's new parameter vector, and the plan's
+    first tube set is the box of beta times the GP's new std at (x0, k_0)."""
+    hyper = GPHyperparameters([[0.5, 0.5, 0.5]] * 2, [1.0, 1.0], [1e-4, 1e-4],
+                              target_mean=[0.0, 0.0], target_scale=[1.0, 1.0])
+    rng = np.random.default_rng(3)
+    gp = GPResidualModel(linear=False, max_points=20, hyperparameters=hyper).fit(
+        rng.uniform(-1, 1, (5, 3)), 1e-3 * rng.standard_normal((5, 2)))
+    sent = []
+
+    def recording(problem):
+        real = IpoptSolver(problem, IpoptOptions(tol=1e-10))
+
+        class Solver:
+            def solve(self, x0, p, *args):
+                sent.append(np.array(p))
+                return real.solve(x0, p, *args)
+
+        return Solver()
+
+    controller = SafeMPC(_config(2), LinearModel(A, B), gp, _Backup(), solver=recording)
+    theta = controller.problem.parameter_layout["theta"].slice
+    x = np.array([0.1, 0.0])
+    controller.step(x)
+    before = gp.parameter_vector()
+    np.testing.assert_array_equal(sent[0][theta], before)
+    u0 = controller.plan.k[0]
+    gp.add(np.hstack([x, u0])[None], np.zeros((1, 2)))
+    assert gp.parameter_vector().shape == before.shape
+    assert not np.array_equal(gp.parameter_vector(), before)
+    controller.step(x)
+    np.testing.assert_array_equal(sent[1][theta], gp.parameter_vector())
+    plan = controller.plan
+    _, variance = gp.predict(np.hstack([x, plan.k[0]])[None])
+    beta = controller.config.beta
+    np.testing.assert_allclose(np.diag(plan.shapes[0]), 2 * beta ** 2 * variance[0],
+                               rtol=1e-8)
