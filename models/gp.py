@@ -17,7 +17,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from ._validation import as_array, as_matrix, check_positive
 from .exceptions import DimensionError, NotFittedError, ParameterError
-from .gp_export import (VARIANCE_FLOOR, ThetaLayout, build_functions, extend_factors,
+from .gp_export import (STD_EPS, VARIANCE_FLOOR, ThetaLayout, build_functions, extend_factors,
                               lipschitz_maxima, pack_theta, posterior_factors)
 from .gp_bounds import (GuaranteedConstants, check_kernel, guaranteed_constants,
                         pack_constants)
@@ -25,7 +25,7 @@ from .gp_metric import (LIPSCHITZ_METRICS, check_metric_name, gram, metric_facto
                               std_lipschitz_bound)
 from .kernels import (KERNELS, GPHyperparameters, kernel_columns,
                             kernel_diagonal, kernel_matrix, learn_hyperparameters)
-from .residual import LipschitzConstants
+from .residual import IntervalCoverage, LipschitzConstants, interval_coverage
 from .selection import greedy_max_variance
 
 __all__ = ["GPResidualModel", "GPHyperparameters", "residual_data", "LIPSCHITZ_METRICS"]
@@ -494,6 +494,28 @@ class GPResidualModel:
         ndarray, shape (n_outputs, n_inputs)
         """
         return self.guaranteed_constants().linear_gradient
+
+    def coverage(self, Z: ArrayLike, residuals: ArrayLike, beta: float) -> IntervalCoverage:
+        """Per output, the share of transitions with ``|g - mean| <= beta std`` (the premise
+        of the tube's guarantee) and the worst ``|g - mean| / std``.
+
+        ``std`` is the exported one, ``c_j sqrt(clamped + STD_EPS)`` (what the tube uses).
+
+        Parameters
+        ----------
+        Z : array_like, shape (N, n_inputs)
+        residuals : array_like, shape (N, n_outputs)
+            Observed ``g(z_i)``, e.g. the ``Y`` of :func:`residual_data` (held-out or seen).
+        beta : float
+
+        Returns
+        -------
+        IntervalCoverage
+        """
+        mean, variance = self.predict(Z)
+        scale = self.hyperparameters_.target_scale
+        g = as_array(residuals, "residuals", shape=mean.shape)
+        return interval_coverage(mean, np.sqrt(variance + scale**2 * STD_EPS), g, beta)
 
     def _check_settings(self) -> None:
         if self.kernel not in KERNELS:

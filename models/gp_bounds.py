@@ -25,6 +25,13 @@ with ``kappa = 1, k4 = 3`` (RBF) and ``kappa = 5/3, k4 = 25`` (Matern-5/2) and t
 ``||f_s||_H = sqrt(alpha^T K_s alpha)`` (:func:`rkhs_norms`). Derivations in the docstrings
 of the corresponding ``GPResidualModel`` methods.
 
+The model evaluates Matern-5/2 as ``g(r^2 + DISTANCE_EPS)`` with ``g(t) = rho(sqrt t)``
+(module :mod:`safempc.models.kernels`). ``g`` is completely monotone (Schoenberg: the kernel
+is positive definite in every dimension), so the shifted kernel is a kernel too, and the
+formulas above, stated for ``rho``, still bound it: ``g(eps) - g(r^2 + eps) <= 1 - g(r^2)``
+(``g`` convex) and its fourth derivative ``12 g''(eps) u^4 <= 12 g''(0) u^4 = 25 u^4``
+(``g''`` decreasing). ``alpha`` and ``K_s`` are those of the shifted kernel, as exported.
+
 Flat layout (:class:`ConstantsLayout`, ``n`` = ``n_inputs``, matrices column-major as CasADi
 stores them, so ``ca.reshape(p[s], n, n)`` gives the matrix)::
 

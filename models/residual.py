@@ -13,10 +13,10 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ._validation import as_array, as_vector, check_symmetric_psd
+from ._validation import as_array, as_vector, check_positive, check_symmetric_psd
 from .exceptions import DimensionError, ParameterError
 
-__all__ = ["ResidualModel", "LipschitzConstants"]
+__all__ = ["ResidualModel", "LipschitzConstants", "IntervalCoverage", "interval_coverage"]
 
 
 @runtime_checkable
@@ -144,3 +144,59 @@ class LipschitzConstants:
     def scaled(self, factor: float) -> "LipschitzConstants":
         """Both constants multiplied by a safety factor >= 1 (the metric is kept)."""
         return LipschitzConstants(self.std * factor, self.mean_gradient * factor, self.metric)
+
+
+@dataclass(frozen=True)
+class IntervalCoverage:
+    """How often the promise ``|g_j - mean_j| <= beta std_j`` held on given transitions.
+
+    Parameters
+    ----------
+    share : ndarray, shape (n_outputs,)
+        Fraction of the points with ``|g_j - mean_j| <= beta std_j``, per output.
+    worst_ratio : ndarray, shape (n_outputs,)
+        ``max_i |g_j(z_i) - mean_j(z_i)| / std_j(z_i)`` (the promise held on every point
+        iff it is ``<= beta``).
+    beta : float
+    n_points : int
+    """
+
+    share: NDArray[np.float64]
+    worst_ratio: NDArray[np.float64]
+    beta: float
+    n_points: int
+
+    @property
+    def held(self) -> bool:
+        """Whether the promise held on every point and output."""
+        return bool(np.all(self.worst_ratio <= self.beta))
+
+
+def interval_coverage(mean: ArrayLike, std: ArrayLike, residuals: ArrayLike,
+                      beta: float) -> IntervalCoverage:
+    """Coverage of the ``beta``-``std`` intervals around ``mean`` on observed ``residuals``.
+
+    Parameters
+    ----------
+    mean, std : array_like, shape (N, n_outputs)
+        The model's prediction at the points; ``std`` positive.
+    residuals : array_like, shape (N, n_outputs)
+        The observed ``g(z_i)`` (e.g. ``x_next - h(x, u)``), ``N >= 1``.
+    beta : float
+        Positive.
+
+    Returns
+    -------
+    IntervalCoverage
+    """
+    beta = check_positive(beta, "beta")
+    mu = as_array(mean, "mean", ndim=2)
+    if mu.shape[0] < 1:
+        raise DimensionError("residuals must hold at least one point")
+    sd = as_array(std, "std", shape=mu.shape)
+    g = as_array(residuals, "residuals", shape=mu.shape)
+    if np.any(sd <= 0):
+        raise ParameterError("std must be positive")
+    ratio = np.abs(g - mu) / sd
+    return IntervalCoverage(np.mean(ratio <= beta, axis=0), ratio.max(axis=0), beta,
+                            int(mu.shape[0]))

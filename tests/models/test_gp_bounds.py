@@ -342,3 +342,30 @@ def test_constants_check_shapes() -> None:
     with pytest.raises(DimensionError, match="p"):
         casadi_unpack(ca.SX.sym("p", 3), 1, 3)
     assert pack_constants(constants).shape == (ConstantsLayout(1, 3).size,)
+
+
+# ------------------------------------------------------------ coverage of the intervals
+def test_coverage_known_answer() -> None:
+    gp = _build("mapped")
+    Z = np.random.default_rng(5).uniform(-2.0, 2.0, (5, 3))
+    mean, std, _ = gp.casadi_function().map(5)(Z.T, gp.parameter_vector())
+    mean, std = np.asarray(mean).T, np.asarray(std).T
+    t = np.array([[0.5, 1.0], [-1.99, 1.0], [2.5, 1.0], [0.0, -1.0], [-3.0, 4.0]])
+    result = gp.coverage(Z, mean + t * std, beta=2.0)
+    np.testing.assert_allclose(result.share, [3 / 5, 4 / 5])
+    np.testing.assert_allclose(result.worst_ratio, [3.0, 4.0], rtol=1e-9)
+    assert result.n_points == 5 and result.beta == 2.0 and not result.held
+    wide = gp.coverage(Z, mean + t * std, beta=4.5)
+    np.testing.assert_array_equal(wide.share, [1.0, 1.0])
+    assert wide.held
+
+
+def test_coverage_bad_input() -> None:
+    gp = _build("mapped")
+    Z = np.zeros((4, 3))
+    with pytest.raises(DimensionError, match="residuals"):
+        gp.coverage(Z, np.zeros((4, 3)), 2.0)
+    with pytest.raises(ParameterError, match="beta"):
+        gp.coverage(Z, np.zeros((4, 2)), 0.0)
+    with pytest.raises(NotFittedError):
+        GPResidualModel().coverage(Z, np.zeros((4, 2)), 2.0)
