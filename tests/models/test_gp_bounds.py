@@ -48,6 +48,18 @@ def _build(name: str) -> GPResidualModel:
         Z, Y = _data(4, seed=3)
         hyp = GPHyperparameters(np.ones((2, 3)), [0.01, 0.01], [1e-2, 1e-2], [1.0, 1.0])
         return GPResidualModel("rbf", True, max_points=4, hyperparameters=hyp).fit(Z, Y)
+    if name.startswith("tight-curvature"):   # data = a second derivative of the kernel
+        kernel, l = name.split("-")[-1], 0.5
+        t = np.linspace(-2.0, 2.0, 33)
+        Z = np.zeros((len(t), 3))
+        Z[:, 0] = t
+        r = np.abs(t) / l
+        a = np.sqrt(5.0) * r
+        y = ((r**2 - 1.0) * np.exp(-0.5 * r**2) if kernel == "rbf"
+             else 5.0 / 3.0 * np.exp(-a) * (a**2 - a - 1.0)) / l**2   # d^2 k(z, 0) / dz_0^2
+        hyp = GPHyperparameters([[l, l, l]], [1.0], [1e-8], None, [0.0], [1.0])
+        return GPResidualModel(kernel, False, max_points=33, noise_lower_bound=1e-9,
+                               hyperparameters=hyp).fit(Z, y[:, None])
     if name == "mapped":         # input map P (2 x 3): kernels see (z0, (z1 + z2) / 2)
         hyp = GPHyperparameters([[0.6, 0.8], [0.9, 0.5]], [1.2, 0.8], [1e-3, 2e-3],
                                 [0.3, 0.5])
@@ -58,7 +70,8 @@ def _build(name: str) -> GPResidualModel:
 
 
 NAMES = ([f"fitted-{k}-{'lin' if lin else 'nolin'}" for k, lin in FITTED]
-         + ["tight-matern", "tight-linear", "mapped"])
+         + ["tight-matern", "tight-linear", "tight-curvature-matern52", "tight-curvature-rbf",
+            "mapped"])
 MAX_RATIO: dict[tuple[str, str], float] = {}
 
 
@@ -182,7 +195,14 @@ def test_mean_curvature_bound(case) -> None:
     d = rng.normal(size=z.shape) * 10.0 ** rng.uniform(-2, 1, (len(z), 1))
     bounds = np.array([constants.curvature(di) for di in d])
     exact = np.einsum("ki,kjil,kl->kj", d, _hessians(gp, z), d)
-    assert _record(name, "curvature (b) CasADi", _ratio(exact, bounds)) <= 1.0
+    worst = _record(name, "curvature (b) CasADi", _ratio(exact, bounds))
+    assert worst <= 1.0
+    if name.startswith("tight-curvature"):   # at z = 0 along z_0 nearly attained
+        e0 = np.eye(gp.n_inputs)[0]
+        at_zero = e0 @ _hessians(gp, np.zeros((1, gp.n_inputs)))[0, 0] @ e0
+        tight = _record(name, "curvature (b) at the peak",
+                        _ratio(at_zero, constants.curvature(e0)))
+        assert 0.8 < tight <= 1.0
     # Central second differences of the independently computed stationary mean, in steps
     # of 1e-3 in the stationary metric.
     r = np.array([constants.scaled_distance(di).max() for di in d])
