@@ -198,8 +198,12 @@ def linear_weight_factor(kernel: str, hyp: GPHyperparameters, inputs: NDArray[np
     if v <= 0.0:
         return np.zeros((d, d))
     A = kernel_matrix(kernel, inputs, inputs, ls, sf2, 0.0) + noise * np.eye(inputs.shape[0])
-    B = solve_triangular(np.linalg.cholesky(A), inputs, lower=True)
-    L = np.linalg.cholesky(np.eye(d) / v + B.T @ B)
+    try:
+        B = solve_triangular(np.linalg.cholesky(A), inputs, lower=True)
+        L = np.linalg.cholesky(np.eye(d) / v + B.T @ B)
+    except np.linalg.LinAlgError:
+        raise ParameterError(f"K_s + noise I of output {j} is not numerically positive "
+                             f"definite: increase noise_variance") from None
     return solve_triangular(L, np.eye(d), lower=True)
 
 
