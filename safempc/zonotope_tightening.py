@@ -1,0 +1,222 @@
+"""Constraint tightening on a zonotope tube: state, input and terminal margins.
+
+Every constraint is a margin that must be ``>= 0`` (compare :mod:`safempc.tightening`):
+
+- ``Z(c, G)`` in ``{x : H x <= h}``: ``h - H c - sum_i |H g_i|`` (exact support function);
+- the inputs ``u = K (x - c) + k`` over ``Z(c, G)`` form ``Z(k, K G)`` (exact) and must lie
+  in ``{u : H_u u <= h_u}``: the same margin with ``(k, K G)``;
+- the first input ``u_0 = k_0`` is a point: ``h_u - H_u k_0``.
+
+:meth:`ZonotopeTubeConstraints.symbolic` builds them for an NLP with
+:func:`safempc.zonotope.smooth_abs` (``|a| <= sqrt(a^2 + eps^2)``, so each margin is at most
+the exact one: sound); :meth:`ZonotopeTubeConstraints.margins` computes the exact margins
+in NumPy, independently, for checking a solver's answer. The rows are in the order of
+:class:`safempc.tightening.TubeConstraints`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence, Union
+
+import casadi as ca
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from safempc.models.exceptions import DimensionError, ParameterError
+from safempc.polytope import Polytope
+from safempc.zonotope import EPS_ABS, exact_halfspace_margins, halfspace_margins
+
+__all__ = ["ZonotopeTubeConstraints", "zonotope_input_margins", "split_generators"]
+
+Expr = Union[ca.SX, ca.MX, ca.DM]
+
+
+def zonotope_input_margins(H: ArrayLike, h: ArrayLike, G: Expr, K: Expr, k: Expr,
+                           eps: float = EPS_ABS) -> Expr:
+    """Margins of the input zonotope ``Z(k, K G)`` against ``H u <= h``, shape (r, 1)."""
+    return halfspace_margins(H, h, k, ca.mtimes(K, G), eps=eps)
+
+
+def split_generators(stacked: Expr | ArrayLike, counts: Sequence[int]) -> list:
+    """Split horizontally stacked generator blocks of widths ``counts``."""
+    edges = np.cumsum([0, *[int(c) for c in counts]])
+    if stacked.shape[1] != edges[-1]:
+        raise DimensionError(f"generators have {stacked.shape[1]} columns, counts sum to "
+                             f"{edges[-1]}")
+    return [stacked[:, int(edges[t]):int(edges[t + 1])] for t in range(len(counts))]
+
+
+def _columns(value: Expr | Sequence[Expr] | ArrayLike, rows: int, name: str) -> list[Expr]:
+    if isinstance(value, (list, tuple)):
+        return [ca.DM(np.reshape(v, (-1, 1))) if isinstance(v, np.ndarray) else v
+                for v in value]
+    if not isinstance(value, (ca.SX, ca.MX, ca.DM)):
+        value = ca.DM(np.asarray(value, dtype=np.float64))
+    if value.shape[0] != rows:
+        raise DimensionError(f"{name} must have {rows} rows, got shape {value.shape}")
+    return [value[:, t] for t in range(value.shape[1])]
+
+
+def _gains(value: Expr | Sequence[Expr] | ArrayLike, rows: int, cols: int) -> list[Expr]:
+    if isinstance(value, (list, tuple)):
+        return [ca.DM(v) if isinstance(v, np.ndarray) else v for v in value]
+    if not isinstance(value, (ca.SX, ca.MX, ca.DM)):
+        arr = np.asarray(value, dtype=np.float64)
+        if arr.ndim == 3:
+            return [ca.DM(a) for a in arr]
+        value = ca.DM(arr)
+    if value.shape[0] != rows or value.shape[1] % cols:
+        raise DimensionError(f"K must have shape ({rows}, {cols} T), got {value.shape}")
+    return [value[:, t * cols:(t + 1) * cols] for t in range(value.shape[1] // cols)]
+
+
+@dataclass(frozen=True)
+class ZonotopeTubeConstraints:
+    """State, input and terminal constraints on a zonotope tube ``R_1..R_T`` with inputs.
+
+    Parameters
+    ----------
+    state, inputs, terminal, state_dim
+        As for :class:`safempc.tightening.TubeConstraints`: ``state`` on ``R_1..R_{T-1}``
+        (and ``R_T`` without a terminal set), ``inputs`` on ``u_0 = k_0`` and on the input
+        zonotopes ``Z(k_t, K_t G_{t-1})``, ``t = 1..T-1``, ``terminal`` on ``R_T``.
+    eps : float, default EPS_ABS
+        Smoothing of ``|.|`` in the symbolic margins (safe side; costs at most ``m eps``).
+
+    Notes
+    -----
+    Order of the rows of ``g``: state (t = 1..T-1, each ``state.n_rows``), inputs
+    (t = 0..T-1, each ``inputs.n_rows``), terminal (``terminal.n_rows``).
+    """
+
+    state: Polytope | None
+    inputs: Polytope
+    terminal: Polytope | None
+    state_dim: int | None = None
+    eps: float = EPS_ABS
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.inputs, Polytope):
+            raise ParameterError("inputs must be a Polytope")
+        for name in ("state", "terminal"):
+            value = getattr(self, name)
+            if value is not None and not isinstance(value, Polytope):
+                raise ParameterError(f"{name} must be a Polytope or None")
+        if not (np.isfinite(self.eps) and self.eps >= 0):
+            raise ParameterError(f"eps must be finite and >= 0, got {self.eps}")
+        dims = {p.dim for p in (self.state, self.terminal) if p is not None}
+        if self.state_dim is not None:
+            dims.add(int(self.state_dim))
+        if not dims:
+            raise ParameterError("state_dim is needed when state and terminal are both None")
+        if len(dims) > 1:
+            raise DimensionError(f"state, terminal and state_dim disagree on the state "
+                                 f"dimension: {sorted(dims)}")
+        object.__setattr__(self, "state_dim", dims.pop())
+
+    @property
+    def n_x(self) -> int:
+        """State dimension."""
+        return int(self.state_dim)
+
+    @property
+    def n_u(self) -> int:
+        """Input dimension."""
+        return self.inputs.dim
+
+    def _state_steps(self, horizon: int) -> int:
+        if self.state is None:
+            return 0
+        return horizon if self.terminal is None else horizon - 1
+
+    def n_constraints(self, horizon: int) -> int:
+        """Number of rows of ``g`` for a tube of ``horizon`` steps."""
+        n_state = 0 if self.state is None else self.state.n_rows * self._state_steps(horizon)
+        n_terminal = 0 if self.terminal is None else self.terminal.n_rows
+        return n_state + self.inputs.n_rows * horizon + n_terminal
+
+    def _check(self, cs: list, Gs: list, ks: list, Ks: list) -> int:
+        horizon = len(cs)
+        if not (len(Gs) == len(ks) == len(Ks) == horizon) or horizon < 1:
+            raise DimensionError(f"centres, generators, k and K must cover the same horizon, "
+                                 f"got {len(cs)}, {len(Gs)}, {len(ks)}, {len(Ks)}")
+        for t, G in enumerate(Gs):
+            if G.shape[0] != self.n_x:
+                raise DimensionError(f"generators[{t}] must have {self.n_x} rows, got "
+                                     f"shape {G.shape}")
+        return horizon
+
+    def symbolic(self, centres: Expr | Sequence[Expr], generators: Sequence[Expr],
+                 k: Expr, K: Expr | Sequence[Expr]) -> tuple[Expr, NDArray, NDArray]:
+        """All margins as one CasADi column (smooth, sound), with ``0 <= g <= inf``.
+
+        Parameters
+        ----------
+        centres : (n_x, T) or list of T (n_x, 1)
+        generators : list of T (n_x, m_t); see :func:`split_generators`
+        k : (n_u, T)
+        K : (n_u, n_x T) or list of T (n_u, n_x); ``K[0]`` unused.
+
+        Returns
+        -------
+        g : shape (n_constraints, 1)
+        lbg, ubg : ndarrays, shape (n_constraints,): zeros and inf
+        """
+        cs = _columns(centres, self.n_x, "centres")
+        Gs = list(generators)
+        ks = _columns(k, self.n_u, "k")
+        Ks = _gains(K, self.n_u, self.n_x)
+        horizon = self._check(cs, Gs, ks, Ks)
+        rows: list[Expr] = []
+        if self.state is not None:
+            for t in range(self._state_steps(horizon)):
+                rows.append(halfspace_margins(self.state.H, self.state.h, cs[t], Gs[t],
+                                              self.eps))
+        rows.append(ca.DM(self.inputs.h[:, None]) - ca.mtimes(ca.DM(self.inputs.H), ks[0]))
+        for t in range(1, horizon):
+            rows.append(zonotope_input_margins(self.inputs.H, self.inputs.h, Gs[t - 1],
+                                               Ks[t], ks[t], self.eps))
+        if self.terminal is not None:
+            rows.append(halfspace_margins(self.terminal.H, self.terminal.h, cs[-1], Gs[-1],
+                                          self.eps))
+        g = ca.vertcat(*rows)
+        n = g.shape[0]
+        return g, np.zeros(n), np.full(n, np.inf)
+
+    def margins(self, centres: ArrayLike, generators: Sequence[ArrayLike], k: ArrayLike,
+                K: ArrayLike) -> dict[str, NDArray[np.float64]]:
+        """Exact numeric margins in NumPy (``|.|`` itself), independent of :meth:`symbolic`.
+
+        Returns
+        -------
+        dict
+            ``"state"`` (T-1, n_state_rows), ``"input"`` (T, n_input_rows) with row 0 the
+            point input, ``"terminal"`` (n_terminal_rows,), ``"min"`` (0-d array).
+        """
+        C = np.asarray(centres, dtype=np.float64)
+        if C.ndim != 2 or C.shape[0] != self.n_x:
+            raise DimensionError(f"centres must have shape ({self.n_x}, T), got {C.shape}")
+        Gs = [np.asarray(G, dtype=np.float64) for G in generators]
+        ks = np.asarray(k, dtype=np.float64)
+        Ks = np.asarray(K, dtype=np.float64)
+        if Ks.ndim == 2:
+            Ks = Ks.reshape(self.n_u, -1, self.n_x).transpose(1, 0, 2)
+        horizon = self._check(list(C.T), Gs, list(ks.T), list(Ks))
+        n_steps = self._state_steps(horizon)
+        if self.state is None:
+            state = np.zeros((max(horizon - 1, 0), 0))
+        else:
+            state = np.array([exact_halfspace_margins(self.state.H, self.state.h, C[:, t],
+                                                      Gs[t]) for t in range(n_steps)]
+                             ).reshape(n_steps, self.state.n_rows)
+        inputs = [self.inputs.h - self.inputs.H @ ks[:, 0]]
+        for t in range(1, horizon):
+            inputs.append(exact_halfspace_margins(self.inputs.H, self.inputs.h, ks[:, t],
+                                                  Ks[t] @ Gs[t - 1]))
+        terminal = (np.zeros(0) if self.terminal is None else
+                    exact_halfspace_margins(self.terminal.H, self.terminal.h, C[:, -1],
+                                            Gs[-1]))
+        result = {"state": state, "input": np.array(inputs), "terminal": terminal}
+        result["min"] = np.array(min(float(np.min(v)) for v in result.values() if v.size))
+        return result
