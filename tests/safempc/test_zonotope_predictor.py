@@ -161,7 +161,7 @@ def test_constants_enter_as_arguments() -> None:
         zono.one_step(p, G, K, k, theta, constants={"beta": np.ones(3)})
 
 
-# --- rollouts -------------------------------------------------------------------------------------
+# --- rollouts ---------------------------------------------------------------------------------
 def test_predict_agrees_with_chained_steps() -> None:
     """The cached MX rollout function and chained numeric steps give the same tube."""
     system, zono, rng = _sine(4)
