@@ -301,7 +301,11 @@ class Zonotope:
         pts = as_matrix(np.atleast_2d(np.asarray(points, dtype=np.float64)), "points",
                         cols=self.dim)
         spread = np.abs(D @ self.generators).sum(axis=1)
-        return np.max(np.abs((pts - self.center) @ D.T) / spread, axis=1)
+        chunk = max(1, 2 ** 22 // max(D.shape[0], 1))   # bounds the (N, k) temporaries
+        with np.errstate(divide="ignore"):
+            return np.concatenate(
+                [np.max(np.abs((pts[i:i + chunk] - self.center) @ D.T) / spread, axis=1)
+                 for i in range(0, pts.shape[0], chunk)]) if pts.shape[0] else np.zeros(0)
 
     def sample_vertices(self, n_samples: int, rng: np.random.Generator) -> NDArray[np.float64]:
         """Points ``c + G xi`` with ``xi`` uniform on ``{-1, 1}^m`` (vertices and

@@ -62,25 +62,31 @@ def worst_images(system: System, X: np.ndarray, U: np.ndarray, c: np.ndarray,
                  G: np.ndarray, noise: np.ndarray | None = None,
                  normals: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The adversarial images of ``(X, U)`` (N, n_x) and their gauges (N,) in ``Z(c, G)``
-    (``inf`` past a degenerate zonotope's flat side)."""
+    (``inf`` past a degenerate zonotope's flat side); in chunks that bound memory."""
     D = Zonotope(c, G).facet_normals() if normals is None else normals
     spread = np.abs(D @ G).sum(axis=1)
     nominal, half = system.nominal(X, U)
-    offset = (nominal - c) @ D.T                                  # (N, F)
-    push = half @ np.abs(D).T                                     # (N, F)
-    if noise is not None:
-        push = push + np.sqrt(np.maximum(np.einsum("fi,ij,fj->f", D, noise, D), 0.0))
-    with np.errstate(divide="ignore"):
-        score = (np.abs(offset) + push) / spread
-    best = np.argmax(score, axis=1)
-    rows = np.arange(X.shape[0])
-    d = D[best]
-    s = np.where(offset[rows, best] >= 0, 1.0, -1.0)[:, None]
+    noise_push = 0.0 if noise is None else np.sqrt(np.maximum(
+        np.einsum("fi,ij,fj->f", D, noise, D), 0.0))
+    best = np.empty(X.shape[0], dtype=int)
+    gauge = np.empty(X.shape[0])
+    sign = np.empty(X.shape[0])
+    chunk = max(1, 2 ** 22 // D.shape[0])
+    for i in range(0, X.shape[0], chunk):
+        part = slice(i, i + chunk)
+        offset = (nominal[part] - c) @ D.T                        # (n, F)
+        with np.errstate(divide="ignore"):
+            score = (np.abs(offset) + half[part] @ np.abs(D).T + noise_push) / spread
+        best[part] = np.argmax(score, axis=1)
+        rows = np.arange(offset.shape[0])
+        gauge[part] = score[rows, best[part]]
+        sign[part] = np.where(offset[rows, best[part]] >= 0, 1.0, -1.0)
+    d, s = D[best], sign[:, None]
     Y = nominal + s * np.sign(d) * half
     if noise is not None:
         Wd = d @ noise
         Y = Y + s * Wd / np.sqrt(np.maximum(np.sum(Wd * d, axis=1), 1e-300))[:, None]
-    return Y, score[rows, best]
+    return Y, gauge
 
 
 def _start_points(system: System, p: np.ndarray, G: np.ndarray, K: np.ndarray,
