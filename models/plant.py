@@ -1,17 +1,25 @@
 """True plants: continuous-time physics, an RK4 sample-period step, constraints and priors.
 
-A :class:`Plant` writes its ordinary differential equation once, in
+Bring your own system with :meth:`Plant.from_ode` (or :class:`~safempc.models.ode_plant.ODEPlant`):
+one vector field ``f(x, u)`` written with CasADi operations (or NumPy's, traced through
+CasADi); the discrete step, the Jacobians (automatic differentiation) and the linearised
+prior are derived from it.
+
+A subclass of :class:`Plant` writes its ordinary differential equation once, in
 :meth:`Plant._vector_field`, in terms of element-wise arithmetic and the ``sin``/``cos``
 of a small operations table. The same source is evaluated on NumPy columns (batched
-simulation) and on CasADi scalars (symbolic step), so the two cannot drift apart.
+simulation) and on CasADi scalars (symbolic step), so the two cannot drift apart. Its
+Jacobian comes from CasADi's automatic differentiation of that source unless the subclass
+writes one by hand in :meth:`Plant._jacobian` (the shipped plants do; the tests check them
+against automatic differentiation).
 
 The discrete step holds the input constant over one sample period (zero-order hold) and
 integrates with a fixed number of classical Runge-Kutta (RK4) substeps. The linearisation
 for priors and backups is exact: the Jacobian at the origin, discretised with the matrix
 exponential of the augmented matrix ``[[A_c, B_c], [0, 0]] * dt``.
 
-This module is part of the leaf package ``models``: constraints and safe sets are plain
-``(H, h)`` arrays with ``H x <= h``, never ``safempc`` objects.
+This module is part of the leaf package ``safempc.models``: constraints and safe sets are
+plain ``(H, h)`` arrays with ``H x <= h``, never ``safempc`` objects.
 """
 
 from __future__ import annotations
@@ -64,6 +72,12 @@ class Plant(ABC, Generic[P]):
     substeps : int
         Number of RK4 substeps per sample period, >= 1.
 
+    Raises
+    ------
+    ParameterError
+        A subclass that does not declare ``state_names``, ``input_names`` (tuples of
+        strings) or ``default_lqr_weights`` (a pair of square arrays of matching sizes).
+
     Notes
     -----
     :meth:`step` applies the input as given, also outside ``[input_lower, input_upper]``:
@@ -82,7 +96,9 @@ class Plant(ABC, Generic[P]):
                  input_lower: ArrayLike, input_upper: ArrayLike, substeps: int):
         self._parameters = parameters
         self._dt = check_positive(dt, "dt")
-        n_x, n_u = len(self.state_names), len(self.input_names)
+        n_x = len(_declared_names(self, "state_names"))
+        n_u = len(_declared_names(self, "input_names"))
+        _check_lqr_weights(getattr(self, "default_lqr_weights", None), n_x, n_u)
         noise = as_vector(noise_std, "noise_std", n_x).copy()
         for value in noise:
             check_nonnegative(value, "noise_std")
@@ -97,6 +113,7 @@ class Plant(ABC, Generic[P]):
         self._noise_std, self._input_lower, self._input_upper = noise, lower, upper
         self._substeps = int(substeps)
         self._n_x, self._n_u = n_x, n_u
+        self._ad_jacobians: dict[Any, tuple[P, ca.Function]] = {}
 
     # physics supplied by subclasses ----------------------------------------------------
     @abstractmethod
@@ -108,9 +125,63 @@ class Plant(ABC, Generic[P]):
         scalars); only ``+ - * /``, powers and ``ops`` may be used.
         """
 
-    @abstractmethod
     def _jacobian(self, x: Array, u: Array, p: P) -> tuple[Array, Array]:
-        """The hand-written Jacobian ``(df/dx, df/du)`` at one point."""
+        """The Jacobian ``(df/dx, df/du)`` at one point, shapes (n_x, n_x), (n_x, n_u).
+
+        By CasADi's automatic differentiation of :meth:`_vector_field` (compiled once per
+        parameter object); a subclass may write it by hand instead.
+        """
+        key: Any = p   # frozen (hashable) parameters: equal ones share the function
+        try:
+            hash(p)
+        except TypeError:
+            key = ("id", id(p))
+        cached = self._ad_jacobians.get(key)
+        if cached is None or (isinstance(key, tuple) and cached[0] is not p):
+            xs, us = ca.SX.sym("x", self.n_x), ca.SX.sym("u", self.n_u)
+            field = self._symbolic_field(xs, us, p)
+            cached = (p, ca.Function("jacobian", [xs, us],
+                                     [ca.jacobian(field, xs), ca.jacobian(field, us)]))
+            if len(self._ad_jacobians) >= 8:   # a few parameter sets, never a leak
+                self._ad_jacobians.pop(next(iter(self._ad_jacobians)))
+            self._ad_jacobians[key] = cached
+        A, B = cached[1](x, u)
+        return np.array(A, dtype=np.float64), np.array(B, dtype=np.float64)
+
+    def ad_jacobian(self, x: ArrayLike, u: ArrayLike,
+                    parameters: P | None = None) -> tuple[Array, Array]:
+        """The Jacobians of the continuous dynamics by automatic differentiation.
+
+        The same as :meth:`continuous_jacobian` for a plant without a hand-written
+        Jacobian; for one with, the independent check of it.
+
+        Parameters
+        ----------
+        x : array_like, shape (n_x,)
+        u : array_like, shape (n_u,)
+        parameters : optional
+            Parameters to use instead of the true ones.
+
+        Returns
+        -------
+        A_c : ndarray, shape (n_x, n_x)
+        B_c : ndarray, shape (n_x, n_u)
+        """
+        xv = as_vector(x, "x", self.n_x)
+        uv = as_vector(u, "u", self.n_u)
+        return Plant._jacobian(self, xv, uv,
+                               self._parameters if parameters is None else parameters)
+
+    @classmethod
+    def from_ode(cls, vector_field: Callable[..., Any], n_x: int, n_u: int, dt: float,
+                 **options: Any) -> "Plant[Any]":
+        """A plant from one vector field ``f(x, u)`` (or ``f(x, u, p)``).
+
+        Shorthand for :class:`safempc.models.ode_plant.ODEPlant`; see there for the
+        options (bounds, names, noise, parameters, constraints, safe set).
+        """
+        from .ode_plant import ODEPlant
+        return ODEPlant(vector_field, n_x, n_u, dt, **options)
 
     @property
     @abstractmethod
@@ -300,6 +371,29 @@ class Plant(ABC, Generic[P]):
     def __repr__(self) -> str:
         return (f"{type(self).__name__}(parameters={self._parameters!r}, dt={self._dt}, "
                 f"substeps={self._substeps})")
+
+
+def _declared_names(plant: Any, attribute: str) -> tuple[str, ...]:
+    """The plant's ``state_names`` or ``input_names``, checked to be a non-empty tuple of str."""
+    names = getattr(plant, attribute, None)
+    if names is None:
+        raise ParameterError(f"{type(plant).__name__} must declare {attribute} (a tuple of "
+                             "str, one per component)")
+    if (not isinstance(names, (tuple, list)) or len(names) == 0
+            or not all(isinstance(name, str) for name in names)):
+        raise ParameterError(f"{attribute} must be a non-empty tuple of str, got {names!r}")
+    return tuple(names)
+
+
+def _check_lqr_weights(weights: Any, n_x: int, n_u: int) -> None:
+    """``default_lqr_weights`` must be a pair of arrays of shapes (n_x, n_x), (n_u, n_u)."""
+    if weights is None:
+        raise ParameterError("the plant must declare default_lqr_weights = (Q, R), shapes "
+                             f"({n_x}, {n_x}) and ({n_u}, {n_u})")
+    if not isinstance(weights, (tuple, list)) or len(weights) != 2:
+        raise ParameterError(f"default_lqr_weights must be a pair (Q, R), got {weights!r}")
+    as_array(weights[0], "default_lqr_weights[0]", shape=(n_x, n_x))
+    as_array(weights[1], "default_lqr_weights[1]", shape=(n_u, n_u))
 
 
 def _rk4(field: Callable[[Any], Any], x: Any, dt: float, substeps: int) -> Any:

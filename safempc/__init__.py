@@ -18,7 +18,9 @@ from safempc.models.cartpole import CartPole, CartPoleParameters
 from safempc.models.dynamics import LinearModel, NonlinearModel, PriorModel
 from safempc.models.gp import (LIPSCHITZ_METRICS, GPHyperparameters, GPResidualModel,
                                residual_data)
+from safempc.models.ode_plant import ODEPlant
 from safempc.models.pendulum import InvertedPendulum, PendulumParameters
+from safempc.models.plant import Plant
 from safempc.models.residual import LipschitzConstants, ResidualModel
 from safempc.models.transitions import policy_transitions, random_transitions
 from safempc.backup import LQRBackup
@@ -53,7 +55,8 @@ except PackageNotFoundError:  # pragma: no cover - running from a source tree
 __all__ = [
     "__version__",
     # plants, priors, residual model
-    "InvertedPendulum", "PendulumParameters", "CartPole", "CartPoleParameters",
+    "Plant", "ODEPlant", "InvertedPendulum", "PendulumParameters", "CartPole",
+    "CartPoleParameters",
     "PriorModel", "LinearModel", "NonlinearModel",
     "GPResidualModel", "GPHyperparameters", "residual_data", "LIPSCHITZ_METRICS",
     "random_transitions",
