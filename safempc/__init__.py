@@ -25,6 +25,7 @@ from safempc.models.residual import LipschitzConstants, ResidualModel
 from safempc.models.transitions import policy_transitions, random_transitions
 from safempc.backup import LQRBackup
 from safempc.cautious import CautiousMPC, CautiousPredictor
+from safempc.certificate import SafeSetCertificate, certify_safe_set, largest_level_inside
 from safempc.config import PerformanceTrajectory, SafeMPCConfig, TrackingCost
 from safempc.controller import SafeMPC, default_gain
 from safempc.eigen_bounds import EIGENVALUE_BOUNDS, lambda_max_upper_bound
@@ -68,6 +69,7 @@ __all__ = [
     "Plan", "StepInfo", "InputSource",
     # simulation and safe sets
     "simulate", "SimulationRecord", "verify_safe_set", "SafeSetReport",
+    "certify_safe_set", "SafeSetCertificate", "largest_level_inside",
     "largest_verified_scale",
     # geometry
     "Polytope", "Ellipsoid", "EllipsoidalPredictor", "TubeConstraints",
