@@ -18,11 +18,14 @@ from safempc.models.cartpole import CartPole, CartPoleParameters
 from safempc.models.dynamics import LinearModel, NonlinearModel, PriorModel
 from safempc.models.gp import (LIPSCHITZ_METRICS, GPHyperparameters, GPResidualModel,
                                residual_data)
+from safempc.models.ode_plant import ODEPlant
 from safempc.models.pendulum import InvertedPendulum, PendulumParameters
+from safempc.models.plant import Plant
 from safempc.models.residual import LipschitzConstants, ResidualModel
 from safempc.models.transitions import policy_transitions, random_transitions
 from safempc.backup import LQRBackup
 from safempc.cautious import CautiousMPC, CautiousPredictor
+from safempc.certificate import SafeSetCertificate, certify_safe_set, largest_level_inside
 from safempc.config import (CautiousMPCConfig, MPCConfig, PerformanceTrajectory, SafeMPCConfig,
                             TrackingCost)
 from safempc.controller import SafeMPC, TubeMPC, default_gain
@@ -54,7 +57,8 @@ except PackageNotFoundError:  # pragma: no cover - running from a source tree
 __all__ = [
     "__version__",
     # plants, priors, residual model
-    "InvertedPendulum", "PendulumParameters", "CartPole", "CartPoleParameters",
+    "Plant", "ODEPlant", "InvertedPendulum", "PendulumParameters", "CartPole",
+    "CartPoleParameters",
     "PriorModel", "LinearModel", "NonlinearModel",
     "GPResidualModel", "GPHyperparameters", "residual_data", "LIPSCHITZ_METRICS",
     "random_transitions",
@@ -67,6 +71,7 @@ __all__ = [
     "Plan", "StepInfo", "InputSource",
     # simulation and safe sets
     "simulate", "SimulationRecord", "verify_safe_set", "SafeSetReport",
+    "certify_safe_set", "SafeSetCertificate", "largest_level_inside",
     "largest_verified_scale",
     # geometry
     "Polytope", "Ellipsoid", "EllipsoidalPredictor", "TubeConstraints",
