@@ -5,6 +5,7 @@ A leaf package: it never imports ``safempc`` or ``models``.
 
 from .ipopt import IpoptOptions, IpoptSolver
 from .problem import NLPProblem, NLPSolver, SolveResult, SolverInputError
+from .sqp import SQPOptions, SQPSolver
 
-__all__ = ["IpoptOptions", "IpoptSolver", "NLPProblem", "NLPSolver", "SolveResult",
-           "SolverInputError"]
+__all__ = ["IpoptOptions", "IpoptSolver", "NLPProblem", "NLPSolver", "SQPOptions", "SQPSolver",
+           "SolveResult", "SolverInputError"]
