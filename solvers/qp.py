@@ -118,9 +118,13 @@ class HessianConvexifier:
         self.pattern = _pattern(np.concatenate(rows), np.concatenate(cols), (n, n))
         self._from_h = _positions(self.pattern, h_rows, h_cols)
         self._diag = _positions(self.pattern, diag, diag)
-        # Dense components grouped by size: symmetric position arrays (K, s, s).
+        # Single-variable components: a scalar test on their diagonal entries.
+        singles = [m[0] for m in dense if m.size == 1]
+        self._singles = _positions(self.pattern, np.array(singles, np.int64),
+                                   np.array(singles, np.int64))
+        # Larger dense components grouped by size: symmetric position arrays (K, s, s).
         self._groups: list[_Index] = []
-        for size in sorted({m.size for m in dense}):
+        for size in sorted({m.size for m in dense} - {1}):
             blocks = [m for m in dense if m.size == size]
             pos = np.empty((len(blocks), size, size), dtype=np.int64)
             for k, m in enumerate(blocks):
@@ -156,6 +160,13 @@ class HessianConvexifier:
         out[:] = 0.0
         out[self._from_h] = h_nonzeros
         modified = False
+        if self._singles.size:
+            diag = out[self._singles]
+            if diag.min() < self.min_eigenvalue:
+                out[self._singles] = (np.maximum(np.abs(diag), self.min_eigenvalue)
+                                      if self.method == "mirror"
+                                      else np.maximum(diag, self.min_eigenvalue))
+                modified = True
         for k, pos in enumerate(self._groups):
             blocks = out[pos]
             if self._exact_last[k]:
@@ -165,9 +176,9 @@ class HessianConvexifier:
                 except np.linalg.LinAlgError:
                     pass
             w, v = np.linalg.eigh(blocks)
-            bad = np.any(w < self.min_eigenvalue, axis=1)
+            bad = (w[:, 0] < self.min_eigenvalue)  # eigh sorts ascending
             # The next call tries the cheap Cholesky test first only if this one passed.
-            self._exact_last[k] = not np.any(bad)
+            self._exact_last[k] = not bad.any()
             if self._exact_last[k]:
                 continue
             w, v = w[bad], v[bad]

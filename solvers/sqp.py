@@ -83,6 +83,9 @@ class SQPOptions:
         OSQP iterations per QP.
     qp_polish : bool, default True
         OSQP's solution polishing (an active-set refinement to high accuracy).
+    expand : bool, default False
+        Expand the derivative functions to CasADi SX (faster evaluation for scalar-heavy
+        graphs, a larger build; fails for graphs with MX-only operations).
     """
 
     max_iter: int = 50
@@ -99,6 +102,7 @@ class SQPOptions:
     qp_eps: float = 1e-6
     qp_max_iter: int = 4000
     qp_polish: bool = True
+    expand: bool = False
 
     def __post_init__(self) -> None:
         for name in ("max_iter", "max_block", "qp_max_iter"):
@@ -119,7 +123,7 @@ class SQPOptions:
         if self.regularisation not in REGULARISATIONS:
             raise SolverInputError(f"regularisation must be one of {list(REGULARISATIONS)}, "
                                    f"got {self.regularisation!r}")
-        for name in ("line_search", "qp_polish"):
+        for name in ("line_search", "qp_polish", "expand"):
             if not isinstance(getattr(self, name), bool):
                 raise SolverInputError(f"{name} must be True or False, "
                                        f"got {getattr(self, name)!r}")
@@ -177,10 +181,12 @@ class SQPSolver:
         x, p, f, g = problem.x, problem.p, problem.f, problem.g
         lam = type(x).sym("lam_g", problem.n_g)
         hess, _ = ca.hessian(f + ca.dot(lam, g), x)
-        self._fg = _Buffered(ca.Function("sqp_fg", [x, p], [f, g]))
-        self._derivs = _Buffered(ca.Function("sqp_derivs", [x, p],
-                                             [ca.gradient(f, x), ca.jacobian(g, x)]))
-        self._hess = _Buffered(ca.Function("sqp_hess", [x, p, lam], [ca.triu(hess)]))
+        functions = [ca.Function("sqp_fg", [x, p], [f, g]),
+                     ca.Function("sqp_derivs", [x, p], [ca.gradient(f, x), ca.jacobian(g, x)]),
+                     ca.Function("sqp_hess", [x, p, lam], [ca.triu(hess)])]
+        if self.options.expand:
+            functions = [function.expand() for function in functions]
+        self._fg, self._derivs, self._hess = (_Buffered(function) for function in functions)
         self._convexify = HessianConvexifier(
             self._hess.function.sparsity_out(0), self.options.regularisation,
             self.options.min_eigenvalue, self.options.max_block)

@@ -10,12 +10,14 @@ quadratic tracking cost to ``p_ref``. Its parameters ``(x0, ref)`` move a little
 solves, as in closed loop, and every solve is warm-started from the previous solution and
 its multipliers (each backend from its own previous result).
 
-For T in (5, 10, 20) it prints, per backend, the median and p90 solve time, the median
-iteration count and the share of successful solves, and the ratio of the median to
-Ipopt's. The backends are called interleaved (one solve of each per parameter value) in
+For T in (5, 10, 20) it prints, per backend, the median and p90 wall-clock solve time,
+the median CPU time of the calling thread (less sensitive to other processes on a shared
+machine), the median iteration count, the share of successful solves, and the ratios of
+the medians to Ipopt's. The backends are called interleaved (one solve of each per parameter value) in
 one process, so machine load affects them alike; on a shared machine the figures are
-noisy, the ratios less so. Backends: ``ipopt`` (IpoptSolver, warm start), ``sqp``
-(SQPSolver), ``rti`` (SQPSolver with ``max_iter=1``: one QP per solve, success = feasible),
+noisy, the ratios less so. ``viol`` is the median largest constraint violation of the
+returned points. Backends: ``ipopt`` (IpoptSolver, warm start), ``sqp`` (SQPSolver),
+``sqp-expand`` (SQPSolver with ``expand=True``), ``rti`` (SQPSolver with ``max_iter=1``: one QP per solve, success = feasible),
 ``casadi-sqp`` (``nlpsol('sqpmethod', qpsol='osqp')`` warm-started with ``lam_x0``,
 ``lam_g0``).
 """
@@ -115,6 +117,7 @@ def run(T: int, solves: int, seed: int = 0) -> dict[str, dict[str, float]]:
     for name, make in (("ipopt", lambda: IpoptSolver(problem, IpoptOptions(
                             max_cpu_time=np.inf))),
                        ("sqp", lambda: SQPSolver(problem)),
+                       ("sqp-expand", lambda: SQPSolver(problem, SQPOptions(expand=True))),
                        ("rti", lambda: SQPSolver(problem, SQPOptions(max_iter=1,
                                                                      constr_viol_tol=1e-6))),
                        ("casadi-sqp", lambda: CasadiSQP(problem))):
@@ -125,29 +128,38 @@ def run(T: int, solves: int, seed: int = 0) -> dict[str, dict[str, float]]:
     x0, ref = np.array([0.4, 0.0]), 1.0
     previous: dict[str, SolveResult | None] = {name: None for name in backends}
     times: dict[str, list[float]] = {name: [] for name in backends}
+    cpu: dict[str, list[float]] = {name: [] for name in backends}
     iters: dict[str, list[int]] = {name: [] for name in backends}
     ok: dict[str, list[bool]] = {name: [] for name in backends}
+    viol: dict[str, list[float]] = {name: [] for name in backends}
     for k in range(solves + 1):
         p = np.array([x0[0], x0[1], ref])
         for name, solve in backends.items():
             last = previous[name]
+            cpu_start = time.thread_time()
             if last is None or not np.all(np.isfinite(last.x)):
                 result = solve(_initial_guess(T, x0), p, lbx, ubx, lbg, ubg)
             else:
                 result = solve(last.x, p, lbx, ubx, lbg, ubg, last.lam_x, last.lam_g)
+            cpu_time = time.thread_time() - cpu_start
             previous[name] = result
             if k > 0:  # the first, cold solve is not counted
                 times[name].append(result.solve_time)
+                cpu[name].append(cpu_time)
                 iters[name].append(result.iterations)
                 ok[name].append(result.success)
+                viol[name].append(float(np.max(np.maximum(lbg - result.g, result.g - ubg))))
         x0 = x0 + rng.normal(0.0, 0.01, 2)
         ref += 0.002
     summary = {}
     for name in backends:
         t = np.asarray(times[name]) * 1e3
+        c = np.asarray(cpu[name]) * 1e3
         summary[name] = {"median_ms": float(np.median(t)), "p90_ms": float(np.percentile(t, 90)),
+                         "cpu_median_ms": float(np.median(c)),
                          "iterations": float(np.median(iters[name])),
-                         "success": float(np.mean(ok[name])), "build_s": build[name]}
+                         "success": float(np.mean(ok[name])), "build_s": build[name],
+                         "violation": float(np.median(viol[name]))}
     return summary
 
 
@@ -156,15 +168,17 @@ def main() -> None:
     parser.add_argument("--solves", type=int, default=60)
     parser.add_argument("--stages", type=int, nargs="+", default=[5, 10, 20])
     args = parser.parse_args()
-    print(f"{'T':>3} {'backend':<11} {'median ms':>10} {'p90 ms':>8} {'iters':>6} "
-          f"{'success':>8} {'build s':>8} {'median/ipopt':>13}")
+    print(f"{'T':>3} {'backend':<11} {'median ms':>10} {'p90 ms':>8} {'cpu ms':>8} "
+          f"{'iters':>6} {'success':>8} {'viol':>8} {'build s':>8} {'wall/ipopt':>11} "
+          f"{'cpu/ipopt':>10}")
     for T in args.stages:
         summary = run(T, args.solves)
-        base = summary["ipopt"]["median_ms"]
+        base, base_cpu = summary["ipopt"]["median_ms"], summary["ipopt"]["cpu_median_ms"]
         for name, row in summary.items():
             print(f"{T:>3} {name:<11} {row['median_ms']:>10.3f} {row['p90_ms']:>8.3f} "
-                  f"{row['iterations']:>6.1f} {row['success']:>8.0%} {row['build_s']:>8.3f} "
-                  f"{row['median_ms'] / base:>13.2f}")
+                  f"{row['cpu_median_ms']:>8.3f} {row['iterations']:>6.1f} "
+                  f"{row['success']:>8.0%} {row['violation']:>8.1e} {row['build_s']:>8.3f} "
+                  f"{row['median_ms'] / base:>11.2f} {row['cpu_median_ms'] / base_cpu:>10.2f}")
 
 
 if __name__ == "__main__":

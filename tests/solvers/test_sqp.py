@@ -199,6 +199,15 @@ def test_agreement_with_ipopt_on_multiple_shooting() -> None:
     assert ours.f == pytest.approx(theirs.f, rel=1e-8)
 
 
+def test_expanded_functions_give_the_same_solution() -> None:
+    problem, (lbx, ubx, lbg, ubg) = _pendulum()
+    args = (np.zeros(problem.n_x), [0.5, 0.0, 1.2], lbx, ubx, lbg, ubg)
+    plain = SQPSolver(problem).solve(*args)
+    expanded = SQPSolver(problem, SQPOptions(expand=True)).solve(*args)
+    assert expanded.success and expanded.iterations == plain.iterations
+    np.testing.assert_allclose(expanded.x, plain.x, atol=1e-12)
+
+
 def test_warm_start_from_a_solution_takes_at_most_one_iteration() -> None:
     problem, (lbx, ubx, lbg, ubg) = _pendulum()
     solver = SQPSolver(problem)
@@ -264,6 +273,22 @@ def test_iteration_cap_and_qp_failure_are_failed_results() -> None:
     assert not qp_capped.success and qp_capped.status.startswith("QP_Failed")
 
 
+def test_a_non_convex_qp_is_a_failed_result() -> None:
+    """Injected fault: a convexifier that leaves a negative diagonal; OSQP detects it."""
+    solver = SQPSolver(_projection_problem())
+    diagonal = solver._convexify._diag
+
+    def broken(h_nonzeros: np.ndarray, out: np.ndarray) -> bool:
+        out[:] = 0.0
+        out[diagonal] = -1.0
+        return False
+
+    solver._convexify = broken
+    result = solver.solve([0, 0], [4.0], [-10, -10], [10, 10], [1], [2])
+    assert not result.success and result.status.startswith("QP_Failed")
+    assert "non" in result.status and "convex" in result.status
+
+
 def test_real_time_iteration_takes_one_step_and_succeeds_only_when_feasible() -> None:
     problem, (lbx, ubx, lbg, ubg) = _pendulum()
     rti = SQPSolver(problem, SQPOptions(max_iter=1, constr_viol_tol=1e-6))
@@ -302,7 +327,7 @@ def test_real_time_step_with_linear_constraints_is_feasible_not_converged() -> N
     ("max_block", 0), ("tol", -1.0), ("tol", math.inf), ("constr_viol_tol", float("nan")),
     ("min_eigenvalue", 0.0), ("qp_eps", "1e-6"), ("armijo", 1.0), ("backtrack", 0.0),
     ("backtrack", 1), ("regularisation", "clip"), ("line_search", 1), ("real_time", "yes"),
-    ("qp_polish", None)])
+    ("qp_polish", None), ("expand", "no")])
 def test_bad_options_raise(field: str, value: object) -> None:
     with pytest.raises(SolverInputError, match=field):
         SQPOptions(**{field: value})
