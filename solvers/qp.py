@@ -193,7 +193,7 @@ class HessianConvexifier:
             np.add.at(radius, self._off_c, np.abs(out[self._off_pos]))
             idx = self._sparse_vars
             shift = np.maximum(0.0, self.min_eigenvalue - (out[self._diag[idx]] - radius[idx]))
-            if np.any(shift > 0):
+            if (shift > 0).any():
                 out[self._diag[idx]] += shift
                 modified = True
         return modified
@@ -292,7 +292,7 @@ class ConvexQP:
         status = result.info.status_val
         if status == SolverStatus.OSQP_SIGINT:
             signal.raise_signal(signal.SIGINT)  # a handler that does not raise: failed QP
-        ok = status in _USABLE and np.all(np.isfinite(result.x))
+        ok = status in _USABLE and np.isfinite(result.x).all()
         return QPSolution(ok=bool(ok), status=str(result.info.status),
                           x=np.array(result.x, dtype=np.float64),
                           y=np.array(result.y, dtype=np.float64),

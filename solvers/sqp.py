@@ -24,6 +24,11 @@ Real-time iteration (``real_time=True``, the default when ``max_iter == 1``): at
 result is a success only when the returned point satisfies every constraint to
 ``constr_viol_tol`` (status ``'Feasible_Point_Found'``, or ``'Solve_Succeeded'`` when the
 KKT test passed as well).
+
+Not covered: a QP whose linearised constraints are inconsistent ends the solve as
+``'Infeasible_Problem_Detected'`` (no elastic mode), even where the NLP is feasible; there
+is no second-order correction, so the Maratos effect can cost extra iterations on
+strongly curved constraints.
 """
 
 from __future__ import annotations
@@ -302,24 +307,24 @@ class _Run:
     def _violation(self, v: Array) -> float:
         """l1 norm of the constraint violation of the g rows (x is always in its bounds)."""
         m = self.m
-        return float(np.sum(np.maximum(0.0, np.maximum(self.lower[:m] - v[:m],
-                                                       v[:m] - self.upper[:m]))))
+        return float(np.maximum(0.0, np.maximum(self.lower[:m] - v[:m],
+                                                v[:m] - self.upper[:m])).sum())
 
     def _converged(self, grad: Array, jac_nz: Array) -> tuple[bool, bool]:
         """(KKT test passed, feasible) at the current point and multipliers."""
         v, lam, m = self.v, self.lam, self.m
-        primal = float(np.max(np.maximum(self.lower[:m] - v[:m], v[:m] - self.upper[:m]),
-                              initial=0.0))
+        primal = float(np.maximum(self.lower[:m] - v[:m], v[:m] - self.upper[:m]).max(
+            initial=0.0))
         rows, cols = self.s._jac_rows, self.s._jac_cols
         dual = grad + lam[m:] + np.bincount(cols, weights=jac_nz * lam[rows],
                                             minlength=self.n)
-        stationarity = float(np.max(np.abs(dual), initial=0.0))
+        stationarity = float(np.abs(dual).max(initial=0.0))
         up, lo = np.abs(self._up0 - v), np.abs(v - self._lo0)
         up[self._up_inf] = 1.0
         lo[self._lo_inf] = 1.0
-        comp = float(np.max(np.maximum(lam * up, -lam * lo), initial=0.0))
+        comp = float(np.maximum(lam * up, -lam * lo).max(initial=0.0))
         self.kkt = (primal, stationarity, comp)
-        s_d = max(1.0, float(np.sum(np.abs(lam))) / (100.0 * max(lam.size, 1)))
+        s_d = max(1.0, float(np.abs(lam).sum()) / (100.0 * max(lam.size, 1)))
         feasible = primal <= self.opt.constr_viol_tol
         return feasible and max(stationarity, comp) <= self.opt.tol * s_d, feasible
 
@@ -333,8 +338,8 @@ class _Run:
         feasible = False
         while True:
             grad, jac_nz = (a.copy() for a in self.s._derivs(self.x, self.p))
-            if not (math.isfinite(self.f) and np.all(np.isfinite(self.v))
-                    and np.all(np.isfinite(grad)) and np.all(np.isfinite(jac_nz))):
+            if not (math.isfinite(self.f) and np.isfinite(self.v).all()
+                    and np.isfinite(grad).all() and np.isfinite(jac_nz).all()):
                 return "Invalid_Number_Detected", False
             converged, feasible = self._converged(grad, jac_nz)
             if converged:
@@ -342,7 +347,7 @@ class _Run:
             if self.iterations >= opt.max_iter:
                 break
             (h_nz,) = self.s._hess(self.x, self.p, self.lam_g)
-            if not np.all(np.isfinite(h_nz)):
+            if not np.isfinite(h_nz).all():
                 return "Invalid_Number_Detected", False
             self.modified_hessians += self.s._convexify(h_nz, qp.Px)
             qp.set_jacobian(jac_nz)
@@ -365,7 +370,7 @@ class _Run:
         opt = self.opt
         alpha = 1.0
         if opt.line_search and not opt.real_time:
-            self.mu = max(self.mu, 1.1 * float(np.max(np.abs(y[:self.m]), initial=0.0)))
+            self.mu = max(self.mu, 1.1 * float(np.abs(y[:self.m]).max(initial=0.0)))
             violation = self._violation(self.v)
             phi0 = self.f + self.mu * violation
             slope = min(float(grad @ d) - self.mu * violation, 0.0)

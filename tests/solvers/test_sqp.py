@@ -184,6 +184,32 @@ def test_convexifier_keeps_pd_components_exact_and_mirrors_the_rest() -> None:
     assert np.linalg.eigvalsh(full).min() > 0
 
 
+def test_osqp_is_set_up_once_and_then_only_updated(monkeypatch) -> None:
+    import osqp
+
+    calls = {"setup": 0, "update": 0}
+    real_setup, real_update = osqp.OSQP.setup, osqp.OSQP.update
+
+    def setup(self, *args, **kwargs):
+        calls["setup"] += 1
+        return real_setup(self, *args, **kwargs)
+
+    def update(self, **kwargs):
+        calls["update"] += 1
+        assert set(kwargs) == {"q", "l", "u", "Px", "Ax"}
+        return real_update(self, **kwargs)
+
+    monkeypatch.setattr(osqp.OSQP, "setup", setup)
+    monkeypatch.setattr(osqp.OSQP, "update", update)
+    problem, (lbx, ubx, lbg, ubg) = _pendulum()
+    solver = SQPSolver(problem)
+    total = 0
+    for p0 in (0.5, 0.55, 0.6):
+        total += solver.solve(np.zeros(problem.n_x), [p0, 0.0, 1.2], lbx, ubx, lbg,
+                              ubg).iterations
+    assert calls == {"setup": 1, "update": total} and total >= 3
+
+
 def test_agreement_with_ipopt_on_multiple_shooting() -> None:
     problem, (lbx, ubx, lbg, ubg) = _pendulum()
     x0 = np.zeros(problem.n_x)
