@@ -1,6 +1,7 @@
 """Benchmark of the SQP backend against Ipopt and CasADi's ``sqpmethod`` (OSQP plugin).
 
-Run from the repository root: ``python experiments/benchmarks/bench_sqp.py [--solves N]``.
+Run from the repository root: ``python -m experiments.benchmarks.bench_sqp [--solves N]
+[--stages T ...]``.
 
 The test NLP is a pendulum swing-up by multiple shooting over T stages (RK4, 4 substeps):
 variables ``(x_0, u_0, x_1, ..., u_{T-1}, x_T)`` with ``x = (theta, omega)``, equality
@@ -12,14 +13,18 @@ its multipliers (each backend from its own previous result).
 
 For T in (5, 10, 20) it prints, per backend, the median and p90 wall-clock solve time,
 the median CPU time of the calling thread (less sensitive to other processes on a shared
-machine), the median iteration count, the share of successful solves, and the ratios of
-the medians to Ipopt's. The backends are called interleaved (one solve of each per parameter value) in
-one process, so machine load affects them alike; on a shared machine the figures are
-noisy, the ratios less so. ``viol`` is the median largest constraint violation of the
-returned points. Backends: ``ipopt`` (IpoptSolver, warm start), ``sqp`` (SQPSolver),
-``sqp-expand`` (SQPSolver with ``expand=True``), ``rti`` (SQPSolver with ``max_iter=1``: one QP per solve, success = feasible),
-``casadi-sqp`` (``nlpsol('sqpmethod', qpsol='osqp')`` warm-started with ``lam_x0``,
-``lam_g0``).
+machine), the median iteration count, the share of successful solves, the median largest
+constraint violation of the returned points (``viol``), the build time, and the ratios of
+the medians to Ipopt's. The backends are called interleaved (one solve of each per
+parameter value) in one process, so machine load affects them alike; on a shared machine
+the figures are noisy, the ratios less so.
+
+Backends: ``ipopt`` (IpoptSolver, warm start), ``sqp`` (SQPSolver), ``sqp-expand``
+(SQPSolver with ``expand=True``), ``rti`` (SQPSolver with ``max_iter=1`` and
+``constr_viol_tol=1e-6``: one QP per solve, success = feasible), ``casadi-sqp``
+(``nlpsol('sqpmethod', qpsol='osqp')`` warm-started with ``lam_x0``, ``lam_g0``, the same
+regularisation: eigenvalue reflection) and ``casadi-sqp-x`` (the same with
+``expand=True``).
 """
 
 from __future__ import annotations
@@ -79,8 +84,8 @@ def pendulum_problem(T: int) -> tuple[NLPProblem, np.ndarray, np.ndarray, np.nda
 class CasadiSQP:
     """``casadi.nlpsol('sqpmethod')`` with OSQP, behind the same ``solve`` signature."""
 
-    def __init__(self, problem: NLPProblem) -> None:
-        opts = {"qpsol": "osqp", "print_header": False, "print_iteration": False,
+    def __init__(self, problem: NLPProblem, expand: bool = False) -> None:
+        opts = {"qpsol": "osqp", "expand": expand, "print_header": False, "print_iteration": False,
                 "print_status": False, "print_time": False, "error_on_fail": False,
                 "convexify_strategy": "eigen-reflect", "max_iter": 50,
                 "tol_pr": 1e-8, "tol_du": 1e-6,
@@ -120,7 +125,8 @@ def run(T: int, solves: int, seed: int = 0) -> dict[str, dict[str, float]]:
                        ("sqp-expand", lambda: SQPSolver(problem, SQPOptions(expand=True))),
                        ("rti", lambda: SQPSolver(problem, SQPOptions(max_iter=1,
                                                                      constr_viol_tol=1e-6))),
-                       ("casadi-sqp", lambda: CasadiSQP(problem))):
+                       ("casadi-sqp", lambda: CasadiSQP(problem)),
+                       ("casadi-sqp-x", lambda: CasadiSQP(problem, expand=True))):
         start = time.perf_counter()
         backends[name] = make().solve
         build[name] = time.perf_counter() - start
@@ -168,14 +174,14 @@ def main() -> None:
     parser.add_argument("--solves", type=int, default=60)
     parser.add_argument("--stages", type=int, nargs="+", default=[5, 10, 20])
     args = parser.parse_args()
-    print(f"{'T':>3} {'backend':<11} {'median ms':>10} {'p90 ms':>8} {'cpu ms':>8} "
+    print(f"{'T':>3} {'backend':<12} {'median ms':>10} {'p90 ms':>8} {'cpu ms':>8} "
           f"{'iters':>6} {'success':>8} {'viol':>8} {'build s':>8} {'wall/ipopt':>11} "
           f"{'cpu/ipopt':>10}")
     for T in args.stages:
         summary = run(T, args.solves)
         base, base_cpu = summary["ipopt"]["median_ms"], summary["ipopt"]["cpu_median_ms"]
         for name, row in summary.items():
-            print(f"{T:>3} {name:<11} {row['median_ms']:>10.3f} {row['p90_ms']:>8.3f} "
+            print(f"{T:>3} {name:<12} {row['median_ms']:>10.3f} {row['p90_ms']:>8.3f} "
                   f"{row['cpu_median_ms']:>8.3f} {row['iterations']:>6.1f} "
                   f"{row['success']:>8.0%} {row['violation']:>8.1e} {row['build_s']:>8.3f} "
                   f"{row['median_ms'] / base:>11.2f} {row['cpu_median_ms'] / base_cpu:>10.2f}")

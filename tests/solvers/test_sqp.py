@@ -234,6 +234,26 @@ def test_expanded_functions_give_the_same_solution() -> None:
     np.testing.assert_allclose(expanded.x, plain.x, atol=1e-12)
 
 
+def test_agreement_with_casadi_sqpmethod_on_osqp() -> None:
+    """CasADi's own SQP with the same QP solver and eigenvalue reflection."""
+    problem, (lbx, ubx, lbg, ubg) = _pendulum()
+    args = dict(x0=np.zeros(problem.n_x), p=[0.5, 0.0, 1.2], lbx=lbx, ubx=ubx, lbg=lbg,
+                ubg=ubg)
+    casadi_sqp = ca.nlpsol("reference", "sqpmethod", problem.as_dict(), {
+        "qpsol": "osqp", "convexify_strategy": "eigen-reflect", "print_header": False,
+        "print_iteration": False, "print_status": False, "print_time": False,
+        "tol_pr": 1e-10, "tol_du": 1e-10, "error_on_fail": False,
+        "qpsol_options": {"osqp": {"verbose": False, "eps_abs": 1e-10, "eps_rel": 1e-10,
+                                   "polishing": True}, "error_on_fail": False}})
+    reference = casadi_sqp(**args)
+    assert casadi_sqp.stats()["success"]
+    ours = SQPSolver(problem).solve(*args.values())
+    assert ours.success
+    np.testing.assert_allclose(ours.x, np.asarray(reference["x"]).ravel(), atol=1e-7)
+    np.testing.assert_allclose(ours.lam_g, np.asarray(reference["lam_g"]).ravel(), atol=1e-6)
+    np.testing.assert_allclose(ours.lam_x, np.asarray(reference["lam_x"]).ravel(), atol=1e-6)
+
+
 def test_warm_start_from_a_solution_takes_at_most_one_iteration() -> None:
     problem, (lbx, ubx, lbg, ubg) = _pendulum()
     solver = SQPSolver(problem)
