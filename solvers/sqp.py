@@ -187,7 +187,8 @@ class SQPSolver:
         lam = type(x).sym("lam_g", problem.n_g)
         hess, _ = ca.hessian(f + ca.dot(lam, g), x)
         functions = [ca.Function("sqp_fg", [x, p], [f, g]),
-                     ca.Function("sqp_derivs", [x, p], [ca.gradient(f, x), ca.jacobian(g, x)]),
+                     ca.Function("sqp_derivs", [x, p],
+                                 [f, g, ca.gradient(f, x), ca.jacobian(g, x)]),
                      ca.Function("sqp_hess", [x, p, lam], [ca.triu(hess)])]
         if self.options.expand:
             functions = [function.expand() for function in functions]
@@ -195,8 +196,8 @@ class SQPSolver:
         self._convexify = HessianConvexifier(
             self._hess.function.sparsity_out(0), self.options.regularisation,
             self.options.min_eigenvalue, self.options.max_block)
-        self._jac_rows, self._jac_cols = ccs_indices(self._derivs.function.sparsity_out(1))
-        self._qp = ConvexQP(self._convexify, self._derivs.function.sparsity_out(1),
+        self._jac_rows, self._jac_cols = ccs_indices(self._derivs.function.sparsity_out(3))
+        self._qp = ConvexQP(self._convexify, self._derivs.function.sparsity_out(3),
                             self.options.osqp_settings())
         self.n_solves = 0
 
@@ -304,6 +305,11 @@ class _Run:
         f, g = self.s._fg(x, self.p)
         return float(f[0]), np.concatenate([g, x])
 
+    def _point_and_derivatives(self, x: Array) -> tuple[float, Array, Array, Array]:
+        """As :meth:`_point`, and the objective gradient and Jacobian nonzeros."""
+        f, g, grad, jac_nz = self.s._derivs(x, self.p)
+        return float(f[0]), np.concatenate([g, x]), grad.copy(), jac_nz.copy()
+
     def _violation(self, v: Array) -> float:
         """l1 norm of the constraint violation of the g rows (x is always in its bounds)."""
         m = self.m
@@ -334,10 +340,10 @@ class _Run:
         if np.any(self.lower > self.upper):
             return "Invalid_Bounds: lbx > ubx or lbg > ubg", False
         self.lam = np.concatenate([lam_g, lam_x])
-        self.f, self.v = self._point(np.clip(x0, self.lbx, self.ubx))
+        self.f, self.v, grad, jac_nz = self._point_and_derivatives(
+            np.clip(x0, self.lbx, self.ubx))
         feasible = False
         while True:
-            grad, jac_nz = (a.copy() for a in self.s._derivs(self.x, self.p))
             if not (math.isfinite(self.f) and np.isfinite(self.v).all()
                     and np.isfinite(grad).all() and np.isfinite(jac_nz).all()):
                 return "Invalid_Number_Detected", False
@@ -358,15 +364,21 @@ class _Run:
                 if "infeasible" in sol.status and "dual" not in sol.status:
                     return f"Infeasible_Problem_Detected (QP {sol.status})", False
                 return f"QP_Failed ({sol.status})", False
-            status = self._step(sol.x, sol.y, grad)
-            if status is not None:
-                return status, False
+            step = self._step(sol.x, sol.y, grad)
+            if isinstance(step, str):
+                return step, False
+            grad, jac_nz = step
         if opt.real_time and feasible:
             return "Feasible_Point_Found", True
         return "Maximum_Iterations_Exceeded", False
 
-    def _step(self, d: Array, y: Array, grad: Array) -> str | None:
-        """Take the (damped) step ``d``; returns a failure status or None."""
+    def _step(self, d: Array, y: Array, grad: Array) -> str | tuple[Array, Array]:
+        """Take the (damped) step ``d``; returns a failure status, or the gradient and
+        Jacobian nonzeros at the new point.
+
+        The full step is evaluated with derivatives (it is accepted near a solution, and
+        always in real-time mode); shorter trials evaluate only ``f`` and ``g``.
+        """
         opt = self.opt
         alpha = 1.0
         if opt.line_search and not opt.real_time:
@@ -375,8 +387,9 @@ class _Run:
             phi0 = self.f + self.mu * violation
             slope = min(float(grad @ d) - self.mu * violation, 0.0)
             slack = 1e-14 * max(1.0, abs(phi0))  # rounding at a converged point
+            f_t, v_t, grad_t, jac_t = self._point_and_derivatives(
+                np.clip(self.x + d, self.lbx, self.ubx))
             while True:
-                f_t, v_t = self._point(np.clip(self.x + alpha * d, self.lbx, self.ubx))
                 self.line_search_trials += 1
                 phi_t = f_t + self.mu * self._violation(v_t)
                 if math.isfinite(phi_t) and phi_t <= phi0 + opt.armijo * alpha * slope + slack:
@@ -384,8 +397,12 @@ class _Run:
                 alpha *= opt.backtrack
                 if alpha < opt.min_step:
                     return "Search_Direction_Becomes_Too_Small"
+                f_t, v_t = self._point(np.clip(self.x + alpha * d, self.lbx, self.ubx))
+            if alpha < 1.0:
+                f_t, v_t, grad_t, jac_t = self._point_and_derivatives(v_t[self.m:])
         else:
-            f_t, v_t = self._point(np.clip(self.x + d, self.lbx, self.ubx))
+            f_t, v_t, grad_t, jac_t = self._point_and_derivatives(
+                np.clip(self.x + d, self.lbx, self.ubx))
         self.f, self.v = f_t, v_t
         self.lam = self.lam + alpha * (y - self.lam)
-        return None
+        return grad_t, jac_t
