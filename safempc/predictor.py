@@ -44,7 +44,10 @@ __all__ = ["EllipsoidalPredictor", "remainder_half_widths", "EPS_RADIUS"]
 
 Expr = Union[ca.SX, ca.MX, ca.DM]
 
-#: Added to the eigenvalue bound under the square root of the reach radius (safe side).
+#: Added to the eigenvalue bound under the square root of the reach radius: keeps the
+#: square root differentiable at ``Q = 0`` (safe side). Rounding needs no absolute term:
+#: :func:`lambda_max_upper_bound` covers it by a relative factor and a margin that scale
+#: with ``lambda_max`` and with ``|K|^2 tr(Q)`` (see :mod:`safempc.eigen_bounds`).
 EPS_RADIUS = 1e-12
 
 
@@ -76,9 +79,8 @@ def call_inline(function: ca.Function, *args: Expr) -> list[Expr]:
     """Evaluate ``function`` with its graph inlined into symbolic arguments.
 
     An MX call node is differentiated through derivative functions generated per call,
-    which made the exact Hessian of the SafeMPC Lagrangian ~3x slower than differentiating
-    the inlined expressions (measured: 5.3 ms against 1.6 ms for five GP stages at 150
-    points). Numeric arguments are evaluated directly.
+    which makes the exact Hessian of the SafeMPC Lagrangian markedly slower than
+    differentiating the inlined expressions. Numeric arguments are evaluated directly.
     """
     if all(_is_numeric(arg) for arg in args):
         return function(*args) if function.n_out() > 1 else [function(*args)]

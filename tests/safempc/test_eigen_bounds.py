@@ -1,4 +1,5 @@
-"""Upper bounds of lambda_max(Q (I + K^T K)): soundness, ordering, equality, smoothness."""
+"""Upper bounds of lambda_max(Q S^T W S): soundness (against 60-digit eigenvalues), tightness,
+ordering, equality, smoothness."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from hypothesis import strategies as st
 
 from safempc.models.exceptions import ParameterError
 from safempc.eigen_bounds import DEFAULT_EIGENVALUE_BOUND, EIGENVALUE_BOUNDS, \
-    lambda_max_upper_bound, schatten_bound
+    _symmetric_form, lambda_max_upper_bound, schatten_bound
 
 ORDER = sorted(EIGENVALUE_BOUNDS, key=EIGENVALUE_BOUNDS.get)  # trace ... schatten16
 
@@ -170,28 +171,154 @@ def test_identity_metric_equals_the_euclidean_bound() -> None:
             pytest.approx(float(lambda_max_upper_bound(Q, None, name)), rel=1e-12)
 
 
-def _lambda_max_60_digits(Q: np.ndarray, K: np.ndarray) -> "mpmath.mpf":
-    """lambda_max(Q (I + K^T K)) of the exact float64 inputs, in 60-digit arithmetic."""
+def _eigenvalues_60_digits(Q: np.ndarray, K: np.ndarray, W: np.ndarray | None = None
+                           ) -> list:
+    """Eigenvalues of ``R^T S^T W S R``, ``S = [I; K]``, in 60-digit arithmetic, for the
+    exact float64 inputs, with ``Q_+ = R R^T`` the PSD part of ``Q``: those of ``Q_+ S^T W
+    S``. ``Q_+ >= Q``, so for PSD ``W`` its largest is >= ``lambda_max(Q S^T W S)``: a
+    stricter reference for a ``Q = fl(L L^T)`` that is indefinite by rounding. The matrix is
+    symmetric, so ``eigsy`` applies (no non-symmetric eigensolver in the reference)."""
     import mpmath
 
+    n = Q.shape[0]
     with mpmath.workdps(60):
-        Qm, Km = mpmath.matrix(Q.tolist()), mpmath.matrix(K.tolist())
-        M = Qm * (mpmath.eye(Q.shape[0]) + Km.T * Km)
-        return max(mpmath.re(value) for value in mpmath.eig(M, left=False, right=False))
+        w, V = mpmath.eigsy(mpmath.matrix(Q.tolist()))
+        R = V * mpmath.diag([mpmath.sqrt(max(x, 0)) for x in w])
+        S = mpmath.matrix(np.vstack([np.eye(n), K]).tolist())
+        Wm = mpmath.eye(S.rows) if W is None else mpmath.matrix(W.tolist())
+        T = R.T * S.T * Wm * S * R
+        return list(mpmath.eigsy((T + T.T) / 2, eigvals_only=True))
 
 
-@pytest.mark.parametrize("n,m", [(2, 1), (4, 1), (4, 2)])
-def test_bounds_hold_without_slack_against_60_digit_eigenvalues(n: int, m: int) -> None:
-    """The float64 bounds are >= the true lambda_max with no tolerance at all, on thin
-    (rank 1) and generic Q with gains up to 1e2: the rounding factor covers the rounding.
-    (The float64 reference of the tests above needs a 1e-12 slack of its own.)"""
+def _lambda_max_60_digits(Q: np.ndarray, K: np.ndarray, W: np.ndarray | None = None
+                          ) -> "mpmath.mpf":
+    return max(_eigenvalues_60_digits(Q, K, W))
+
+
+def _hard_case(n: int, m: int, metric: str, rng: np.random.Generator
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """A random ``(Q, K, W)``: one of three kinds, gains up to 1e4.
+
+    0. generic: ranks 1..n, scales 1e-6..1e4, gains 1e-2..1e4;
+    1. strongly non-normal ``Q S^T W S``: a thin ``Q`` (rank one plus 1e-8..1e-4) under
+       gains 1e2..1e4;
+    2. cancellation: gain rows nearly orthogonal to a rank-one ``Q`` (``K Q K^T`` is
+       1e-12..1e-4 of ``|K| |Q| |K^T|``), gains 1e2..1e4.
+
+    ``metric`` is ``"none"``, ``"dense"`` (``F^T F`` of rank 1..n + m) or ``"diagonal"``
+    (with zeros).
+    """
+    kind = rng.integers(3)
+    if kind == 0:
+        Q, K = _random_pair(n, m, rng)
+        K = K * 10.0 ** rng.uniform(0, 3)
+    elif kind == 1:
+        v = rng.standard_normal((n, 1)) * 10.0 ** rng.uniform(-3, 2)
+        L = np.hstack([v, rng.standard_normal((n, 1)) * np.linalg.norm(v)
+                       * 10.0 ** rng.uniform(-8, -4)])
+        Q, K = L @ L.T, rng.standard_normal((m, n)) * 10.0 ** rng.uniform(2, 4)
+    else:
+        v = rng.standard_normal(n)
+        G = rng.standard_normal((m, n))
+        G = G - np.outer(G @ v, v) / (v @ v)
+        Q = np.outer(v, v) * 10.0 ** rng.uniform(-6, 4)
+        K = 10.0 ** rng.uniform(2, 4) * (G + 10.0 ** rng.uniform(-6, -2)
+                                         * rng.standard_normal((m, n)))
+    W = None
+    if metric == "dense":
+        F = rng.standard_normal((rng.integers(1, n + m + 1), n + m))
+        W = F.T @ F * 10.0 ** rng.uniform(-3, 2)
+    elif metric == "diagonal":
+        w = 10.0 ** rng.uniform(-3, 2, size=n + m)
+        w[rng.random(n + m) < 0.3] = 0.0
+        W = np.diag(w)
+    return Q, K, W
+
+
+_SIZES = [(2, 1), (3, 2), (4, 1), (4, 2), (6, 3)]
+_METRICS = ["none", "dense", "diagonal"]
+
+
+@pytest.mark.slow
+def test_bounds_hold_without_slack_against_60_digit_eigenvalues(long_run: bool) -> None:
+    """Property test over seeded random ``(Q, K, W)`` (:func:`_hard_case`: gains up to 1e4,
+    strongly non-normal products, near-cancellation in ``K Q K^T``; Euclidean, dense and
+    diagonal metrics): every float64 bound is >= the 60-digit ``lambda_max`` with no
+    tolerance, and exceeds the 60-digit Schatten norm it stands for by less than 1 %
+    (the margin where ``K`` nearly annihilates ``Q``). The earlier form, Schatten norms of
+    the non-symmetric ``Q S^T W S``, fails it. Short form 150 cases, long 3000."""
     import mpmath
 
-    rng = np.random.default_rng(60 + n * 10 + m)
+    rng = np.random.default_rng(60)
+    cases = 3000 if long_run else 150
+    worst = {name: 0.0 for name in ORDER}
+    for index in range(cases):
+        n, m = _SIZES[index % len(_SIZES)]
+        Q, K, W = _hard_case(n, m, _METRICS[(index // len(_SIZES)) % 3], rng)
+        eigenvalues = _eigenvalues_60_digits(Q, K, W)
+        truth = max(eigenvalues)
+        for name in ORDER:
+            value = mpmath.mpf(float(lambda_max_upper_bound(Q, K, name, metric=W)))
+            assert value >= truth, (index, name, value, truth)
+            k = EIGENVALUE_BOUNDS[name]
+            with mpmath.workdps(60):
+                norm = mpmath.fsum(max(x, 0) ** k for x in eigenvalues) ** (mpmath.mpf(1) / k)
+                if norm > 0:
+                    worst[name] = max(worst[name], float(value / norm - 1))
+    print("largest bound / (60-digit Schatten norm) - 1:", worst)
+    assert max(worst.values()) < 1e-2
+
+
+@pytest.mark.parametrize("n,m", [(2, 1), (4, 2)])
+def test_tightness_at_moderate_gains_against_60_digit_schatten_norms(n: int, m: int) -> None:
+    """Generic ``Q``, gains up to 1e2, Euclidean: every bound lies between the 60-digit
+    Schatten norm ``(sum_i lambda_i^k)^(1/k)`` it bounds and that norm plus the rounding
+    factor (1e-12 relative) and a margin of at most ``40 u (n + ||K||_F^2) tr(Q)``."""
+    import mpmath
+
+    rng = np.random.default_rng(61 + n * 10 + m)
     f = _bound_functions(n, m)
     for _ in range(40):
         Q, K = _random_pair(n, m, rng)
-        K = K * 10.0 ** rng.uniform(0, 1)  # gains up to ~1e2
-        truth = _lambda_max_60_digits(Q, K)
+        K = K * 10.0 ** rng.uniform(0, 1)
+        eigenvalues = [max(x, 0) for x in _eigenvalues_60_digits(Q, K)]
         for name, value in zip(ORDER, np.asarray(f(Q, K)).ravel()):
-            assert mpmath.mpf(float(value)) >= truth, (name, value, truth)
+            k = EIGENVALUE_BOUNDS[name]
+            with mpmath.workdps(60):
+                norm = mpmath.fsum(x ** k for x in eigenvalues) ** (mpmath.mpf(1) / k)
+                excess = float(mpmath.mpf(float(value)) / norm - 1)
+            margin = 40 * 2.0 ** -53 * (n + np.sum(K * K)) * np.trace(Q) / float(norm)
+            assert 0.0 <= excess <= 1.01e-12 + margin, (name, excess, margin)
+
+
+def test_known_cancellation_case_is_covered() -> None:
+    """Known answer: a rank-one ``Q`` under ``K ~ 1e4`` that nearly annihilates it
+    (``lambda_max = 0.899...``, 60 digits). The Schatten norms of the non-symmetric
+    ``Q (I + K^T K)`` came out below it by more than any 1e-12 factor covers; the symmetric
+    form with its margin ``~ u ||K||^2 tr(Q)`` is above it, by less than 3e-7 relative."""
+    import mpmath
+
+    Q = np.array([[0.3355128909842655, 0.39143170614830974],
+                  [0.39143170614830974, 0.4566703238396947]])
+    K = np.array([[12572.014, -10775.528]])
+    truth = _lambda_max_60_digits(Q, K)
+    assert abs(float(truth) - 0.8991609783755167) < 1e-15
+    for name in ORDER:
+        value = float(lambda_max_upper_bound(Q, K, name))
+        assert mpmath.mpf(value) >= truth, name
+        assert value <= float(truth) * (1.0 + 3e-7), name
+
+
+@pytest.mark.parametrize("metric", _METRICS)
+def test_symmetric_form_is_exactly_symmetric(metric: str) -> None:
+    """The matrix whose Schatten norm is taken is symmetric to the last bit (the
+    rounding argument rests on it), for numeric inputs and for an SX graph."""
+    rng = np.random.default_rng(7)
+    Q, K, W = _hard_case(4, 2, metric, rng)
+    B, _ = _symmetric_form(Q, K, W)
+    B = np.asarray(B)
+    assert np.array_equal(B, B.T)
+    Qs, Ks = ca.SX.sym("Q", 4, 4), ca.SX.sym("K", 2, 4)
+    Bs, _ = _symmetric_form(Qs, Ks, W)
+    value = np.asarray(ca.Function("B", [Qs, Ks], [Bs])(Q, K))
+    assert np.array_equal(value, value.T)
