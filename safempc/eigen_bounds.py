@@ -162,7 +162,7 @@ def _casadi(value: Matrix) -> Union[ca.SX, ca.MX, ca.DM]:
 
 
 def _metric_factor(metric: Matrix, size: int
-                   ) -> tuple[NDArray[np.float64], NDArray[np.float64] | None, float, int]:
+                   ) -> tuple[NDArray[np.int64], NDArray[np.float64], float, int]:
     """Factor the numeric PSD ``W`` (size x size) as ``C C^T`` up to ``e_W``.
 
     Returns
@@ -225,13 +225,13 @@ def _symmetric_form(Q: Matrix, K: Matrix | None, metric: Matrix | None
         else:
             F = ca.mtimes(ca.DM(factor), S)
     if F is None:
-        reach = 0.0
+        g = 0.0
     elif metric is None or factor.ndim == 1:   # C diagonal: |C^T| |S| = |F|
-        reach = ca.sumsqr(F)
+        g = ca.sumsqr(F)
     else:                                      # || |C^T| |S| ||_F^2 <= ||C||_F^2 ||S||_F^2
-        reach = float(np.sum(factor * factor)) * gain_norm
+        g = float(np.sum(factor * factor)) * gain_norm
     gamma = _gamma(2 * steps + 2 * n + 1)
-    margin = 2.0 * (gamma * reach + e_W * gain_norm) * ca.trace(Q)
+    margin = 2.0 * (gamma * g + e_W * gain_norm) * ca.trace(Q)
     if F is None:
         return None, margin
     FQ = ca.mtimes(F, Q)
