@@ -1,11 +1,12 @@
 """The learning setup shared by all experiments, prepared once per seed.
 
-Per seed: GP hyperparameters fitted once on ``n_hyper`` random transitions of a region and
-then FIXED (with their target standardisation), ``n_initial`` transitions of the backup
-controller from small random states, and the Lipschitz constants estimated on the initial
-GP over the region (a sampled estimate times a safety factor). The setup is stored as
-``setup/seed<k>.npz`` in the run directory, so every unit of that seed (every horizon,
-every worker process) uses the same numbers.
+The setup is the one of :class:`safempc.SetupRecipe`, with every number from the
+experiment's configuration. Per seed: GP hyperparameters fitted once on ``n_hyper`` random
+transitions of a region and then FIXED (with their target standardisation), ``n_initial``
+transitions of the backup controller from small random states, and the Lipschitz constants
+estimated on the initial GP over the region (a sampled estimate times a safety factor).
+The setup is stored as ``setup/seed<k>.npz`` in the run directory, so every unit of that
+seed (every horizon, every worker process) uses the same numbers.
 """
 
 from __future__ import annotations
@@ -17,26 +18,23 @@ from numpy.typing import NDArray
 
 import safempc as sm
 
-__all__ = ["prepare_setup", "hyperparameters_from", "lipschitz_from", "initial_gp",
+__all__ = ["recipe_from", "prepare_setup", "hyperparameters_from", "lipschitz_from", "initial_gp",
            "replay"]
 
 _HYPER_FIELDS = ("lengthscales", "signal_variance", "noise_variance", "linear_variance",
                  "target_mean", "target_scale")
 
 
-def prepare_setup(plant: Any, seed: int, config: Any, region: NDArray[np.float64],
-                  initial_spread: NDArray[np.float64],
-                  input_map: NDArray[np.float64] | None = None) -> dict[str, np.ndarray]:
-    """Fit the hyperparameters, gather the initial data, estimate Lipschitz constants.
+def recipe_from(config: Any, region: NDArray[np.float64], initial_spread: NDArray[np.float64],
+                input_map: NDArray[np.float64] | None = None) -> sm.SetupRecipe:
+    """The experiment's :class:`safempc.SetupRecipe`: every number from ``config``.
 
     Parameters
     ----------
-    plant : sm.InvertedPendulum or sm.CartPole
-    seed : int
     config : CommonConfig
         Reads ``n_hyper``, ``hyper_iterations``, ``n_initial``, ``initial_excitation``,
-        ``kernel``, ``max_points``, ``lipschitz_samples``, ``lipschitz_safety_factor``,
-        ``lipschitz_metric``.
+        ``kernel``, ``lipschitz_samples``, ``lipschitz_safety_factor``,
+        ``lipschitz_metric``. No lengthscale floor (``min_lengthscale = 0``).
     region : ndarray, shape (n_x + n_u,)
         Half-widths of the box of ``z = (x, u)`` for the fit data and the Lipschitz
         estimate.
@@ -44,6 +42,34 @@ def prepare_setup(plant: Any, seed: int, config: Any, region: NDArray[np.float64
         Half-widths of the box of initial states of the backup data.
     input_map : ndarray, shape (d, n_x + n_u), optional
         The GP's input map.
+    """
+    return sm.SetupRecipe(region=region, initial_spread=initial_spread,
+                          n_hyper=config.n_hyper, hyper_iterations=config.hyper_iterations,
+                          n_initial=config.n_initial, excitation=config.initial_excitation,
+                          lipschitz_samples=config.lipschitz_samples,
+                          lipschitz_safety_factor=config.lipschitz_safety_factor,
+                          lipschitz_metric=config.lipschitz_metric, kernel=config.kernel,
+                          input_map=input_map)
+
+
+def prepare_setup(plant: Any, seed: int, config: Any, region: NDArray[np.float64],
+                  initial_spread: NDArray[np.float64],
+                  input_map: NDArray[np.float64] | None = None) -> dict[str, np.ndarray]:
+    """Fit the hyperparameters, gather the initial data, estimate Lipschitz constants.
+
+    :meth:`safempc.SetupRecipe.prepare` with the recipe of :func:`recipe_from`, drawing
+    from ``default_rng([seed, 0])``; the Lipschitz constants are estimated on a GP of
+    capacity ``max(config.max_points, config.n_initial)``.
+
+    Parameters
+    ----------
+    plant : sm.InvertedPendulum or sm.CartPole
+    seed : int
+    config : CommonConfig
+        Reads the fields of :func:`recipe_from` and ``max_points``.
+    region : ndarray, shape (n_x + n_u,)
+    initial_spread : ndarray, shape (n_x,)
+    input_map : ndarray, shape (d, n_x + n_u), optional
 
     Returns
     -------
@@ -51,24 +77,15 @@ def prepare_setup(plant: Any, seed: int, config: Any, region: NDArray[np.float64
         ``hyp_<field>``, ``Z0``, ``Y0``, ``lip_std``, ``lip_mean_gradient``, ``region``,
         and ``lip_metric`` (shape (n_x, n_z, n_z)) for the kernel metric.
     """
-    rng = np.random.default_rng([int(seed), 0])
-    backup = sm.LQRBackup.for_plant(plant)
-    fitted = sm.GPResidualModel(kernel=config.kernel, max_points=config.n_hyper,
-                                input_map=input_map, n_iterations=config.hyper_iterations)
-    fitted.fit(*sm.random_transitions(plant, region, config.n_hyper, rng))
-    hyper = fitted.hyperparameters_
-    states = rng.uniform(-initial_spread, initial_spread, size=(config.n_initial, plant.n_x))
-    Z0, Y0 = sm.policy_transitions(plant, backup, states, rng,
-                                   excitation=config.initial_excitation)
-    setup: dict[str, np.ndarray] = {f"hyp_{name}": np.asarray(getattr(hyper, name))
+    recipe = recipe_from(config, region, initial_spread, input_map)
+    learned = recipe.prepare(plant, np.random.default_rng([int(seed), 0]),
+                             max_points=max(config.max_points, config.n_initial))
+    setup: dict[str, np.ndarray] = {f"hyp_{name}": np.asarray(getattr(learned.hyperparameters,
+                                                                      name))
                                     for name in _HYPER_FIELDS}
-    setup.update(Z0=Z0, Y0=Y0, region=np.asarray(region, float))
-    gp = initial_gp(setup, config, input_map, max_points=max(config.max_points,
-                                                             config.n_initial))
-    lipschitz = gp.estimate_lipschitz(-region, region, n_samples=config.lipschitz_samples,
-                                      safety_factor=config.lipschitz_safety_factor, rng=rng,
-                                      metric=config.lipschitz_metric)
-    setup.update(lip_std=np.asarray(lipschitz.std),
+    lipschitz = learned.lipschitz
+    setup.update(Z0=learned.Z, Y0=learned.Y, region=np.asarray(region, float),
+                 lip_std=np.asarray(lipschitz.std),
                  lip_mean_gradient=np.asarray(lipschitz.mean_gradient))
     if lipschitz.metric is not None:
         setup.update(lip_metric=np.asarray(lipschitz.metric))

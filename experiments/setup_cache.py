@@ -1,8 +1,9 @@
 """Per-seed learning setups shared by the runs of a sweep whose settings do not touch them.
 
-Preparing a seed's setup (a hyperparameter fit and a Lipschitz estimate) takes seconds to
-minutes, and a sweep over, say, ``beta`` would prepare the same setups once per grid
-point. :class:`SetupCache` prepares each setup once and hands it to every later run whose
+Preparing a seed's setup (:meth:`safempc.SetupRecipe.prepare`, through
+:func:`experiments.learning.prepare_setup`: a hyperparameter fit and a Lipschitz estimate)
+takes seconds to minutes, and a sweep over, say, ``beta`` would prepare the same setups
+once per grid point. :class:`SetupCache` prepares each setup once and hands it to every later run whose
 configuration agrees on every field that preparing it READ. The fields are not listed by
 hand: the cache records which attributes ``prepare_seed`` actually reads, so a field added
 to the setup later cannot be forgotten. This is exact because ``prepare_seed`` is a

@@ -40,6 +40,7 @@ from safempc.plan import InputSource, Plan, StepInfo
 from safempc.plotting import plot_polytope, plot_tube
 from safempc.polytope import Polytope
 from safempc.predictor import EllipsoidalPredictor
+from safempc.recipe import LearnedSetup, SetupRecipe
 from safempc.safe_set import SafeSetReport, largest_verified_scale, verify_safe_set
 from safempc.simulation import SimulationRecord, simulate
 from safempc.tightening import TubeConstraints
@@ -59,6 +60,7 @@ __all__ = [
     "random_transitions",
     "policy_transitions",
     "ResidualModel", "LipschitzConstants",
+    "SetupRecipe", "LearnedSetup",
     # controllers
     "SafeMPCConfig", "TrackingCost", "PerformanceTrajectory", "SafeMPC", "CautiousMPC",
     "CautiousPredictor", "LQRBackup", "default_gain", "IpoptOptions", "TrajectorySymbols",

@@ -16,12 +16,11 @@ from typing import Sequence
 
 import numpy as np
 
-from safempc.models.gp import GPResidualModel
 from safempc.models.pendulum import InvertedPendulum
-from safempc.models.transitions import policy_transitions, random_transitions
 from safempc.backup import LQRBackup
 from safempc.config import SafeMPCConfig
 from safempc.controller import SafeMPC
+from safempc.recipe import SetupRecipe
 from safempc.simulation import SimulationRecord, simulate
 
 __all__ = ["DemoResult", "run_demo", "main"]
@@ -63,24 +62,16 @@ def run_demo(horizon: int = 3, n_steps: int = 100, seed: int = 0, n_initial: int
     prior = plant.prior()
     backup = LQRBackup.for_plant(plant)
 
-    # Hyperparameters: fitted once on separate random transitions of the region the tubes
-    # can reach, then kept fixed (as in the method's experiments).
-    region = np.array([0.6, 2.5, float(plant.input_upper[0])])
-    hyper = GPResidualModel(max_points=n_hyper).fit(
-        *random_transitions(plant, region, n_hyper, rng)).hyperparameters_
-
-    # Initial data: the backup from small random states near the origin, its inputs
-    # dithered by +-30 % of the input range. Without the dither u = K x exactly, the GP
-    # cannot separate the input's effect from the state's, its std keeps the prior slope
-    # along u, and no T = 5 tube fits into the safe set.
-    states = rng.uniform([-0.1, -0.3], [0.1, 0.3], size=(n_initial, plant.n_x))
-    gp = GPResidualModel(hyperparameters=hyper).fit(
-        *policy_transitions(plant, backup, states, rng, excitation=0.3))
+    # The learning setup (safempc.recipe, the plant's defaults): hyperparameters fitted
+    # once on random transitions of the region the tubes can reach and then kept fixed
+    # (as in the method's experiments); the backup's transitions from small random states
+    # near the origin, its inputs dithered by +-30 % of the input range (without the
+    # dither no T = 5 tube fits into the safe set); Lipschitz constants sampled on the
+    # region, with a safety factor of 2. All drawn from ``rng``, in that order.
+    recipe = SetupRecipe.for_plant(plant, n_hyper=n_hyper, n_initial=n_initial)
+    learned = recipe.prepare(plant, rng, backup=backup)
+    gp, lipschitz = learned.gp, learned.lipschitz
     gain_before = gp.information_gain()
-
-    # Lipschitz constants: a sampled estimate on that region, with a safety factor.
-    lipschitz = gp.estimate_lipschitz(-region, region, n_samples=500, safety_factor=2.0,
-                                      rng=rng)
     config = SafeMPCConfig.for_plant(plant, horizon=horizon, lipschitz=lipschitz, beta=beta,
                                      objective="exploration")
     controller = SafeMPC(config, prior, gp, backup)

@@ -1,9 +1,11 @@
 """Benchmark of the SafeMPC controller in closed loop on the true plants (noise on).
 
 Per plant, GP size and horizon T in 1..5, one closed-loop run (seed 0, starting at the
-origin, GP updated after every step) with the setups of ``tests/safempc/_setups.py``
-(hyperparameters fitted once and fixed, 25 initial transitions, sampled Lipschitz
-constants). Printed per run: median / p90 / max solve time, median Ipopt iterations,
+origin, GP updated after every step) with the plants' default
+:class:`safempc.SetupRecipe` (hyperparameters fitted once from seed 1234 and fixed, 25
+initial transitions and the sampled Lipschitz constants from seed 0, then the run's noise
+seed drawn from that generator: the setups of the closed-loop tests). The pendulum explores
+(``objective="exploration"``); the cart-pole tracks the cart to x = 2.5 m. Printed per run: median / p90 / max solve time, median Ipopt iterations,
 the share of steps with a new feasible plan, the fallback counts (shifted plan / backup),
 the median time of one ``controller.update_model``, the median solve time and iterations
 of the warm-started solves, a same-process cold-start baseline (``plan_once`` from the
@@ -37,16 +39,13 @@ for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_name, "1")
 
 import argparse  # noqa: E402
-import importlib.util  # noqa: E402
-import sys  # noqa: E402
 import time  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
-from pathlib import Path  # noqa: E402
-from types import ModuleType  # noqa: E402
 from typing import Any, Sequence  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+import safempc as sm  # noqa: E402
 from safempc.plan import InputSource  # noqa: E402
 from safempc.simulation import simulate  # noqa: E402
 from safempc.solvers import IpoptOptions, SolveResult  # noqa: E402
@@ -58,15 +57,41 @@ TARGETS = {("pendulum", 25): (5.0, 0.99), ("pendulum", 150): (15.0, 0.99),
 UPDATE_TARGET_MS = 5.0
 
 
-def _load_setups() -> ModuleType:
-    """The shared setups, loaded from their file (tests/ is not an installed package)."""
-    path = Path(__file__).resolve().parents[2] / "tests" / "safempc" / "_setups.py"
-    spec = importlib.util.spec_from_file_location("_setups", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module          # dataclasses look their module up there
-    spec.loader.exec_module(module)
-    return module
+HYPER_SEED = 1234
+SEED = 0
+PLANTS = {"pendulum": sm.InvertedPendulum, "cartpole": sm.CartPole}
+#: The cart-pole's tracking objective: the cart to x = 2.5 m, beyond the safe set.
+CARTPOLE_TRACKING = sm.TrackingCost(np.diag([1.0, 0.1, 1.0, 0.1]), np.array([[0.1]]),
+                                    target=np.array([2.5, 0.0, 0.0, 0.0]))
+
+
+@dataclass
+class Setup:
+    """A plant, its controller (learning GP) and the run's generator."""
+
+    plant: Any
+    gp: sm.GPResidualModel
+    controller: sm.SafeMPC
+    rng: np.random.Generator
+
+
+def make_setup(plant_name: str, horizon: int, max_points: int,
+               solver: IpoptOptions) -> Setup:
+    """The closed-loop setup of one case (the recipe's steps are not timed)."""
+    plant = PLANTS[plant_name]()
+    recipe = sm.SetupRecipe.for_plant(plant)
+    hyper = recipe.fit_hyperparameters(plant, np.random.default_rng(HYPER_SEED))
+    rng = np.random.default_rng(SEED)
+    learned = recipe.prepare(plant, rng, hyperparameters=hyper)
+    run_rng = np.random.default_rng(int(rng.integers(2**31)))
+    gp = recipe.initial_gp(hyper, learned.Z, learned.Y, max_points)
+    objective: dict[str, Any] = ({"objective": "exploration"} if plant_name == "pendulum"
+                                 else {"objective": "tracking",
+                                       "tracking": CARTPOLE_TRACKING})
+    config = sm.SafeMPCConfig.for_plant(plant, horizon=horizon, lipschitz=learned.lipschitz,
+                                        solver=solver, **objective)
+    controller = sm.SafeMPC(config, plant.prior(), gp, sm.LQRBackup.for_plant(plant))
+    return Setup(plant=plant, gp=gp, controller=controller, rng=run_rng)
 
 
 @dataclass
@@ -143,10 +168,9 @@ def _share(results: list[SolveResult], key: str) -> float:
     return part / total if total > 0 else float("nan")
 
 
-def run_case(setups: ModuleType, plant: str, points: int, horizon: int, n_steps: int) -> Row:
+def run_case(plant: str, points: int, horizon: int, n_steps: int) -> Row:
     """One closed-loop run and its numbers."""
-    make = setups.pendulum_setup if plant == "pendulum" else setups.cartpole_setup
-    setup = make(horizon, seed=0, max_points=points, solver=IpoptOptions(record_time=True))
+    setup = make_setup(plant, horizon, points, IpoptOptions(record_time=True))
     timed = _Timed(setup.controller)
     record = simulate(setup.plant, timed, np.zeros(setup.plant.n_x), n_steps, learn=True,
                       rng=setup.rng)
@@ -214,7 +238,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="30 steps per run, not 100")
     args = parser.parse_args(argv)
     n_steps = 30 if args.quick else 100
-    setups = _load_setups()
     start = time.perf_counter()
     print(f"SafeMPC closed loop, {n_steps} steps per run, seed 0, noise on; "
           f"OPENBLAS_NUM_THREADS={os.environ['OPENBLAS_NUM_THREADS']}")
@@ -227,7 +250,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     rows = []
     for plant, points in (("pendulum", 25), ("pendulum", 150), ("cartpole", 150)):
         for horizon in HORIZONS:
-            row = run_case(setups, plant, points, horizon, n_steps)
+            row = run_case(plant, points, horizon, n_steps)
             rows.append(row)
             print(format_row(row), flush=True)
     print("\nTargets:")

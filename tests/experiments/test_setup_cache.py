@@ -1,4 +1,7 @@
-"""Setups shared between the runs of a sweep: reused exactly when the fields read agree."""
+"""Setups shared between the runs of a sweep: reused exactly when the fields read agree.
+
+Also: a setup is the one of :class:`safempc.SetupRecipe`, and reads exactly its fields.
+"""
 
 from __future__ import annotations
 
@@ -108,3 +111,53 @@ def test_a_sweep_prepares_each_seed_once_when_the_grid_does_not_touch_it(
                 assert setup.keys() == fresh.keys()
                 for name in fresh:
                     np.testing.assert_array_equal(setup[name], fresh[name], err_msg=name)
+
+
+def _cheap(module: types.ModuleType) -> object:
+    """The experiment's quick configuration, made cheaper still (a setup in ~1 s)."""
+    return dataclasses.replace(resolve(module.Config, module.QUICK), n_hyper=20,
+                               hyper_iterations=3, lipschitz_samples=10)
+
+
+@pytest.mark.parametrize("name", ["static_exploration", "dynamic_exploration",
+                                  "cartpole_episodes"])
+def test_a_setup_reads_the_recipes_fields_and_nothing_else(name: str) -> None:
+    # What a setup depends on is the recipe (experiments.learning.recipe_from), the GP
+    # capacity of the Lipschitz estimate, and the region and spread: exactly those
+    # fields decide whether the cache reuses it.
+    import importlib
+
+    from experiments.setup_cache import _ReadRecorder
+
+    module = importlib.import_module(f"experiments.{name}")
+    recorder = _ReadRecorder(_cheap(module))
+    module.prepare_seed(recorder, 0)
+    assert set(recorder.read) == {
+        "n_hyper", "hyper_iterations", "n_initial", "initial_excitation", "kernel",
+        "lipschitz_samples", "lipschitz_safety_factor", "lipschitz_metric", "max_points",
+        "region", "initial_spread"}
+
+
+def test_the_experiments_setup_is_the_recipes() -> None:
+    import safempc as sm
+    from experiments import dynamic_exploration
+    from experiments.learning import hyperparameters_from, lipschitz_from, recipe_from
+
+    config = _cheap(dynamic_exploration)
+    setup = dynamic_exploration.prepare_seed(config, 5)
+    recipe = recipe_from(config, np.array(config.region), np.array(config.initial_spread))
+    # The pendulum experiments' recipe is the plant's default one, their sizes aside.
+    assert recipe == sm.SetupRecipe.for_plant(sm.InvertedPendulum(), n_hyper=20,
+                                              hyper_iterations=3, lipschitz_samples=10)
+    learned = recipe.prepare(sm.InvertedPendulum(), np.random.default_rng([5, 0]),
+                             max_points=max(config.max_points, config.n_initial))
+    hyper = hyperparameters_from(setup)
+    for name in ("lengthscales", "signal_variance", "noise_variance", "linear_variance",
+                 "target_mean", "target_scale"):
+        np.testing.assert_array_equal(getattr(hyper, name),
+                                      getattr(learned.hyperparameters, name))
+    np.testing.assert_array_equal(setup["Z0"], learned.Z)
+    np.testing.assert_array_equal(setup["Y0"], learned.Y)
+    lipschitz = lipschitz_from(setup)
+    np.testing.assert_array_equal(lipschitz.std, learned.lipschitz.std)
+    np.testing.assert_array_equal(lipschitz.mean_gradient, learned.lipschitz.mean_gradient)

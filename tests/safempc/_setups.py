@@ -1,10 +1,13 @@
-"""Closed-loop setups shared by the closed-loop tests and the controller benchmark.
+"""Closed-loop setups shared by the closed-loop tests.
 
-A setup is the recipe of :mod:`safempc.demo`: GP hyperparameters fitted ONCE on random
-transitions of the region the tubes can reach and then fixed, initial data from the backup
-near the origin, Lipschitz constants from :meth:`GPResidualModel.estimate_lipschitz` on that
-region (a sampled estimate with a safety factor), and a :class:`SafeMPC` on the plant's safe
-set, input box and state constraints.
+A setup is :class:`safempc.SetupRecipe` with the plant's defaults
+(:meth:`SetupRecipe.for_plant`; on the cart-pole these include the lengthscale floor
+``min_lengthscale = 1.0``) and a :class:`SafeMPC` on the plant's safe set, input box and
+state constraints. The seeds: the hyperparameters are fitted ONCE per plant from
+``default_rng(1234)`` (independent of the run seeds), then per seed ``default_rng(seed)``
+draws the initial data and the Lipschitz samples, and afterwards the seed of the run's
+process noise. The controller benchmark (``experiments/benchmarks/bench_controller.py``)
+prepares its setups the same way.
 
 The expensive parts (the hyperparameter fit and the Lipschitz estimate) are cached per
 plant and seed with :func:`functools.lru_cache`; every call returns a FRESH GP and
@@ -13,7 +16,6 @@ controller, since both are mutated by a closed-loop run.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 from dataclasses import dataclass
 from typing import Any
@@ -26,44 +28,24 @@ from safempc.models.gp import GPHyperparameters, GPResidualModel
 from safempc.models.pendulum import InvertedPendulum
 from safempc.models.plant import Plant
 from safempc.models.residual import LipschitzConstants
-from safempc.models.transitions import policy_transitions, random_transitions
 from safempc.backup import LQRBackup
 from safempc.config import SafeMPCConfig, TrackingCost
 from safempc.controller import SafeMPC
+from safempc.recipe import SetupRecipe
 
-__all__ = ["Setup", "pendulum_setup", "cartpole_setup", "PENDULUM_REGION", "CARTPOLE_REGION",
-           "CARTPOLE_TARGET", "EXCITATION"]
+__all__ = ["Setup", "pendulum_setup", "cartpole_setup", "CARTPOLE_TARGET", "EXCITATION"]
 
-#: Half-widths of the box of ``z = (theta, theta', u)`` on which the pendulum's
-#: hyperparameters and Lipschitz constants are fitted (as in :mod:`safempc.demo`).
-PENDULUM_REGION = np.array([0.6, 2.5, 1.0])
-#: Half-widths of the box of ``z = (x, x', theta, theta', u)`` for the cart-pole.
-CARTPOLE_REGION = np.array([3.0, 2.0, 0.5, 2.5, 4.0])
 #: The cart-pole's tracking target: the cart at x = 2.5 m, beyond the safe set's
 #: x <= 0.92 * 2.6 = 2.39 m and close to the state constraint x <= 3 m.
 CARTPOLE_TARGET = np.array([2.5, 0.0, 0.0, 0.0])
-#: The cart-pole GP ignores the cart position (the dynamics do not depend on it).
-CARTPOLE_INPUT_MAP = np.eye(5)[1:]
-
-#: Dither of the 25 initial inputs, as a fraction of the input bound. The demo applies
-#: the pure backup ``u = K x``; then every initial ``z = (x, u)`` lies in the subspace
-#: ``u = K x``, the linear kernel's posterior std keeps its prior slope across it, and the
-#: sampled Lipschitz constant of the pendulum's theta'-std is 0.88 instead of 0.16
-#: (seed 0). With 0.88 the tube's semi-axes grow ~3x per step and no T = 5 plan exists
-#: from the origin (the demo at T = 5 finds none).
+#: Dither of the 25 initial inputs, as a fraction of the input bound (the recipe's
+#: default). With 0 every initial ``z = (x, u)`` lies in the subspace ``u = K x``, the
+#: linear kernel's posterior std keeps its prior slope across it, and the sampled Lipschitz
+#: constant of the pendulum's theta'-std is 0.88 instead of 0.16 (seed 0). With 0.88 the
+#: tube's semi-axes grow ~3x per step and no T = 5 plan exists from the origin.
 EXCITATION = 0.3
-#: Smallest lengthscale kept from the fit, per plant. The cart-pole's fit on 200 noisy
-#: transitions returns lengthscales down to 0.04 rad on theta for outputs whose residual
-#: is mostly noise (noise variance 0.75 on the standardised scale); the sampled Lipschitz
-#: constant of the mean's gradient is then 23 and the T >= 2 tube explodes (semi-axes
-#: 1e3 at step 3). Clamping is a smoothness prior; it is applied after the fit.
-_MIN_LENGTHSCALE = {"pendulum": 0.0, "cartpole": 1.0}
-_N_HYPER = 200
-_N_INITIAL = 25
-#: Half-widths of the box of initial states (inside the safe sets) from which the 25
-#: initial backup transitions start.
-_INITIAL_HALF_WIDTHS = {"pendulum": np.array([0.1, 0.3]),
-                        "cartpole": np.array([0.3, 0.3, 0.05, 0.2])}
+#: Seed of the one hyperparameter fit per plant.
+HYPER_SEED = 1234
 
 
 @dataclass
@@ -91,17 +73,17 @@ class Setup:
     rng: np.random.Generator
 
 
+def _recipe(name: str, excitation: float = EXCITATION) -> tuple[Plant, SetupRecipe]:
+    plant = _PLANTS[name]()
+    return plant, SetupRecipe.for_plant(plant, excitation=excitation)
+
+
 @functools.lru_cache(maxsize=None)
 def _hyperparameters(name: str) -> GPHyperparameters:
     """The hyperparameters of plant ``name``, fitted once on 200 noisy random transitions
-    (seed 1234, independent of the run seeds)."""
-    plant, region, input_map = _PLANTS[name]()
-    rng = np.random.default_rng(1234)
-    Z, Y = random_transitions(plant, region, _N_HYPER, rng)
-    gp = GPResidualModel(max_points=_N_HYPER, input_map=input_map).fit(Z, Y)
-    fitted = gp.hyperparameters_
-    return dataclasses.replace(fitted, lengthscales=np.maximum(fitted.lengthscales,
-                                                               _MIN_LENGTHSCALE[name]))
+    (seed ``HYPER_SEED``, independent of the run seeds)."""
+    plant, recipe = _recipe(name)
+    return recipe.fit_hyperparameters(plant, np.random.default_rng(HYPER_SEED))
 
 
 @functools.lru_cache(maxsize=None)
@@ -110,35 +92,20 @@ def _initial(name: str, seed: int, excitation: float
     """Initial data (25 backup transitions from small states, inputs dithered by
     ``excitation`` times the input bound), the Lipschitz estimate of the GP fitted on it,
     and a seed for the run drawn from the seed's generator afterwards."""
-    plant, region, input_map = _PLANTS[name]()
+    plant, recipe = _recipe(name, excitation)
     rng = np.random.default_rng(seed)
-    backup = LQRBackup.for_plant(plant)
-    small = _INITIAL_HALF_WIDTHS[name]
-    states = rng.uniform(-small, small, size=(_N_INITIAL, plant.n_x))
-    Z, Y = policy_transitions(plant, backup, states, rng, excitation)
-    gp = GPResidualModel(hyperparameters=_hyperparameters(name), input_map=input_map).fit(Z, Y)
-    lipschitz = gp.estimate_lipschitz(-region, region, n_samples=500, safety_factor=2.0,
-                                      rng=rng)
-    return Z, Y, lipschitz, int(rng.integers(2**31))
+    learned = recipe.prepare(plant, rng, hyperparameters=_hyperparameters(name))
+    return learned.Z, learned.Y, learned.lipschitz, int(rng.integers(2**31))
 
 
-def _pendulum() -> tuple[Plant, NDArray[np.float64], None]:
-    return InvertedPendulum(), PENDULUM_REGION, None
-
-
-def _cartpole() -> tuple[Plant, NDArray[np.float64], NDArray[np.float64]]:
-    return CartPole(), CARTPOLE_REGION, CARTPOLE_INPUT_MAP
-
-
-_PLANTS = {"pendulum": _pendulum, "cartpole": _cartpole}
+_PLANTS = {"pendulum": InvertedPendulum, "cartpole": CartPole}
 
 
 def _make(name: str, horizon: int, seed: int, max_points: int, excitation: float,
           **settings: Any) -> Setup:
-    plant, _, input_map = _PLANTS[name]()
+    plant, recipe = _recipe(name, float(excitation))
     Z, Y, lipschitz, run_seed = _initial(name, seed, float(excitation))
-    gp = GPResidualModel(hyperparameters=_hyperparameters(name), input_map=input_map,
-                         max_points=max_points).fit(Z, Y)
+    gp = recipe.initial_gp(_hyperparameters(name), Z, Y, max_points)
     backup = LQRBackup.for_plant(plant)
     config = SafeMPCConfig.for_plant(plant, horizon=horizon, lipschitz=lipschitz, **settings)
     controller = SafeMPC(config, plant.prior(), gp, backup)
@@ -159,8 +126,8 @@ def pendulum_setup(horizon: int, seed: int = 0, max_points: int = 150,
     max_points : int, default 150
         GP capacity (slots in the NLP's parameter vector).
     excitation : float, default EXCITATION
-        Dither of the initial inputs as a fraction of the input bound (0 reproduces the
-        demo's pure backup transitions).
+        Dither of the initial inputs as a fraction of the input bound (0: the pure
+        backup transitions).
     **settings
         Further :class:`SafeMPCConfig` fields; default ``objective="exploration"``.
     """
