@@ -3,16 +3,16 @@
 Preparing a seed's setup (:meth:`safempc.SetupRecipe.prepare`, through
 :func:`experiments.learning.prepare_setup`: a hyperparameter fit and a Lipschitz estimate)
 takes seconds to minutes, and a sweep over, say, ``beta`` would prepare the same setups
-once per grid point. :class:`SetupCache` prepares each setup once and hands it to every later run whose
-configuration agrees on every field that preparing it READ. The fields are not listed by
-hand: the cache records which attributes ``prepare_seed`` actually reads, so a field added
-to the setup later cannot be forgotten. This is exact because ``prepare_seed`` is a
-deterministic function of the seed and the fields it reads: with the same values it takes
-the same path, reads the same fields and returns the same arrays. It asks one thing of
-``prepare_seed``: that it read the configuration through plain attribute access only.
-The recording view is not the configuration's class, so ``isinstance``, ``type``,
-``dataclasses.is_dataclass`` or ``==`` on it would differ from the real configuration
-(``dataclasses.replace`` and ``asdict`` fail loudly on it).
+once per grid point. :class:`SetupCache` prepares each setup once and hands it to every
+later run whose configuration agrees on every field that preparing it READ. The fields are
+not listed by hand: the cache records which attributes ``prepare_seed`` actually reads, so
+a field added to the setup later cannot be forgotten. This is exact because
+``prepare_seed`` is a deterministic function of the seed and the fields it reads: with the
+same values it takes the same path, reads the same fields and returns the same arrays. It
+asks one thing of ``prepare_seed``: that it read the configuration through plain attribute
+access only. The recording view is not the configuration's class, so ``isinstance``,
+``type``, ``dataclasses.is_dataclass`` or ``==`` on it would differ from the real
+configuration (``dataclasses.replace`` and ``asdict`` fail loudly on it).
 """
 
 from __future__ import annotations

@@ -1,16 +1,17 @@
 """Benchmark of the SafeMPC controller in closed loop on the true plants (noise on).
 
 Per plant, GP size and horizon T in 1..5, one closed-loop run (seed 0, starting at the
-origin, GP updated after every step) with the plants' default
-:class:`safempc.SetupRecipe` (hyperparameters fitted once from seed 1234 and fixed, 25
-initial transitions and the sampled Lipschitz constants from seed 0, then the run's noise
-seed drawn from that generator: the setups of the closed-loop tests). The pendulum explores
-(``objective="exploration"``); the cart-pole tracks the cart to x = 2.5 m. Printed per run: median / p90 / max solve time, median Ipopt iterations,
-the share of steps with a new feasible plan, the fallback counts (shifted plan / backup),
-the median time of one ``controller.update_model``, the median solve time and iterations
-of the warm-started solves, a same-process cold-start baseline (``plan_once`` from the
-backup guess at every 10th visited state, not applied) and, from Ipopt's statistics, the
-share of solve time spent in the Lagrangian Hessian and in the constraint Jacobian.
+origin, GP updated after every step) with the plants' default :class:`safempc.SetupRecipe`
+(hyperparameters fitted once from seed 1234 and fixed, 25 initial transitions and the
+sampled Lipschitz constants from seed 0, then the run's noise seed drawn from that
+generator: the setups of the closed-loop tests). The pendulum explores
+(``objective="exploration"``); the cart-pole tracks the cart to x = 2.5 m. Printed per run:
+median / p90 / max solve time, median Ipopt iterations, the share of steps with a new
+feasible plan, the fallback counts (shifted plan / backup), the median time of one
+``controller.update_model``, the median solve time and iterations of the warm-started
+solves, a same-process cold-start baseline (``plan_once`` from the backup guess at every
+10th visited state, not applied) and, from Ipopt's statistics, the share of solve time
+spent in the Lagrangian Hessian and in the constraint Jacobian.
 
 Cases:
 
