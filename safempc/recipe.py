@@ -96,7 +96,7 @@ class SetupRecipe:
         backup ``u = K x``) every initial ``z`` lies on the subspace ``u = K x``, the linear
         kernel's std keeps its prior slope across it, and the sampled Lipschitz constant
         of the std is several times larger: on the pendulum no T = 5 tube then fits the
-        safe set.
+        safe set from the origin.
     lipschitz_samples : int, default 500
         Uniform samples of the Lipschitz estimate.
     lipschitz_safety_factor : float, default 2.0
@@ -112,9 +112,10 @@ class SetupRecipe:
         marginal-likelihood fit on noisy data can explain an output that is mostly noise
         with very short lengthscales; the GP mean then wiggles, the sampled Lipschitz
         constant of its gradient is large and the tube explodes within a few steps. The
-        cart-pole's default is 1.0 for that reason: its fit on 200 noisy transitions
-        returns lengthscales down to 0.04 rad on theta, a mean-gradient constant of 23 and
-        T >= 2 tubes with semi-axes of 1e3 by step 3.
+        cart-pole's default is 1.0 for that reason: its fit on 200 noisy random
+        transitions returns lengthscales of a few hundredths of a radian on theta for
+        outputs that are mostly noise, and without the floor its T >= 2 tubes blow up
+        within three steps.
 
     Raises
     ------
