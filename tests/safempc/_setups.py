@@ -46,6 +46,11 @@ CARTPOLE_TARGET = np.array([2.5, 0.0, 0.0, 0.0])
 EXCITATION = 0.3
 #: Seed of the one hyperparameter fit per plant.
 HYPER_SEED = 1234
+# The cart-pole's lengthscale floor (the recipe's default min_lengthscale = 1.0), measured
+# with HYPER_SEED: without it the fit on 200 noisy transitions returns lengthscales down to
+# 0.04 rad on theta for outputs whose residual is mostly noise (noise variance 0.75 on the
+# standardised scale); the sampled Lipschitz constant of the mean's gradient is then 23
+# and the T >= 2 tube explodes (semi-axes 1e3 at step 3).
 
 
 @dataclass
