@@ -7,12 +7,11 @@ nothing at top level but ``safempc``.
 
 from __future__ import annotations
 
+import shutil
 import subprocess
 import sys
 import zipfile
 from pathlib import Path
-
-import pytest
 
 from safempc import _checkout
 
@@ -69,9 +68,16 @@ def test_the_checkout_finder_stays_out_of_an_installed_copy(tmp_path: Path) -> N
 
 
 def test_the_wheel_holds_nothing_generic_at_top_level(tmp_path: Path) -> None:
-    pytest.importorskip("setuptools")
+    # Built from a copy: setuptools leaves a build/ folder in the source tree it builds.
+    source = tmp_path / "source"
+    source.mkdir()
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(ROOT / name, source / name)
+    for name in ("safempc", "models", "solvers"):
+        shutil.copytree(ROOT / name, source / name,
+                        ignore=shutil.ignore_patterns("__pycache__"))
     build = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps",
-                            "--no-build-isolation", "--quiet", "-w", str(tmp_path), str(ROOT)],
+                            "--no-build-isolation", "--quiet", "-w", str(tmp_path), str(source)],
                            capture_output=True, text=True, timeout=600)
     assert build.returncode == 0, build.stderr
     (wheel,) = tmp_path.glob("safempc-*.whl")
