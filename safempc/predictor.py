@@ -36,9 +36,11 @@ from safempc.models._validation import as_array, as_matrix, as_vector, check_pos
 from safempc.models.dynamics import PriorModel
 from safempc.models.exceptions import DimensionError, NonFiniteError, ParameterError
 from safempc.models.residual import LipschitzConstants, ResidualModel
+from safempc.models.guaranteed_residual import GuaranteedTerms
 from safempc.eigen_bounds import DEFAULT_EIGENVALUE_BOUND, check_bound_name, \
-    lambda_max_upper_bound
+    lambda_max_upper_bound, schatten_bound
 from safempc.ellipsoid import box_to_ellipsoid_shape, minkowski_shape
+from safempc.guaranteed_remainder import GuaranteedRemainder
 
 __all__ = ["EllipsoidalPredictor", "remainder_half_widths", "EPS_RADIUS"]
 
@@ -140,8 +142,10 @@ class EllipsoidalPredictor:
         The known model ``h``; its ``gradient_lipschitz`` enters the remainder.
     model : ResidualModel
         Learned residual with ``n_inputs = n_x + n_u`` and ``n_outputs = n_x``.
-    lipschitz : LipschitzConstants
-        Of the residual's std and mean gradient, ``n_outputs = n_x``.
+    lipschitz : LipschitzConstants or GuaranteedTerms
+        Of the residual's std and mean gradient, ``n_outputs = n_x``; or where the model's
+        ``theta`` carries its guaranteed constants (:class:`GuaranteedResidual.terms`),
+        whose remainder is :class:`safempc.guaranteed_remainder.GuaranteedRemainder`.
     beta : float
         Confidence scaling, > 0.
     eigenvalue_bound : str, default ``"schatten8"``
@@ -149,6 +153,8 @@ class EllipsoidalPredictor:
     noise_shape : array_like, shape (n_x, n_x), optional
         Shape of an ellipsoid ``E(0, W)`` bounding additive process noise, added to every
         step by the outer Minkowski sum.
+    weights : {"auto", "first", "zeroth"}, default "auto"
+        With guaranteed constants: how the first- and zeroth-order mean terms combine.
 
     Raises
     ------
@@ -160,9 +166,21 @@ class EllipsoidalPredictor:
 
     def __init__(self, prior: PriorModel, model: ResidualModel, lipschitz: LipschitzConstants,
                  beta: float, *, eigenvalue_bound: str = DEFAULT_EIGENVALUE_BOUND,
-                 noise_shape: ArrayLike | None = None) -> None:
+                 noise_shape: ArrayLike | None = None, weights: str = "auto") -> None:
         if not isinstance(prior, PriorModel):
             raise ParameterError(f"prior must be a PriorModel, got {type(prior).__name__}")
+        guaranteed = isinstance(lipschitz, GuaranteedTerms)
+        if guaranteed:
+            n_x = prior.n_x
+            self._guaranteed: GuaranteedRemainder | None = GuaranteedRemainder(
+                lipschitz, n_x, ca.DM(np.asarray(prior.gradient_lipschitz, dtype=float)),
+                check_positive(beta, "beta"), weights)
+            if lipschitz.offset + lipschitz.size != int(model.n_parameters):
+                raise DimensionError("lipschitz (GuaranteedTerms) must end at the model's "
+                                     f"n_parameters = {model.n_parameters}")
+            lipschitz = LipschitzConstants.zeros(n_x)
+        else:
+            self._guaranteed = None
         if not isinstance(lipschitz, LipschitzConstants):
             raise ParameterError("lipschitz must be LipschitzConstants, got "
                                  f"{type(lipschitz).__name__}")
@@ -307,15 +325,27 @@ class EllipsoidalPredictor:
         h, A_h, B_h = call_inline(self._h, p, k)
         mean, std, jac = call_inline(self._residual, ca.vertcat(p, k), theta)
         p_next = h + mean
+        if self._guaranteed is not None:
+            jac, d = self._guaranteed.apply(theta, jac, std, self._radius(Q, K),
+                                            lambda F: self._factor_reach(Q, K, F))
+        else:
+            d = self._remainder(Q, K, std)
         G = (A_h + jac[:, :n_x]) + ca.mtimes(B_h + jac[:, n_x:], K)
         linear = ca.mtimes(ca.mtimes(G, Q), ca.transpose(G))
         linear = 0.5 * (linear + ca.transpose(linear))
-        d = self._remainder(Q, K, std)
         Q_next = minkowski_shape(linear, box_to_ellipsoid_shape(d))
         return p_next, self._add_noise(Q_next), std
 
     def _radius(self, Q: Expr, K: Expr, metric: Expr | None = None) -> Expr:
         bound = lambda_max_upper_bound(Q, K, self._eigenvalue_bound, metric=metric)
+        return ca.sqrt(bound + EPS_RADIUS)
+
+    def _factor_reach(self, Q: Expr, K: Expr, F: Expr) -> Expr:
+        """``sqrt(lambda_max(F S Q S^T F^T))``, bounded: ``max ||F S (x - p)||`` over E(p, Q)."""
+        FS = F[:, :self.n_x] + ca.mtimes(F[:, self.n_x:], K)
+        A = ca.mtimes(ca.mtimes(FS, Q), ca.transpose(FS))
+        bound = schatten_bound(0.5 * (A + ca.transpose(A)),
+                               check_bound_name(self._eigenvalue_bound))
         return ca.sqrt(bound + EPS_RADIUS)
 
     def _remainder(self, Q: Expr, K: Expr, std: Expr) -> Expr:
@@ -480,6 +510,9 @@ class EllipsoidalPredictor:
             the Euclidean ``l`` for every output when the constants are Euclidean, and
             with a metric 0 for an output whose constants are both zero.
         """
+        if self._guaranteed is not None:
+            raise ParameterError("remainder_terms splits the Lipschitz-constant remainder; "
+                                 "with guaranteed constants use propagate")
         p_, Q_, K_, k_ = self._numeric_step(p, Q, K, k)
         Q_, K_ = ca.DM(Q_), ca.DM(K_)
         _, std, _ = self._residual(np.concatenate([p_, k_]), self._theta(theta))

@@ -56,8 +56,10 @@ from safempc.models._validation import as_array, as_matrix, as_vector, check_pos
     check_symmetric_psd
 from safempc.models.dynamics import PriorModel
 from safempc.models.exceptions import DimensionError, NonFiniteError, ParameterError
+from safempc.models.guaranteed_residual import GuaranteedTerms
 from safempc.models.residual import LipschitzConstants, ResidualModel
 from safempc.eigen_bounds import DEFAULT_EIGENVALUE_BOUND, check_bound_name
+from safempc.guaranteed_remainder import GuaranteedRemainder
 from safempc.predictor import EPS_RADIUS, call_inline
 from safempc.zonotope import EPS_ABS, box_generators, linear_generators, smooth_abs
 
@@ -163,6 +165,9 @@ class ZonotopePredictor:
         The reach radius bound (module docstring); ``"box"`` is never larger.
     abs_eps : float, default EPS_ABS
         Smoothing of ``|.|`` in the reach radius (safe side).
+    weights : {"auto", "first", "zeroth"}, default "auto"
+        With guaranteed constants: how the first- and zeroth-order mean terms combine
+        (:mod:`safempc.guaranteed_remainder`).
 
     Raises
     ------
@@ -170,12 +175,22 @@ class ZonotopePredictor:
         As for the ellipsoidal predictor; an unknown ``reach_bound``.
     """
 
-    def __init__(self, prior: PriorModel, model: ResidualModel, lipschitz: LipschitzConstants,
+    def __init__(self, prior: PriorModel, model: ResidualModel,
+                 lipschitz: LipschitzConstants | GuaranteedTerms,
                  beta: float, *, eigenvalue_bound: str = DEFAULT_EIGENVALUE_BOUND,
                  noise_shape: ArrayLike | None = None, reach_bound: str = "box",
-                 abs_eps: float = EPS_ABS) -> None:
+                 abs_eps: float = EPS_ABS, weights: str = "auto") -> None:
         if not isinstance(prior, PriorModel):
             raise ParameterError(f"prior must be a PriorModel, got {type(prior).__name__}")
+        self._guaranteed: GuaranteedRemainder | None = None
+        if isinstance(lipschitz, GuaranteedTerms):
+            self._guaranteed = GuaranteedRemainder(
+                lipschitz, prior.n_x, ca.DM(np.asarray(prior.gradient_lipschitz, dtype=float)),
+                check_positive(beta, "beta"), weights)
+            if lipschitz.offset + lipschitz.size != int(model.n_parameters):
+                raise DimensionError("lipschitz (GuaranteedTerms) must end at the model's "
+                                     f"n_parameters = {model.n_parameters}")
+            lipschitz = LipschitzConstants.zeros(prior.n_x)
         if not isinstance(lipschitz, LipschitzConstants):
             raise ParameterError("lipschitz must be LipschitzConstants, got "
                                  f"{type(lipschitz).__name__}")
@@ -339,11 +354,16 @@ class ZonotopePredictor:
         n_x = self.n_x
         h, A_h, B_h = call_inline(self._h, p, k)
         mean, std, jac = call_inline(self._residual, ca.vertcat(p, k), theta)
+        if self._guaranteed is not None:
+            SG = ca.vertcat(G, ca.mtimes(K, G))
+            jac, d = self._guaranteed.apply(theta, jac, std, self._radius(SG),
+                                            lambda F: self._radius(ca.mtimes(F, SG)))
+        else:
+            reach, euclidean = self._reach(G, K)
+            d = zonotope_remainder(reach, euclidean, std, constants["prior_curvature"],
+                                   constants["mean_curvature"], constants["std_lipschitz"],
+                                   self._beta)
         A = (A_h + jac[:, :n_x]) + ca.mtimes(B_h + jac[:, n_x:], K)
-        reach, euclidean = self._reach(G, K)
-        d = zonotope_remainder(reach, euclidean, std, constants["prior_curvature"],
-                               constants["mean_curvature"], constants["std_lipschitz"],
-                               self._beta)
         G_next = ca.horzcat(linear_generators(A, G), box_generators(d))
         return h + mean, self._add_noise(G_next), std
 
@@ -488,7 +508,15 @@ class ZonotopePredictor:
         Keys as for the ellipsoidal predictor: ``"confidence"``, ``"std_lipschitz"``,
         ``"mean_curvature"``, ``"prior_curvature"``, ``"reach"`` (the ``l_j``); they add up
         to the box of :meth:`propagate` (its last ``n_x`` columns before any noise).
+
+        Raises
+        ------
+        ParameterError
+            With guaranteed constants (their remainder is not split this way).
         """
+        if self._guaranteed is not None:
+            raise ParameterError("remainder_terms splits the Lipschitz-constant remainder; "
+                                 "with guaranteed constants use propagate")
         p_, G_, K_, k_ = self._numeric_step(p, G, K, k)
         _, std, _ = self._residual(np.concatenate([p_, k_]), self._theta(theta))
         radii, euclidean = self._reach(ca.DM(G_), ca.DM(K_))
