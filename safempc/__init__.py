@@ -18,6 +18,7 @@ from safempc.models.cartpole import CartPole, CartPoleParameters
 from safempc.models.dynamics import LinearModel, NonlinearModel, PriorModel
 from safempc.models.gp import (LIPSCHITZ_METRICS, GPHyperparameters, GPResidualModel,
                                residual_data)
+from safempc.models.guaranteed_residual import GuaranteedResidual, GuaranteedTerms
 from safempc.models.ode_plant import ODEPlant
 from safempc.models.pendulum import InvertedPendulum, PendulumParameters
 from safempc.models.plant import Plant
@@ -64,7 +65,7 @@ __all__ = [
     "GPResidualModel", "GPHyperparameters", "residual_data", "LIPSCHITZ_METRICS",
     "random_transitions",
     "policy_transitions",
-    "ResidualModel", "LipschitzConstants",
+    "ResidualModel", "LipschitzConstants", "GuaranteedResidual", "GuaranteedTerms",
     "SetupRecipe", "LearnedSetup",
     # controllers
     "MPCConfig", "SafeMPCConfig", "CautiousMPCConfig", "TrackingCost", "PerformanceTrajectory",

@@ -16,6 +16,7 @@ from numpy.typing import NDArray
 from safempc.models._validation import as_array, as_matrix, as_vector, check_positive, \
     check_symmetric_psd
 from safempc.models.exceptions import DimensionError, ParameterError
+from safempc.models.guaranteed_residual import GuaranteedTerms
 from safempc.models.residual import LipschitzConstants
 from safempc.polytope import Polytope
 from safempc.solvers import IpoptOptions
@@ -257,8 +258,12 @@ class SafeMPCConfig(MPCConfig):
         Terminal safe set X_safe (5.9), where the backup controller is known to be safe.
         It must lie in ``state_constraints``, which :class:`safempc.SafeMPC` checks: the
         last tube ellipsoid R_T is kept in X_safe only, so X_safe is what keeps it in X.
-    lipschitz : LipschitzConstants
-        Lipschitz constants of the residual model's std and mean gradient (per output).
+    lipschitz : LipschitzConstants or GuaranteedTerms
+        Lipschitz constants of the residual model's std and mean gradient (per output),
+        stated by the user; or ``GuaranteedResidual(gp).terms()``: the GP's guaranteed,
+        data-dependent constants, read from the model's parameter vector at every solve
+        (:mod:`safempc.guaranteed_remainder`; the model must then be that
+        ``GuaranteedResidual``).
     eigenvalue_bound : str, optional
         Upper bound of the largest eigenvalue in the reach radius (see
         :mod:`safempc.eigen_bounds`); default: that module's default.
@@ -267,7 +272,7 @@ class SafeMPCConfig(MPCConfig):
     """
 
     safe_set: Polytope
-    lipschitz: LipschitzConstants
+    lipschitz: LipschitzConstants | GuaranteedTerms
     eigenvalue_bound: str | None = None
     noise_shape: NDArray[np.float64] | None = None
 
@@ -275,8 +280,10 @@ class SafeMPCConfig(MPCConfig):
         self._check_shared_types()
         if not isinstance(self.safe_set, Polytope):
             raise ParameterError("safe_set must be a Polytope")
-        if not isinstance(self.lipschitz, LipschitzConstants):
-            raise ParameterError("lipschitz must be a LipschitzConstants")
+        if not isinstance(self.lipschitz, (LipschitzConstants, GuaranteedTerms)):
+            raise ParameterError("lipschitz must be LipschitzConstants or GuaranteedTerms "
+                                 f"(GuaranteedResidual.terms()), got "
+                                 f"{type(self.lipschitz).__name__}")
         n_x = self.n_x
         if self.lipschitz.n_outputs != n_x:
             raise DimensionError(f"lipschitz has {self.lipschitz.n_outputs} outputs, the "
@@ -287,7 +294,8 @@ class SafeMPCConfig(MPCConfig):
                                as_matrix(self.noise_shape, "noise_shape", n_x, n_x))
 
     @classmethod
-    def for_plant(cls, plant: Any, horizon: int, lipschitz: LipschitzConstants,
+    def for_plant(cls, plant: Any, horizon: int,
+                  lipschitz: LipschitzConstants | GuaranteedTerms,
                   **settings: Any) -> "SafeMPCConfig":
         """A configuration with the plant's safe set, input box and state constraints.
 
@@ -297,12 +305,14 @@ class SafeMPCConfig(MPCConfig):
             Provides ``safe_set`` and ``state_constraints`` as ``(H, h)`` arrays and
             ``input_lower`` / ``input_upper``.
         horizon : int
-        lipschitz : LipschitzConstants
+        lipschitz : LipschitzConstants or GuaranteedTerms
         **settings
-            Any other field of :class:`SafeMPCConfig`.
+            Any other field of :class:`SafeMPCConfig`; ``safe_set`` replaces the plant's
+            (a plant without one, such as an :class:`ODEPlant` given none, needs it).
         """
-        defaults: dict[str, Any] = {"safe_set": Polytope(*plant.safe_set),
-                                    **_plant_constraints(plant)}
+        defaults: dict[str, Any] = dict(_plant_constraints(plant))
+        if "safe_set" not in settings:
+            defaults["safe_set"] = Polytope(*plant.safe_set)
         defaults.update(settings)
         return cls(horizon=horizon, lipschitz=lipschitz, **defaults)
 

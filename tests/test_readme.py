@@ -35,3 +35,38 @@ def test_readme_commands_match_ci() -> None:
     ci = (README.parent / ".ci" / "run").read_text()
     assert command in ci
     assert "pip install torch==2.13.0" in text and "torch==2.13.0" in ci
+
+
+def _section_block(title: str) -> str:
+    section = README.read_text().split(f"## {title}", 1)[1].split("\n## ", 1)[0]
+    blocks = re.findall(r"```python\n(.*?)```", section, flags=re.DOTALL)
+    assert len(blocks) == 1, f"the {title} section must hold one python block"
+    return blocks[0]
+
+
+def test_bring_your_own_system_runs(capsys) -> None:
+    namespace: dict = {}
+    exec(compile(_section_block("Bring your own system"), "README.md:own-system", "exec"),
+         namespace)
+    plant, backup = namespace["plant"], namespace["backup"]
+    certificate, record = namespace["certificate"], namespace["record"]
+    assert certificate.level > 0 and record.n_violations == 0
+    printed = capsys.readouterr().out
+    assert "certified level" in printed and "0 violations" in printed
+    # The stated constant holds on the certified set: the true closed loop's Jacobian in
+    # the cost-to-go norm, on a grid of it (finite differences of the true step).
+    P = backup.cost_to_go
+    root = np.linalg.cholesky(P).T
+    states = certificate.ellipsoid.sample_interior(400, np.random.default_rng(0))
+    eps, worst = 1e-6, 0.0
+    for x in states:
+        J = np.column_stack([(plant.step(x + eps * e, backup(x + eps * e))
+                              - plant.step(x - eps * e, backup(x - eps * e))) / (2 * eps)
+                             for e in np.eye(2)])
+        worst = max(worst, float(np.linalg.norm(root @ J @ np.linalg.inv(root), 2)))
+    assert worst <= 1.1, worst
+    # And the true plant, as an oracle, never leaves what was certified.
+    import safempc as sm
+    report = sm.verify_safe_set(plant, backup, certificate.polytope(), n_samples=300,
+                                rng=np.random.default_rng(1))
+    assert report.passed, report
