@@ -23,20 +23,22 @@ from typing import Any
 import numpy as np
 
 import safempc as sm
+from experiments import cartpole_plots
 from experiments.config import CommonConfig, ConfigError
 from experiments.learning import initial_gp, lipschitz_from, prepare_setup, replay
+from experiments.progress import Progress
+from experiments.registry import Finished
 from experiments.results import RunDir, load_npz
-from experiments.runner import Progress
 from experiments.units import unit_key
 
-__all__ = ["Config", "QUICK", "ITERATIONS_FIELD", "units", "prepare_seed", "run_unit",
-           "collect", "summary_row", "controller_rows", "markdown_table", "INPUT_MAP"]
+__all__ = ["DESCRIPTION", "Config", "QUICK", "ITERATIONS_FIELD", "PLOTS", "units",
+           "prepare_seed", "run_unit", "collect", "summary_row", "status_rows", "overlay",
+           "controller_rows", "markdown_table", "markdown_rows", "INPUT_MAP"]
+
+DESCRIPTION = "episodic cart-pole: SafeMPC against cautious MPC"
 
 #: Keeps (x', theta, theta', u) of z = (x, x', theta, theta', u).
 INPUT_MAP = np.hstack([np.zeros((4, 1)), np.eye(4)])
-
-#: Finished units with their metrics, ``(unit, metrics)`` pairs.
-Finished = list[tuple[dict[str, Any], dict[str, np.ndarray]]]
 
 
 @dataclass(frozen=True)
@@ -112,6 +114,10 @@ QUICK: dict[str, Any] = {"horizons": (1,), "perf_horizons": (0,), "cautious_hori
                          "max_points": 60, "n_hyper": 60, "hyper_iterations": 30,
                          "lipschitz_samples": 100}
 ITERATIONS_FIELD = "episodes"
+#: The cost per episode and the failures, per controller.
+PLOTS = (cartpole_plots.cost, cartpole_plots.failures)
+#: The cost curves of every finished controller, overlaid for several runs.
+overlay = cartpole_plots.curves
 _STREAM = 3
 
 
@@ -264,6 +270,12 @@ def controller_rows(config: Config, finished: Finished) -> list[dict[str, Any]]:
     return rows
 
 
+def status_rows(config: Config, finished: Finished) -> tuple[str, list[dict[str, Any]]]:
+    """The ``status`` table: one row per controller (:func:`controller_rows`), since a
+    run has many seeds."""
+    return "per controller, over its finished seeds:", controller_rows(config, finished)
+
+
 def markdown_table(config: Config, finished: Finished) -> str:
     """The per-controller results as a Markdown table (the top-level README's), one row
     per controller whose seeds have all finished: failed episodes, the cost of the first
@@ -282,7 +294,13 @@ def markdown_table(config: Config, finished: Finished) -> str:
         The table: a header, a rule and a row per complete controller, in the order of
         :func:`units`; or a one-line note if no controller has finished all its seeds.
     """
-    complete = [r for r in controller_rows(config, finished) if r["seeds"] == r["of_seeds"]]
+    return markdown_rows(config, controller_rows(config, finished))
+
+
+def markdown_rows(config: Config, rows: list[dict[str, Any]]) -> str:
+    """:func:`markdown_table` of the :func:`controller_rows` ``rows`` (also those that a
+    run's ``summary.json`` keeps under ``controllers``)."""
+    complete = [r for r in rows if r["seeds"] == r["of_seeds"]]
     if not complete:
         return "(no controller has finished all its seeds yet)"
     episodes = len(config.seeds) * config.episodes

@@ -28,8 +28,10 @@ from typing import Any, Iterator, Sequence
 
 from experiments import plots
 from experiments.config import ConfigError, parse_assignment, resolve, to_toml
+from experiments.progress import Interrupted
+from experiments.registry import EXPERIMENTS, experiment
 from experiments.results import RunDir, expand_sweeps
-from experiments.runner import EXPERIMENTS, Interrupted, execute, experiment, start_run
+from experiments.runner import execute, start_run
 from experiments.status import describe_status, markdown_status
 from experiments.sweep import expand_grid, format_table, run_sweep, start_sweep
 
@@ -73,13 +75,6 @@ def _sigterm_stops_gracefully() -> Iterator[None]:
         signal.signal(signal.SIGTERM, previous)
 
 
-_SUMMARIES = {
-    "static": "static exploration of the pendulum (resets to any state)",
-    "dynamic": "dynamic exploration of the pendulum (one closed loop, no resets)",
-    "cartpole": "episodic cart-pole: SafeMPC against cautious MPC",
-}
-
-
 def _config_options(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", metavar="FILE", help="TOML file with config values")
     parser.add_argument("--set", metavar="KEY=VALUE", action="append", default=[],
@@ -106,7 +101,7 @@ def build_parser() -> argparse.ArgumentParser:
                                      description="Safe-exploration experiments (safempc).")
     commands = parser.add_subparsers(dest="command", required=True)
     for name in EXPERIMENTS:
-        sub = commands.add_parser(name, help=_SUMMARIES[name])
+        sub = commands.add_parser(name, help=experiment(name).DESCRIPTION)
         _config_options(sub)
         sub.add_argument("--workers", type=int, default=1,
                          help="worker processes over the units (default 1: in process)")

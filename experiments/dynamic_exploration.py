@@ -20,14 +20,19 @@ from typing import Any
 import numpy as np
 
 import safempc as sm
+from experiments import dynamic_plots
 from experiments.config import CommonConfig, ConfigError
 from experiments.learning import initial_gp, lipschitz_from, prepare_setup
+from experiments.progress import Progress
+from experiments.registry import Finished
 from experiments.results import RunDir, load_npz
-from experiments.runner import Progress
 from experiments.units import load_units, stack_units, unit_key
 
-__all__ = ["Config", "QUICK", "ITERATIONS_FIELD", "SETTINGS", "units", "prepare_seed",
-           "run_unit", "collect", "summary_row"]
+__all__ = ["DESCRIPTION", "Config", "QUICK", "ITERATIONS_FIELD", "PLOTS", "SETTINGS",
+           "units", "prepare_seed", "run_unit", "collect", "summary_row", "status_rows",
+           "overlay", "markdown_table"]
+
+DESCRIPTION = "dynamic exploration of the pendulum (one closed loop, no resets)"
 
 SETTINGS = ("exploration", "performance")
 
@@ -78,6 +83,12 @@ class Config(CommonConfig):
 QUICK: dict[str, Any] = {"horizons": (1, 2), "iterations": 10, "max_points": 40,
                          "n_hyper": 60, "hyper_iterations": 30, "lipschitz_samples": 100}
 ITERATIONS_FIELD = "iterations"
+#: The information gain per T and setting, and the closed loops.
+PLOTS = (dynamic_plots.information_gain, dynamic_plots.phase_plane)
+#: The final information gain against T, overlaid for several runs.
+overlay = dynamic_plots.final_gains
+#: No table for ``status --markdown``.
+markdown_table = None
 _STREAM = 2
 
 
@@ -171,3 +182,8 @@ def summary_row(config: Config, unit: dict[str, Any], u: dict[str, np.ndarray]
             "solve_ms_median": float(np.median(times)),
             "solve_ms_p90": float(np.percentile(times, 90)),
             "solve_ms_max": float(times.max())}
+
+
+def status_rows(config: Config, finished: Finished) -> tuple[str, list[dict[str, Any]]]:
+    """The ``status`` table: a :func:`summary_row` per finished unit (no heading)."""
+    return "", [summary_row(config, unit, u) for unit, u in finished]

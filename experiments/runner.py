@@ -9,86 +9,26 @@ the "spawn" method and use one torch thread each.
 
 from __future__ import annotations
 
-import importlib
 import multiprocessing
 import signal
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
-from types import ModuleType
 from typing import Any, Iterable, Sequence
 
 from tqdm import tqdm
 
 import safempc as sm
-from experiments.config import resolve, to_dict, to_toml
+from experiments.config import to_dict, to_toml
 from experiments import plots
+from experiments.progress import Progress
+from experiments.registry import Unit, experiment, load_config
 from experiments.results import RunDir, atomic_save_npz, atomic_write_text, timestamp
 from experiments.setup_cache import SetupCache
 
-__all__ = ["EXPERIMENTS", "Interrupted", "Progress", "experiment", "start_run",
-           "prepare_setups", "load_config", "source_revision", "execute", "finalize",
+__all__ = ["start_run", "prepare_setups", "source_revision", "execute", "finalize",
            "record_invocation", "wall_seconds"]
-
-#: Experiment name -> module implementing it.
-EXPERIMENTS = {"static": "experiments.static_exploration",
-               "dynamic": "experiments.dynamic_exploration",
-               "cartpole": "experiments.cartpole_episodes"}
-
-
-class Interrupted(Exception):
-    """Raised by :class:`Progress` when ``stop_after`` iterations were completed."""
-
-
-@dataclass
-class Progress:
-    """Progress bar and interruption hook of the units of one invocation.
-
-    Parameters
-    ----------
-    quiet : bool
-        No bars.
-    stop_after : int, optional
-        Raise :class:`Interrupted` once this many iterations (over all units of this
-        invocation) are completed and checkpointed: the state on disk is then exactly
-        the one a kill right after that checkpoint leaves (used to test ``--resume``).
-    """
-
-    quiet: bool = False
-    stop_after: int | None = None
-    completed: int = 0
-    _bar: Any = field(default=None, repr=False)
-
-    def start(self, total: int, initial: int, description: str) -> None:
-        """Open the bar of one unit."""
-        self.close()
-        self._bar = tqdm(total=total, initial=initial, desc=description, leave=False,
-                         disable=self.quiet, dynamic_ncols=True)
-
-    def tick(self, **metrics: float) -> None:
-        """One iteration completed (and checkpointed); show the running metrics."""
-        self.completed += 1
-        if self._bar is not None:
-            self._bar.set_postfix({k: f"{v:.3g}" for k, v in metrics.items()}, refresh=False)
-            self._bar.update(1)
-        if self.stop_after is not None and self.completed >= self.stop_after:
-            self.close()
-            raise Interrupted(f"stopped after {self.completed} iterations")
-
-    def close(self) -> None:
-        """Close the current bar."""
-        if self._bar is not None:
-            self._bar.close()
-            self._bar = None
-
-
-def experiment(name: str) -> ModuleType:
-    """The module of experiment ``name``."""
-    if name not in EXPERIMENTS:
-        raise KeyError(f"unknown experiment {name!r}; choose from {sorted(EXPERIMENTS)}")
-    return importlib.import_module(EXPERIMENTS[name])
 
 
 def start_run(name: str, config: Any, out: str, argv: Sequence[str] = (),
@@ -139,25 +79,12 @@ def source_revision() -> dict[str, Any]:
     return {"commit": commit, "dirty": bool(status.strip())}
 
 
-#: Keys added to the configs after runs were made, with the value those runs used (their
-#: defaults then); a resumed older run keeps it instead of taking today's default.
-_VALUES_BEFORE_THE_KEY: dict[str, Any] = {"solver_max_iter": 100, "solver_max_cpu_time": 1.0}
-
-
-def load_config(run: RunDir) -> tuple[ModuleType, Any]:
-    """The experiment module and the resolved configuration of an existing run."""
-    module = experiment(run.meta["experiment"])
-    # config.toml, not config.json: JSON has no infinity (solver_max_cpu_time = inf). The
-    # old values sit under the TOML, so they count only where a run's file lacks the key.
-    return module, resolve(module.Config, _VALUES_BEFORE_THE_KEY, run.file("config.toml"))
-
-
-def _pending(run: RunDir) -> list[tuple[RunDir, dict[str, Any]]]:
+def _pending(run: RunDir) -> list[tuple[RunDir, Unit]]:
     module, config = load_config(run)
     return [(run, unit) for unit in module.units(config) if not run.unit_done(unit["key"])]
 
 
-def _run_one(run_path: str, unit: dict[str, Any], progress: Progress | None = None) -> str:
+def _run_one(run_path: str, unit: Unit, progress: Progress | None = None) -> str:
     """Run one unit (in this process or a worker)."""
     run = RunDir(run_path)
     module, config = load_config(run)
@@ -169,7 +96,7 @@ def _run_one(run_path: str, unit: dict[str, Any], progress: Progress | None = No
     return unit["key"]
 
 
-def _run_job(job: tuple[str, dict[str, Any]]) -> str:
+def _run_job(job: tuple[str, Unit]) -> str:
     return _run_one(*job)
 
 

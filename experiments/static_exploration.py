@@ -23,14 +23,19 @@ from typing import Any
 import numpy as np
 
 import safempc as sm
+from experiments import static_plots
 from experiments.config import CommonConfig, ConfigError
 from experiments.learning import initial_gp, lipschitz_from, prepare_setup, replay
+from experiments.progress import Progress
+from experiments.registry import Finished
 from experiments.results import RunDir, load_npz
-from experiments.runner import Progress
 from experiments.units import load_units, stack_units, unit_key
 
-__all__ = ["Config", "QUICK", "ITERATIONS_FIELD", "units", "prepare_seed", "run_unit",
-           "collect", "summary_row"]
+__all__ = ["DESCRIPTION", "Config", "QUICK", "ITERATIONS_FIELD", "PLOTS", "units",
+           "prepare_seed", "run_unit", "collect", "summary_row", "status_rows", "overlay",
+           "markdown_table"]
+
+DESCRIPTION = "static exploration of the pendulum (resets to any state)"
 
 
 @dataclass(frozen=True)
@@ -70,6 +75,12 @@ QUICK: dict[str, Any] = {"horizons": (1, 2), "iterations": 5, "restarts": 3,
                          "max_points": 30, "n_hyper": 60, "hyper_iterations": 30,
                          "lipschitz_samples": 100}
 ITERATIONS_FIELD = "iterations"
+#: The samples per T and the information gain per iteration.
+PLOTS = (static_plots.samples, static_plots.information_gain)
+#: The information-gain curves, overlaid for several runs.
+overlay = static_plots.curves
+#: No table for ``status --markdown``.
+markdown_table = None
 _STREAM = 1
 
 
@@ -166,6 +177,11 @@ def summary_row(config: Config, unit: dict[str, Any], u: dict[str, np.ndarray]
             "infeasible_iterations": int((~u["sampled"]).sum()),
             "feasible_restart_share": float(u["n_feasible"].mean() / config.restarts),
             "mean_iteration_time_s": float(u["solve_time"].mean())}
+
+
+def status_rows(config: Config, finished: Finished) -> tuple[str, list[dict[str, Any]]]:
+    """The ``status`` table: a :func:`summary_row` per finished unit (no heading)."""
+    return "", [summary_row(config, unit, u) for unit, u in finished]
 
 
 def _collected(Z0: np.ndarray, m: dict[str, np.ndarray], n_done: int) -> np.ndarray:

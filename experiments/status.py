@@ -13,8 +13,9 @@ from __future__ import annotations
 from typing import Any
 
 from experiments.config import ConfigError
+from experiments.registry import Finished, load_config
 from experiments.results import RunDir, load_npz, seconds_since
-from experiments.runner import load_config, wall_seconds
+from experiments.runner import wall_seconds
 from experiments.sweep import format_table
 
 __all__ = ["run_progress", "describe_status", "markdown_status"]
@@ -28,8 +29,8 @@ def run_progress(run: RunDir) -> dict[str, Any]:
     dict
         ``finished`` (list of units), ``in_progress`` (list of (unit, completed
         iterations): the units with a checkpoint), ``pending`` (list of units: not
-        started, or started but not yet past their first checkpoint), ``module`` and
-        ``config``.
+        started, or started but not yet past their first checkpoint), ``experiment``
+        (the :class:`~experiments.registry.Experiment`) and ``config``.
     """
     module, config = load_config(run)
     finished, in_progress, pending = [], [], []
@@ -41,14 +42,14 @@ def run_progress(run: RunDir) -> dict[str, Any]:
             in_progress.append((unit, completed))
         else:
             pending.append(unit)
-    return {"module": module, "config": config, "finished": finished,
+    return {"experiment": module, "config": config, "finished": finished,
             "in_progress": in_progress, "pending": pending}
 
 
 def describe_status(run: RunDir) -> str:
     """A few lines on ``run``'s progress and the table of its finished units."""
     progress = run_progress(run)
-    module, config = progress["module"], progress["config"]
+    module, config = progress["experiment"], progress["config"]
     finished = progress["finished"]
     n = len(finished) + len(progress["in_progress"]) + len(progress["pending"])
     total = getattr(config, module.ITERATIONS_FIELD)
@@ -68,11 +69,9 @@ def describe_status(run: RunDir) -> str:
         lines.append(f"  in progress: {unit['key']} ({completed} of {total} "
                      f"{module.ITERATIONS_FIELD})")
     loaded = _finished_metrics(run, progress)
-    if loaded and hasattr(module, "controller_rows"):   # many seeds: one row per controller
-        lines += ["", "per controller, over its finished seeds:",
-                  format_table(module.controller_rows(config, loaded))]
-    elif loaded:
-        lines += ["", format_table([module.summary_row(config, u, m) for u, m in loaded])]
+    if loaded:
+        heading, rows = module.status_rows(config, loaded)
+        lines += ["", *([heading] if heading else []), format_table(rows)]
     return "\n".join(lines)
 
 
@@ -92,17 +91,17 @@ def markdown_status(run: RunDir) -> str:
     Raises
     ------
     ConfigError
-        If ``run``'s experiment has no per-controller table (static, dynamic).
+        If ``run``'s experiment has no Markdown table (static, dynamic).
     """
     progress = run_progress(run)
-    module = progress["module"]
-    if not hasattr(module, "markdown_table"):
+    table = progress["experiment"].markdown_table
+    if table is None:
         raise ConfigError(f"{run.path}: --markdown takes cart-pole runs; this is a "
                          f"{run.meta['experiment']} run (drop --markdown for its table)")
-    return module.markdown_table(progress["config"], _finished_metrics(run, progress))
+    return table(progress["config"], _finished_metrics(run, progress))
 
 
-def _finished_metrics(run: RunDir, progress: dict[str, Any]) -> list[tuple[dict, dict]]:
+def _finished_metrics(run: RunDir, progress: dict[str, Any]) -> Finished:
     """``(unit, metrics)`` of every finished unit in ``progress`` (:func:`run_progress`)."""
     return [(unit, run.load_unit(unit["key"])) for unit in progress["finished"]]
 

@@ -17,6 +17,7 @@ from typing import Any, Sequence
 
 import safempc as sm
 from experiments.config import field_kind, parse_value
+from experiments.registry import experiment
 from experiments.results import RunDir, atomic_write_text, timestamp
 from experiments.runner import execute, start_run
 
@@ -42,8 +43,6 @@ def start_sweep(name: str, config: Any, grid: Sequence[tuple[str, str]], out: st
                 argv: Sequence[str] = ()) -> tuple[RunDir, list[RunDir]]:
     """Create the sweep directory and one child run per grid combination (their setups
     are prepared by :func:`run_sweep`, each seed's once for the children that share it)."""
-    from experiments.runner import experiment
-
     sweep = RunDir.create(out, f"sweep-{name}")
     combos = expand_grid(experiment(name).Config, grid)
     children = [start_run(name, replace(config, **combo), str(sweep.path), argv,

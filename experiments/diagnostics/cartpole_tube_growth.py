@@ -16,7 +16,7 @@ Run from the repository root::
         [--horizon 5] [--state 0,0,0,0]
 
 ``RUN_DIR`` is a cart-pole run or a sweep of them (each child is diagnosed), e.g. the
-recorded grid ``experiments/recorded/sweep-cartpole-*``.
+full grid's ``results/sweep-cartpole-*`` (``experiments/recorded/README.md``).
 """
 
 from __future__ import annotations
@@ -34,8 +34,8 @@ import numpy as np  # noqa: E402
 import safempc as sm  # noqa: E402
 from experiments import cartpole_episodes  # noqa: E402
 from experiments.learning import initial_gp, lipschitz_from  # noqa: E402
+from experiments.registry import load_config  # noqa: E402
 from experiments.results import RunDir, expand_sweeps, load_npz  # noqa: E402
-from experiments.runner import load_config  # noqa: E402
 
 TERMS = ("confidence", "std_lipschitz", "mean_curvature", "prior_curvature")
 

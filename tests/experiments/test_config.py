@@ -14,7 +14,6 @@ import pytest
 from experiments.cli import build_parser, main, resolve_config
 from experiments import cartpole_episodes, dynamic_exploration, static_exploration
 from experiments.config import ConfigError, parse_assignment, resolve, to_toml
-from experiments.runner import load_config, start_run
 from experiments.sweep import expand_grid
 
 
@@ -131,14 +130,3 @@ def _toml_file(text: str) -> Path:
     path.write_text(text.split("\n", 1)[1])   # drop the "grid point" line
     return path
 
-
-def test_a_run_made_before_the_solver_keys_resumes_with_the_limits_it_ran_with(
-        tmp_path: Path) -> None:
-    run = start_run("static", resolve(static_exploration.Config, static_exploration.QUICK),
-                    str(tmp_path))
-    toml = run.file("config.toml")
-    toml.write_text("".join(line for line in toml.read_text().splitlines(keepends=True)
-                            if not line.startswith("solver_")))
-    _, config = load_config(run)
-    assert (config.solver_max_iter, config.solver_max_cpu_time) == (100, 1.0)
-    assert config.beta == static_exploration.Config().beta

@@ -9,8 +9,8 @@ import safempc as sm
 from experiments import cartpole_episodes
 from experiments.diagnostics import cartpole_tube_growth as diagnostic
 from experiments.learning import initial_gp, lipschitz_from
+from experiments.registry import load_config
 from experiments.results import RunDir, load_npz
-from experiments.runner import load_config
 
 
 def test_tube_growth_matches_an_independent_evaluation(quick_run) -> None:

@@ -11,19 +11,27 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 
-from experiments import cartpole_episodes, plots, runner, static_exploration, status
+from experiments import (cartpole_episodes, cartpole_plots, dynamic_exploration,
+                         dynamic_plots, runner, static_exploration, status)
 from experiments.cli import main
 from experiments.config import resolve
+from experiments.registry import load_config
 from experiments.results import RunDir, atomic_save_npz, load_npz
-from experiments.runner import load_config
 from experiments.status import run_progress
 from experiments.sweep import start_sweep
+
+
+def _cost_figure(run: RunDir) -> tuple[plt.Figure, str]:
+    """The cost figure of a cart-pole run, drawn from its own configuration."""
+    _, config = load_config(run)
+    return cartpole_plots.cost(run, config, cartpole_episodes.units(config))
 
 
 def test_plot_redraws_and_overlays(quick_run, cli, tmp_path) -> None:
@@ -53,18 +61,19 @@ def test_plot_draws_the_finished_controllers_of_an_unfinished_cartpole_run(quick
     (unit,) = run_path.glob("units/cautious-*.npz")
     unit.unlink()
     run = RunDir(run_path)
-    config = run.read_json("config.json")
-    finished = plots.finished_controllers(run, config)
+    _, config = load_config(run)
+    units = cartpole_episodes.units(config)
+    finished = cartpole_plots.finished_controllers(run, units)
     assert [c["label"] for c in finished] == ["SafeMPC T=1 H=0"]
     assert main(["plot", str(run_path)]) == 0
     for name in ("cartpole_cost", "cartpole_failures"):
         assert (run_path / f"{name}.png").stat().st_size > 1000
     assert not list(run_path.glob("overlay-*"))   # one run: nothing to overlay
-    assert plots._partial_note(config, len(finished)) == " (1 of 2 controllers finished)"
+    assert cartpole_plots._partial_note(units, len(finished)) == " (1 of 2 controllers finished)"
     assert main(["status", "--markdown", str(run_path)]) == 0   # only complete controllers
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| ")]
     assert [row.split(" | ")[0] for row in rows[1:]] == ["| SafeMPC T = 1, H = 0"]
-    fig, _ = plots._cartpole_cost(run, config)
+    fig, _ = cartpole_plots.cost(run, config, units)
     safempc, cautious = [ax for ax in fig.axes if ax.get_visible()]
     assert [safempc.get_title(), cautious.get_title()] == ["SafeMPC, T = 1", "cautious MPC"]
     assert [line.get_label() for line in safempc.get_lines()] == ["H = 0"]
@@ -83,8 +92,7 @@ def test_the_cost_figure_marks_a_controller_that_never_planned(quick_run, tmp_pa
     metrics = load_npz(unit)
     metrics["n_plan"] = np.zeros_like(metrics["n_plan"])
     atomic_save_npz(unit, metrics)
-    run = RunDir(run_path)
-    fig, _ = plots._cartpole_cost(run, run.read_json("config.json"))
+    fig, _ = _cost_figure(RunDir(run_path))
     labels = [[line.get_label() for line in ax.get_lines()] for ax in fig.axes]
     assert labels == [["H = 0 (backup only)"], ["horizon 5"]]
     assert fig.get_suptitle() == "Cart-pole: cost per episode (mean over seeds)"
@@ -282,9 +290,8 @@ def test_the_cost_figure_labels_the_outer_panels(quick_run) -> None:
     """Five panels in a 2 x 3 grid (no cautious MPC): the x axis is labelled on each panel
     with none below it, the top-right one included, and the y axis on the first column."""
     run = RunDir(quick_run("cartpole"))
-    config = run.read_json("config.json") | {"horizons": [1, 2, 3, 4, 5],
-                                              "cautious_horizons": []}
-    fig, _ = plots._cartpole_cost(run, config)
+    config = replace(load_config(run)[1], horizons=(1, 2, 3, 4, 5), cautious_horizons=())
+    fig, _ = cartpole_plots.cost(run, config, cartpole_episodes.units(config))
     shown = [ax for ax in fig.axes if ax.get_visible()]
     assert [ax.get_title() for ax in shown] == [f"SafeMPC, T = {T}" for T in range(1, 6)]
     assert [ax.get_xlabel() for ax in shown] == ["", "", "episode", "episode", "episode"]
@@ -353,14 +360,13 @@ def test_status_into_a_closed_pipe_ends_quietly(quick_run) -> None:
                                           (2400, "2,400")])
 def test_minor_cost_ticks_are_labelled_at_two_and_five_and_between_digits(value: float,
                                                                          label: str) -> None:
-    assert plots._minor_cost_label(value, 0) == label
+    assert cartpole_plots._minor_cost_label(value, 0) == label
 
 
 def test_a_cost_axis_narrower_than_a_decade_step_still_has_numbers(quick_run) -> None:
     """The quick run's costs (118 to 133) hold no power of ten and no digit times one:
     the y axis still shows at least two numbers, from matplotlib's linear fallback."""
-    run = RunDir(quick_run("cartpole"))
-    fig, _ = plots._cartpole_cost(run, run.read_json("config.json"))
+    fig, _ = _cost_figure(RunDir(quick_run("cartpole")))
     fig.canvas.draw()
     ax = fig.axes[0]
     low, high = ax.get_ylim()
@@ -384,8 +390,7 @@ def test_every_legend_of_the_cost_figure_sits_above_all_curves(quick_run, tmp_pa
     metrics["cost"] = np.broadcast_to(np.geomspace(10.0, 1e5, metrics["cost"].shape[-1]),
                                       metrics["cost"].shape).copy()
     atomic_save_npz(unit, metrics)
-    run = RunDir(run_path)
-    fig, _ = plots._cartpole_cost(run, run.read_json("config.json"))
+    fig, _ = _cost_figure(RunDir(run_path))
     fig.canvas.draw()
     panels = [ax for ax in fig.axes if ax.get_lines()]
     assert len(panels) == 2
@@ -401,8 +406,9 @@ def test_the_dynamic_bars_show_step_50_only_when_the_run_is_longer(quick_run, tm
     """The quick dynamic run (10 steps) has one bar per setting and horizon, labelled once;
     a copy whose gains run to step 60 adds the inner bar at step 50, of that height."""
     run = RunDir(quick_run("dynamic"))
-    config = run.read_json("config.json")
-    fig, _ = plots._dynamic_bars(run, config)
+    _, config = load_config(run)
+    units = dynamic_exploration.units(config)
+    fig, _ = dynamic_plots.information_gain(run, config, units)
     labels = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
     assert labels == ["exploration: after 10", "performance: after 10"]
     plt.close(fig)
@@ -412,7 +418,7 @@ def test_the_dynamic_bars_show_step_50_only_when_the_run_is_longer(quick_run, tm
         metrics = load_npz(unit)
         metrics["information_gain"] = np.linspace(0.0, 60.0, 61)   # gain = step
         atomic_save_npz(unit, metrics)
-    fig, _ = plots._dynamic_bars(RunDir(long_path), config)
+    fig, _ = dynamic_plots.information_gain(RunDir(long_path), config, units)
     ax = fig.axes[0]
     labels = [t.get_text() for t in ax.get_legend().get_texts()]
     assert labels == ["exploration: after 60", "exploration: after 50",

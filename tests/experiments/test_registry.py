@@ -1,0 +1,116 @@
+"""The experiment registry: every experiment satisfies the protocol, and unit keys come
+from the experiment's ``units`` alone."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from experiments import cartpole_episodes, registry, runner
+from experiments.cli import main
+from experiments.registry import EXPERIMENTS, Experiment, experiment, load_config
+from experiments.results import RunDir, load_npz
+from experiments.units import find_unit, group_units
+
+
+@pytest.mark.parametrize("name", sorted(EXPERIMENTS))
+def test_every_registered_experiment_is_an_experiment(name: str) -> None:
+    module = experiment(name)
+    assert isinstance(module, Experiment)
+    for config in (module.Config(), module.Config(**module.QUICK)):
+        units = module.units(config)
+        keys = [unit["key"] for unit in units]
+        assert len(set(keys)) == len(keys), "two units share a file"
+        assert {unit["seed"] for unit in units} == set(config.seeds)
+        assert hasattr(config, module.ITERATIONS_FIELD)
+    assert module.PLOTS and all(callable(draw) for draw in module.PLOTS)
+
+
+def test_an_unknown_name_or_an_incomplete_module_is_a_clear_error(monkeypatch) -> None:
+    with pytest.raises(KeyError, match="unknown experiment 'nonsense'"):
+        experiment("nonsense")
+    monkeypatch.setitem(registry.EXPERIMENTS, "units", "experiments.units")
+    with pytest.raises(TypeError, match=r"experiments.units is no Experiment: it lacks "
+                                        r"\['DESCRIPTION', 'Config'"):
+        experiment("units")
+
+
+def test_units_are_found_by_their_fields() -> None:
+    units = [{"key": f"k{i}", "horizon": T, "seed": s}
+             for i, (T, s) in enumerate([(1, 0), (1, 1), (2, 0), (2, 1)])]
+    assert find_unit(units, horizon=2, seed=1)["key"] == "k3"
+    with pytest.raises(KeyError, match="2 units match"):
+        find_unit(units, horizon=1)
+    with pytest.raises(KeyError, match="0 units match"):
+        find_unit(units, horizon=3)
+    groups = group_units(units, "horizon")
+    assert list(groups) == [(1,), (2,)]
+    assert [[u["key"] for u in g] for g in groups.values()] == [["k0", "k1"], ["k2", "k3"]]
+
+
+@pytest.mark.parametrize("name", sorted(EXPERIMENTS))
+def test_nothing_but_units_writes_a_unit_key(name, quick_run, tmp_path, monkeypatch,
+                                             capsys) -> None:
+    """A copy of the quick run whose unit files carry other names, and an experiment
+    whose ``units`` returns those names: collecting, plotting and ``status`` still find
+    every unit, so none of them writes a key of its own (the plots used to)."""
+    path = tmp_path / "renamed"
+    shutil.copytree(quick_run(name), path)
+    for png in path.glob("*.png"):
+        png.unlink()
+    run = RunDir(path)
+    module, config = load_config(run)
+    original = module.units
+
+    def renamed(config):
+        return [{**unit, "key": f"renamed{i}-{unit['key']}"}
+                for i, unit in enumerate(original(config))]
+
+    names = {unit["key"]: new["key"] for unit, new in zip(original(config), renamed(config))}
+    for old, new in names.items():
+        run.unit_path(old).rename(run.unit_path(new))
+    monkeypatch.setattr(module, "units", renamed)
+    summary = runner.finalize(run)
+    plots = json.loads((quick_run(name) / "meta.json").read_text())["plots"]
+    assert run.meta["plots"] == plots and all((path / png).is_file() for png in plots)
+    reference = load_npz(quick_run(name) / "metrics.npz")
+    metrics = load_npz(path / "metrics.npz")
+    assert len(metrics) == len(reference)
+    for metric, value in reference.items():   # cart-pole's are named <unit key>/<metric>
+        key, slash, rest = metric.rpartition("/")
+        np.testing.assert_array_equal(metrics[f"{names[key]}/{rest}" if slash else metric],
+                                      value, err_msg=metric)
+    assert summary["rows"] == json.loads((quick_run(name) / "summary.json").read_text())["rows"]
+    capsys.readouterr()
+    assert main(["status", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert f"{len(renamed(config))} of {len(renamed(config))} units finished" in out
+
+
+def test_the_readme_table_is_the_recorded_grid_summary() -> None:
+    """The cart-pole table of the top-level README is what the kept summary of the full
+    grid prints (``status --markdown`` of its run directory printed it), row by row, and
+    the kept table holds every unit of the default grid."""
+    root = Path(__file__).parents[2]
+    recorded = root / "experiments" / "recorded" / "cartpole-grid"
+    summary = json.loads((recorded / "summary.json").read_text())
+    config = cartpole_episodes.Config()
+    table = cartpole_episodes.markdown_rows(config, summary["controllers"]).splitlines()
+    readme = (root / "README.md").read_text().splitlines()
+    start = readme.index(table[0])
+    assert readme[start:start + len(table)] == table
+    assert len(table) == 2 + 24
+    fields = ("controller", "horizon", "perf_horizon", "seed")
+    expected = sorted(tuple(unit[f] for f in fields)
+                      for unit in cartpole_episodes.units(config))
+    assert len(expected) == 144
+    for rows in (summary["rows"], json.loads((recorded / "table.json").read_text())):
+        assert sorted(tuple(row[f] for f in fields) for row in rows) == expected
+    with open(recorded / "table.csv") as handle:
+        assert list(csv.DictReader(handle))[5]["final_cost"] == str(
+            summary["rows"][5]["final_cost"])
