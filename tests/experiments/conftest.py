@@ -17,6 +17,11 @@ from experiments.results import load_npz
 
 #: Metrics that measure wall time and so differ between identical runs.
 TIMING = ("solve_time", "solve_times")
+#: A cheaper learning setup than ``--quick``'s (whose hyperparameter fit and Lipschitz
+#: estimate took most of a small run's time), for tests whose checks do not depend on the
+#: GP's quality.
+SMALL_SETUP = ("--set", "n_hyper=20", "--set", "hyper_iterations=5",
+               "--set", "lipschitz_samples=20")
 
 
 def run_cli(args: list[str], out: Path, expect: int = 0) -> Path:
@@ -52,6 +57,12 @@ def cli() -> Callable[..., Path]:
 def same_metrics() -> Callable[[Path, Path], None]:
     """:func:`assert_same_metrics`."""
     return assert_same_metrics
+
+
+@pytest.fixture(scope="session")
+def small_setup() -> list[str]:
+    """:data:`SMALL_SETUP`, as command-line arguments."""
+    return list(SMALL_SETUP)
 
 
 @pytest.fixture(scope="session")

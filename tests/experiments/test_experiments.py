@@ -131,13 +131,14 @@ def test_solver_limits_reach_every_controller(name, limit, quick_run, cli, tmp_p
 
 @pytest.mark.parametrize("command", [["dynamic"], ["sweep", "dynamic", "--workers", "1"]])
 def test_a_run_stopped_while_its_seeds_are_prepared_resumes(command, cli, same_metrics,
-                                                            tmp_path, monkeypatch,
-                                                            capsys) -> None:
+                                                            tmp_path, monkeypatch, capsys,
+                                                            small_setup) -> None:
     """Ctrl-C during the (slow) preparation of the second seed leaves a run, or a sweep,
     that ``--resume`` completes to the numbers of an uninterrupted run. Preparation used
     to come before the run was recorded: a sweep stopped then had no metadata to resume
     from, and Ctrl-C printed no resume hint."""
-    args = [*command, "--quick", "--seeds", "0,1"]
+    args = [*command, "--quick", "--seeds", "0,1", "--horizons", "1", "--iterations", "3",
+            *small_setup]
     reference = cli(args, tmp_path / "reference")
     prepare, calls = dynamic_exploration.prepare_seed, []
 

@@ -99,10 +99,10 @@ def test_the_cost_figure_marks_a_controller_that_never_planned(quick_run, tmp_pa
     plt.close(fig)
 
 
-def test_sweep_runs_the_grid_in_two_workers(tmp_path: Path) -> None:
+def test_sweep_runs_the_grid_in_two_workers(tmp_path: Path, small_setup) -> None:
     code = main(["sweep", "static", "--quick", "--horizons", "1,2", "--seeds", "0,1",
-                 "--iterations", "2", "--grid", "restarts=1,2", "--workers", "2",
-                 "--out", str(tmp_path), "--quiet"])
+                 "--iterations", "2", *small_setup, "--grid", "restarts=1,2",
+                 "--workers", "2", "--out", str(tmp_path), "--quiet"])
     assert code == 0
     (sweep,) = tmp_path.iterdir()
     rows = json.loads((sweep / "table.json").read_text())
@@ -117,12 +117,13 @@ def test_sweep_runs_the_grid_in_two_workers(tmp_path: Path) -> None:
         assert (sweep / child / "static_information_gain.png").is_file()
 
 
-def _signal_at_first_checkpoint(arguments: list[str], checkpoints: str, out: Path,
+def _signal_at_first_checkpoint(arguments: list[str], run_files: str, out: Path,
                                 signum: int, reason: str) -> tuple[int, str]:
     """Start ``python -m experiments ARGUMENTS --out OUT --quiet`` in its own session,
-    send ``signum`` to it (not to its workers) once a checkpoint matching ``checkpoints``
-    exists under ``out``, and return its exit code and standard error. Fails if it ended
-    before the signal or does not end within 30 s of it."""
+    send ``signum`` to it (not to its workers) as soon as a unit has written its first
+    checkpoint (a file ``RUN_FILES/checkpoints/*.npz`` or ``RUN_FILES/units/*.npz`` under
+    ``out``, polled every 20 ms), and return its exit code and standard error. Fails if
+    it ended before the signal or does not end within 30 s of it."""
     root = Path(__file__).resolve().parents[2]
     command = [sys.executable, "-m", "experiments", *arguments, "--out", str(out), "--quiet"]
     # A child inherits an ignored SIGINT, and Python then raises no KeyboardInterrupt:
@@ -135,11 +136,16 @@ def _signal_at_first_checkpoint(arguments: list[str], checkpoints: str, out: Pat
                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     finally:
         signal.signal(signal.SIGINT, previous)
-    deadline = time.monotonic() + 120
-    while not list(out.glob(checkpoints)) and time.monotonic() < deadline:
+    deadline = time.monotonic() + 300
+
+    def started() -> bool:
+        return any(next(out.glob(f"{run_files}/{kind}/*.npz"), None) is not None
+                   for kind in ("checkpoints", "units"))
+
+    while not started() and time.monotonic() < deadline:
         if process.poll() is not None:
             break
-        time.sleep(0.2)
+        time.sleep(0.02)
     assert process.poll() is None, "the run ended before it could be interrupted"
     os.kill(process.pid, signum)
     sent = time.monotonic()
@@ -156,7 +162,7 @@ def _signal_at_first_checkpoint(arguments: list[str], checkpoints: str, out: Pat
 @pytest.mark.parametrize("signum, code, reason", [(signal.SIGINT, 130, "Ctrl-C"),
                                                   (signal.SIGTERM, 143, "SIGTERM")])
 def test_a_signal_stops_a_parallel_sweep_at_once_and_it_resumes(
-        tmp_path: Path, signum: int, code: int, reason: str) -> None:
+        tmp_path: Path, signum: int, code: int, reason: str, small_setup) -> None:
     """Ctrl-C (SIGINT) or SIGTERM ends a 2-worker sweep promptly with exit code 128 +
     the signal, its workers stopped rather than left to finish the queue, and the sweep
     then resumes to completion.
@@ -164,36 +170,39 @@ def test_a_signal_stops_a_parallel_sweep_at_once_and_it_resumes(
     A worker that was inside Ipopt survived a SIGINT (CasADi turned it into a failed
     solve; workers now ignore SIGINT), which is how a real sweep hung: the parent, in a
     concurrent.futures executor, waited for every queued unit. The test reproduces that
-    deterministically by sending the signal to the parent only. SIGTERM is what ``kill``,
-    batch schedulers and CI send; it used to kill the parent outright (exit -15), with no
-    resume hint."""
+    deterministically by sending the signal to the parent only, once the first unit has
+    checkpointed its first episode. SIGTERM is what ``kill``, batch schedulers and CI
+    send; it used to kill the parent outright (exit -15), with no resume hint."""
     returncode, err = _signal_at_first_checkpoint(
-        ["sweep", "cartpole", "--quick", "--seeds", "0,1", "--iterations", "6",
-         "--workers", "2"], "*/*/checkpoints/*.npz", tmp_path, signum, reason)
+        ["sweep", "cartpole", "--quick", "--iterations", "4", *small_setup,
+         "--workers", "2"], "*/*", tmp_path, signum, reason)
     assert returncode == code, err
     assert f"interrupted ({reason})" in err
     (sweep,) = tmp_path.iterdir()
-    # The workers were stopped, not left to finish the queue (that would complete all 4).
-    assert len(list(sweep.glob("*/units/*.npz"))) < 4
+    # The workers were stopped, not left to finish the queue: that would complete both
+    # units (SafeMPC and cautious MPC, one seed), each at least 3 episodes from its end.
+    assert len(list(sweep.glob("*/units/*.npz"))) < 2
     assert f"--resume {sweep}" in err
     assert json.loads((sweep / "meta.json").read_text())["status"] == "stopped"
     assert {json.loads(child.read_text())["status"]
             for child in sweep.glob("*/meta.json")} == {"stopped"}
-    assert main(["sweep", "cartpole", "--resume", str(sweep), "--quiet"]) == 0
+    # Resumed in this process (no workers to start again): the remaining episodes.
+    assert main(["sweep", "cartpole", "--resume", str(sweep), "--workers", "1",
+                 "--quiet"]) == 0
     assert json.loads((sweep / "meta.json").read_text())["status"] == "complete"
     rows = json.loads((sweep / "table.json").read_text())
-    assert {(r["controller"], r["seed"]) for r in rows} == {
-        (c, s) for c in ("safempc", "cautious") for s in (0, 1)}
+    assert {(r["controller"], r["seed"]) for r in rows} == {("safempc", 0), ("cautious", 0)}
 
 
-def test_ctrl_c_stops_a_single_process_run_even_inside_ipopt(tmp_path: Path) -> None:
+def test_ctrl_c_stops_a_single_process_run_even_inside_ipopt(tmp_path: Path,
+                                                            small_setup) -> None:
     """In a run without workers Ctrl-C often lands inside Ipopt, where CasADi turned it
     into a failed solve that the controller answered with its fallback: the run went on to
     its end with exit code 0 (before cc3bd06, measured: 3 of 4 tries by hand, 2 of 10 runs
     of this test). Now it stops at once. The deterministic check of the mechanism is
     tests/solvers/test_interrupts.py."""
     returncode, err = _signal_at_first_checkpoint(
-        ["cartpole", "--quick", "--iterations", "30"], "*/checkpoints/*.npz", tmp_path,
+        ["cartpole", "--quick", "--iterations", "30", *small_setup], "*", tmp_path,
         signal.SIGINT, "Ctrl-C")
     assert returncode == 130, err
     assert "interrupted (Ctrl-C)" in err
