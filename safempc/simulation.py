@@ -109,6 +109,12 @@ class SimulationRecord:
         return cls(metadata=metadata, **arrays)
 
 
+def _outside(points: NDArray[np.float64], constraints: Any) -> NDArray[np.bool_]:
+    """Rows of ``points`` outside ``(H, h)`` or a Polytope, beyond the tolerance."""
+    H, h = (constraints.H, constraints.h) if hasattr(constraints, "H") else constraints
+    return np.any(points @ np.asarray(H).T > np.asarray(h) + _VIOLATION_TOL, axis=1)
+
+
 def simulate(plant: _Plant, controller: Any, x0: ArrayLike, n_steps: int, *,
              learn: bool = True, rng: np.random.Generator | None = None,
              callback: Callable[[int, NDArray[np.float64], NDArray[np.float64]], None]
@@ -135,6 +141,9 @@ def simulate(plant: _Plant, controller: Any, x0: ArrayLike, n_steps: int, *,
     Returns
     -------
     SimulationRecord
+        A violation is a step outside the plant's constraints or outside the controller's
+        own (``controller.config.state_constraints`` and ``input_constraints``, when it
+        has them): a controller configured tighter than the plant must keep its own.
     """
     if int(n_steps) < 1:
         raise ParameterError(f"n_steps must be >= 1, got {n_steps}")
@@ -171,12 +180,15 @@ def simulate(plant: _Plant, controller: Any, x0: ArrayLike, n_steps: int, *,
         x = x_next
     input_violations = np.any((inputs < plant.input_lower - _VIOLATION_TOL)
                               | (inputs > plant.input_upper + _VIOLATION_TOL), axis=1)
-    if plant.state_constraints is None:
-        state_violations = np.zeros(n + 1, bool)
-    else:
-        H, h = plant.state_constraints
-        state_violations = np.any(states @ np.asarray(H).T > np.asarray(h) + _VIOLATION_TOL,
-                                  axis=1)
+    state_violations = np.zeros(n + 1, bool)
+    config = getattr(controller, "config", None)
+    state_sets = [plant.state_constraints, getattr(config, "state_constraints", None)]
+    for constraints in state_sets:
+        if constraints is not None:
+            state_violations |= _outside(states, constraints)
+    input_set = getattr(config, "input_constraints", None)
+    if input_set is not None:
+        input_violations |= _outside(inputs, input_set)
     return SimulationRecord(states=states, inputs=inputs, feasible=feasible, sources=sources,
                             plan_steps=plan_steps, solve_times=solve_times,
                             iterations=iterations, statuses=statuses, min_margins=margins,

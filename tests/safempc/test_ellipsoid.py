@@ -215,3 +215,12 @@ def test_headroom_frees_the_top_fraction_of_the_axis(scale: str, data: tuple[flo
         with pytest.raises(ValueError, match=r"fraction must lie in \[0, 1\)"):
             add_headroom(ax, bad)
     plt.close(fig)
+
+
+def test_box_to_ellipsoid_shape_keeps_numpy_input_numpy() -> None:
+    shape = box_to_ellipsoid_shape([0.5, 2.0])
+    assert isinstance(shape, np.ndarray)
+    np.testing.assert_array_equal(shape, 2 * np.diag([0.25, 4.0]))
+    symbolic = box_to_ellipsoid_shape(ca.DM([0.5, 2.0]))
+    assert isinstance(symbolic, ca.DM)
+    np.testing.assert_array_equal(np.asarray(symbolic), shape)

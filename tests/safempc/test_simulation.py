@@ -71,3 +71,30 @@ def test_bad_arguments() -> None:
         sm.simulate(plant, _Constant(0.0), [0.0, 0.0], 0)
     with pytest.raises(sm.DimensionError, match="x0"):
         sm.simulate(plant, _Constant(0.0), [0.0], 3)
+
+
+def test_violations_count_the_controllers_own_constraints_too() -> None:
+    """A controller configured tighter than the plant is judged by its own constraints."""
+    from types import SimpleNamespace
+
+    import safempc as sm
+
+    plant = sm.InvertedPendulum()                  # no state constraints of its own
+
+    class Pusher:
+        config = SimpleNamespace(
+            state_constraints=sm.Polytope.from_box([-0.05, -10.0], [0.05, 10.0]),
+            input_constraints=sm.Polytope.from_box([-0.5], [0.5]))
+
+        def step(self, x):
+            return np.array([0.8])                # inside the plant's |u| <= 1 only
+
+        def update_model(self, x, u, x_next):
+            pass
+
+    record = sm.simulate(plant, Pusher(), np.zeros(2), 10)
+    assert np.all(record.input_violations)        # |u| = 0.8 > 0.5
+    assert not record.state_violations[0] and np.any(record.state_violations)
+    free = sm.simulate(plant, SimpleNamespace(step=lambda x: np.array([0.8]),
+                                              update_model=lambda *a: None), np.zeros(2), 10)
+    assert free.n_violations == 0                 # the plant's own constraints hold
