@@ -31,7 +31,7 @@ from safempc.config import (CautiousMPCConfig, MPCConfig, PerformanceTrajectory,
                             TrackingCost)
 from safempc.controller import SafeMPC, TubeMPC, default_gain
 from safempc.eigen_bounds import EIGENVALUE_BOUNDS, lambda_max_upper_bound
-from safempc.ellipsoid import Ellipsoid, box_to_ellipsoid_shape
+from safempc.ellipsoid import Ellipsoid
 from safempc.exceptions import (
     DimensionError,
     NonFiniteError,
@@ -78,7 +78,7 @@ __all__ = [
     "largest_verified_scale",
     # geometry
     "Polytope", "Ellipsoid", "EllipsoidalPredictor", "TubeConstraints",
-    "box_to_ellipsoid_shape", "lambda_max_upper_bound", "EIGENVALUE_BOUNDS", "plot_tube",
+    "lambda_max_upper_bound", "EIGENVALUE_BOUNDS", "plot_tube",
     "plot_polytope",
     # errors
     "SafeMPCError", "DimensionError", "NonFiniteError", "ParameterError",

@@ -112,16 +112,12 @@ def box_to_ellipsoid_shape(half_widths: ArrayLike | Expr) -> Expr:
 
     Parameters
     ----------
-    half_widths : shape (n,) or (n, 1), non-negative
+    half_widths : shape (n, 1), non-negative
 
     Returns
     -------
     shape (n, n)
-        A NumPy array for NumPy (array_like) input, a CasADi matrix for CasADi input.
     """
-    if not isinstance(half_widths, (ca.SX, ca.MX, ca.DM)):
-        b_ = np.ravel(np.asarray(half_widths, dtype=np.float64))
-        return b_.size * np.diag(b_ * b_)
     b = _cas(half_widths)
     if b.shape[1] != 1:
         b = ca.vec(b)

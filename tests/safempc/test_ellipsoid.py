@@ -217,10 +217,13 @@ def test_headroom_frees_the_top_fraction_of_the_axis(scale: str, data: tuple[flo
     plt.close(fig)
 
 
-def test_box_to_ellipsoid_shape_keeps_numpy_input_numpy() -> None:
-    shape = box_to_ellipsoid_shape([0.5, 2.0])
+
+def test_the_public_namespace_holds_numeric_geometry_only() -> None:
+    """``sm`` offers the numeric Ellipsoid (NumPy in, NumPy out); the graph builders, which
+    return CasADi matrices by design, stay in ``safempc.ellipsoid``."""
+    import safempc as sm
+
+    assert not hasattr(sm, "box_to_ellipsoid_shape")
+    shape = sm.Ellipsoid.from_box([0.0, 0.0], [0.5, 2.0]).shape
     assert isinstance(shape, np.ndarray)
     np.testing.assert_array_equal(shape, 2 * np.diag([0.25, 4.0]))
-    symbolic = box_to_ellipsoid_shape(ca.DM([0.5, 2.0]))
-    assert isinstance(symbolic, ca.DM)
-    np.testing.assert_array_equal(np.asarray(symbolic), shape)
