@@ -21,7 +21,7 @@ from safempc.polytope import Polytope
 from safempc.solvers import IpoptOptions
 
 __all__ = ["PerformanceTrajectory", "TrackingCost", "MPCConfig", "SafeMPCConfig",
-           "CautiousMPCConfig", "Objective", "OBJECTIVES"]
+           "CautiousMPCConfig", "Objective", "OBJECTIVES", "TUBES"]
 
 #: An objective: a name (one of :data:`OBJECTIVES`) or a
 #: callable receiving :class:`safempc.objectives.TrajectorySymbols` and returning a CasADi
@@ -30,6 +30,10 @@ Objective = Union[str, Callable[..., object]]
 
 #: The objectives known by name.
 OBJECTIVES = ("exploration", "initial_std", "exploration_performance", "tracking")
+
+#: The tubes SafeMPC can plan with: "ellipsoid" (:class:`safempc.EllipsoidalPredictor`,
+#: the method's source) and "zonotope" (:class:`safempc.ZonotopePredictor`).
+TUBES = ("ellipsoid", "zonotope")
 
 
 @dataclass(frozen=True)
@@ -259,15 +263,27 @@ class SafeMPCConfig(MPCConfig):
         last tube ellipsoid R_T is kept in X_safe only, so X_safe is what keeps it in X.
     lipschitz : LipschitzConstants
         Lipschitz constants of the residual model's std and mean gradient (per output).
+    tube : {"ellipsoid", "zonotope"}, default "ellipsoid"
+        The confidence tube (one of :data:`TUBES`). "ellipsoid": the ellipsoidal outer
+        bounds of the method's source (:class:`safempc.EllipsoidalPredictor`, margins
+        (4.40)-(4.41)). "zonotope": centre plus generators
+        (:class:`safempc.ZonotopePredictor`): the linear map and the sum with the
+        remainder box are exact, and the margins are the support function
+        ``h - H c - sum_i |H g_i|`` (smoothed on the safe side in the NLP, exact in the
+        re-check of a plan; :mod:`safempc.zonotope_tightening`).
     eigenvalue_bound : str, optional
-        Upper bound of the largest eigenvalue in the reach radius (see
-        :mod:`safempc.eigen_bounds`); default: that module's default.
+        Upper bound of the largest eigenvalue in the ellipsoid's reach radius (see
+        :mod:`safempc.eigen_bounds`); default: that module's default. Irrelevant for
+        ``tube="zonotope"``, whose reach radius is the interval-hull bound of its
+        generators and needs no eigenvalue (the name is still validated).
     noise_shape : array_like, shape (n_x, n_x), optional
-        Ellipsoid bounding additive process noise at the confidence the user wants.
+        Ellipsoid bounding additive process noise at the confidence the user wants (a
+        zonotope tube adds its bounding box ``+- sqrt(W_ii)``).
     """
 
     safe_set: Polytope
     lipschitz: LipschitzConstants
+    tube: str = "ellipsoid"
     eigenvalue_bound: str | None = None
     noise_shape: NDArray[np.float64] | None = None
 
@@ -277,6 +293,8 @@ class SafeMPCConfig(MPCConfig):
             raise ParameterError("safe_set must be a Polytope")
         if not isinstance(self.lipschitz, LipschitzConstants):
             raise ParameterError("lipschitz must be a LipschitzConstants")
+        if not isinstance(self.tube, str) or self.tube not in TUBES:
+            raise ParameterError(f"tube must be one of {TUBES}, got {self.tube!r}")
         n_x = self.n_x
         if self.lipschitz.n_outputs != n_x:
             raise DimensionError(f"lipschitz has {self.lipschitz.n_outputs} outputs, the "

@@ -1,9 +1,14 @@
 """The tube MPC controller: solve (5.11)/(5.12) every step, fall back as Algorithm 3 says.
 
 :class:`TubeMPC` is the one controller; it takes its tube predictor. :class:`SafeMPC`
-gives it the ellipsoidal outer-bound predictor and the safe set of a
-:class:`SafeMPCConfig`; :class:`safempc.CautiousMPC` gives it the cautious baseline's
-linearised covariance and no terminal set.
+gives it the outer-bound predictor of a :class:`SafeMPCConfig`'s ``tube`` (ellipsoids or
+zonotopes) and its safe set; :class:`safempc.CautiousMPC` gives it the cautious
+baseline's linearised covariance and no terminal set.
+
+Whatever the tube, a solver's answer becomes a plan only after the tube is rolled out
+again numerically and every exact margin (NumPy, no smoothing: (4.40)-(4.41) for
+ellipsoids, ``h - H c - sum_i |H g_i|`` for zonotopes) is >= 0; otherwise the step falls
+back.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ from safempc.exceptions import PlanningError
 from safempc.nlp import SafeMPCProblem, TubePredictor
 from safempc.plan import InputSource, Plan, StepInfo
 from safempc.predictor import EllipsoidalPredictor
+from safempc.zonotope_predictor import ZonotopePredictor
 from safempc.safe_set import check_safe_set_inside
 from safempc.solvers import IpoptSolver, NLPProblem, NLPSolver, SolveResult
 
@@ -107,7 +113,6 @@ class TubeMPC:
         factory = solver or (lambda nlp: IpoptSolver(nlp, config.solver))
         self.solver = factory(self.problem.nlp)
         self.n_builds = 1
-        self._rollout = predictor.rollout_function(config.horizon)
         low, high = config.input_constraints.bounding_box()
         self._input_low, self._input_high = low, high
         self._target = (config.tracking.target.copy() if config.tracking is not None
@@ -277,17 +282,15 @@ class TubeMPC:
             inside = self.config.initial_state_set.margins(state).min()
             if inside < 0:
                 return None, f"initial state outside its set by {-inside:.3g}"
-        K_stack = np.hstack(list(self.gains))
-        centres, shapes = self._rollout(state, k.T, K_stack, theta)
-        centres = np.asarray(centres).T                              # (T, n_x)
-        n_x = self.config.n_x
-        shapes = np.asarray(shapes).reshape(n_x, self.config.horizon, n_x).transpose(1, 0, 2)
-        margins = self.problem.tube.margins(list(centres), list(shapes), k.T, list(self.gains))
+        centres, sets = self.problem.rollout(state, k, self.gains, theta)
+        margins = self.problem.margins(centres, sets, k, self.gains)
         min_margin = float(margins["min"])
         if not np.isfinite(min_margin) or min_margin < 0.0:
             return None, f"constraint margin {min_margin:.3g} after {result.status}"
-        return Plan(x0=state.copy(), centres=centres, shapes=shapes, k=k, gains=self.gains,
-                    min_margin=min_margin, perf_inputs=solution.perf_inputs), result.status
+        zonotope = self.problem.kind == "zonotope"
+        return Plan(x0=state.copy(), centres=centres, shapes=None if zonotope else sets, k=k,
+                    gains=self.gains, min_margin=min_margin, perf_inputs=solution.perf_inputs,
+                    generators=tuple(sets) if zonotope else None), result.status
 
     def _fallback(self, state: NDArray[np.float64], result: SolveResult, reason: str
                   ) -> NDArray[np.float64]:
@@ -313,10 +316,13 @@ class TubeMPC:
 
 
 class SafeMPC(TubeMPC):
-    """SafeMPC: the ellipsoidal outer-bound tube that ends in the safe set (Theorem 7).
+    """SafeMPC: an outer-bound tube that ends in the safe set (Theorem 7).
 
-    A :class:`TubeMPC` whose predictor is :class:`safempc.EllipsoidalPredictor` with the
-    configuration's Lipschitz constants, ``beta``, eigenvalue bound and noise shape.
+    A :class:`TubeMPC` whose predictor is the configuration's ``tube``:
+    :class:`safempc.EllipsoidalPredictor` ("ellipsoid", with the configuration's Lipschitz
+    constants, ``beta``, eigenvalue bound and noise shape) or
+    :class:`safempc.ZonotopePredictor` ("zonotope", with the Lipschitz constants, ``beta``
+    and noise shape; the eigenvalue bound is only validated).
 
     Parameters
     ----------
@@ -340,8 +346,10 @@ class SafeMPC(TubeMPC):
         check_models(config, prior, model)
         options = {} if config.eigenvalue_bound is None else {
             "eigenvalue_bound": config.eigenvalue_bound}
-        predictor = EllipsoidalPredictor(prior, model, config.lipschitz, config.beta,
-                                         noise_shape=config.noise_shape, **options)
+        predictor_type = ZonotopePredictor if config.tube == "zonotope" \
+            else EllipsoidalPredictor
+        predictor = predictor_type(prior, model, config.lipschitz, config.beta,
+                                   noise_shape=config.noise_shape, **options)
         super().__init__(config, prior, model, backup, predictor, solver)
 
 

@@ -8,33 +8,69 @@ Its layout is owned by three :class:`safempc.layout.BlockLayout` objects:
   ``u_perf_r .. u_perf_{H-1}`` (the first r are the shared ``k_t``); ``"x0"``, the initial
   state when it is optimised (empty otherwise);
 - constraint rows ``g`` (:attr:`SafeMPCProblem.rows`): the tube's ``"state"``,
-  ``"input"`` and ``"terminal"`` blocks (:meth:`TubeConstraints.add_rows`), then
+  ``"input"`` and ``"terminal"`` blocks (:meth:`TubeConstraints.add_rows`, or
+  :meth:`ZonotopeTubeConstraints.add_rows` for a zonotope tube: the same blocks), then
   ``"perf_input"`` and ``"initial_state"``;
 - parameters ``p`` (:attr:`SafeMPCProblem.parameter_layout`): ``"x0"`` (empty when it is
-  optimised), the residual model's parameter vector ``"theta"``, the feedback gains ``"K"``
-  and the tracking ``"target"``. New data, a new state or new gains change these numbers
-  only; the graph is never rebuilt.
+  optimised), the residual model's parameter vector ``"theta"``, the feedback gains
+  ``"K"``, the tracking ``"target"`` and the predictor's remainder ``"constants"``. New
+  data, a new state or new gains change these numbers only; the graph is never rebuilt.
+
+The tube's kind follows the predictor (:func:`tube_kind`): an ellipsoid tube
+(:class:`safempc.EllipsoidalPredictor`, :class:`safempc.CautiousPredictor`) has shape
+matrices and the margins of :mod:`safempc.tightening`; a zonotope tube
+(:class:`safempc.ZonotopePredictor`) has generator matrices and the smooth, sound
+support-function margins of :mod:`safempc.zonotope_tightening` (each at most the exact
+margin ``h - H c - sum_i |H g_i|``, by at most ``m eps``; the re-check of a plan uses the
+exact one).
+
+The ``"constants"`` block holds, in :attr:`SafeMPCProblem.constant_names` order, the
+constants of a predictor that offers them (``remainder_constants()`` and a
+``constants=`` argument of ``rollout_with_std``, as :class:`safempc.ZonotopePredictor`
+has), each ``(n_x, 1)``; the numbers are read from ``predictor.remainder_constants()`` at
+every solve, so data-dependent constants change numbers only. A predictor without them
+(the ellipsoid today) has an empty block: its graph is unchanged.
 """
 
 from __future__ import annotations
 
+import inspect
 from dataclasses import dataclass
-from typing import Any, Protocol, Sequence
+from typing import Any, Protocol, Sequence, Union
 
 import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
 from safempc.models.dynamics import PriorModel
+from safempc.models.exceptions import ParameterError
 from safempc.models.residual import ResidualModel
 from safempc.config import MPCConfig
 from safempc.layout import BlockLayout
 from safempc.objectives import TrajectorySymbols, build_objective
 from safempc.predictor import call_inline
 from safempc.tightening import TubeConstraints
+from safempc.zonotope_predictor import ZonotopePredictor
+from safempc.zonotope_tightening import ZonotopeTubeConstraints, split_generators
 from safempc.solvers import NLPProblem
 
-__all__ = ["SafeMPCProblem", "Solution", "TubePredictor"]
+__all__ = ["SafeMPCProblem", "Solution", "TubePredictor", "tube_kind"]
+
+#: Numeric tube sets: shapes (T, n_x, n_x) of an ellipsoid tube, or the list of T
+#: generator matrices (n_x, m_t) of a zonotope tube.
+TubeSets = Union[NDArray[np.float64], list]
+
+
+def tube_kind(predictor: Any) -> str:
+    """``"zonotope"`` for a :class:`safempc.ZonotopePredictor`, else ``"ellipsoid"``."""
+    return "zonotope" if isinstance(predictor, ZonotopePredictor) else "ellipsoid"
+
+
+def _uses_constants(predictor: Any) -> bool:
+    """Whether the predictor takes its remainder constants as arguments."""
+    method = getattr(predictor, "rollout_with_std", None)
+    return (callable(getattr(predictor, "remainder_constants", None)) and method is not None
+            and "constants" in inspect.signature(method).parameters)
 
 
 class TubePredictor(Protocol):
@@ -52,7 +88,8 @@ class TubePredictor(Protocol):
 
     def rollout_with_std(self, x0: Any, k: Any, K: Sequence[Any], theta: Any
                          ) -> tuple[list[Any], list[Any], list[Any]]:
-        """Centres, shapes and the model's std at the linearisation points, T each."""
+        """Centres, sets (shapes, or generators of a zonotope tube) and the model's std
+        at the linearisation points, T each."""
 
     def rollout_function(self, horizon: int) -> ca.Function:
         """``(x0, k (n_u, T), K (n_u, n_x T), theta) -> (centres (n_x, T), shapes
@@ -90,19 +127,38 @@ class SafeMPCProblem:
     model : ResidualModel
     predictor : TubePredictor
 
+    Raises
+    ------
+    ParameterError
+        The configuration asks for another tube (``config.tube``) than the predictor's.
+
     Attributes
     ----------
     variables, rows, parameter_layout : BlockLayout
         The layouts of ``w`` (with ``lbx``/``ubx``), ``g`` (with ``lbg``/``ubg``) and ``p``.
-    tube : TubeConstraints
+    kind : str
+        ``"ellipsoid"`` or ``"zonotope"`` (:func:`tube_kind`).
+    tube : TubeConstraints or ZonotopeTubeConstraints
+    constant_names : tuple of str
+        The predictor's remainder constants in the ``"constants"`` parameter block (each
+        ``n_x`` entries); empty for a predictor without them.
     nlp : NLPProblem
     symbols : TrajectorySymbols
+        For a zonotope tube, ``symbols.shapes`` holds the generator matrices
+        ``G_1 .. G_T`` (n_x, m_t).
     """
 
     def __init__(self, config: MPCConfig, prior: PriorModel, model: ResidualModel,
                  predictor: TubePredictor) -> None:
         self.config = config
         self.predictor = predictor
+        self.kind = tube_kind(predictor)
+        wanted = getattr(config, "tube", self.kind)
+        if wanted != self.kind:
+            raise ParameterError(f"the configuration asks for tube={wanted!r}, the predictor "
+                                 f"{type(predictor).__name__} gives a {self.kind} tube")
+        self.constant_names: tuple[str, ...] = (
+            tuple(predictor.remainder_constants()) if _uses_constants(predictor) else ())
         n_x, n_u, T = config.n_x, config.n_u, config.horizon
         self.n_x, self.n_u, self.horizon = n_x, n_u, T
         self.n_theta = model.n_parameters
@@ -127,6 +183,7 @@ class SafeMPCProblem:
         p_layout.add("theta", self.n_theta)
         p_layout.add("K", n_u * n_x, steps=T)
         p_layout.add("target", n_x)
+        p_layout.add("constants", n_x * len(self.constant_names))
         self.parameter_layout = p_layout
 
         # ---- symbols
@@ -136,11 +193,21 @@ class SafeMPCProblem:
         theta = ca.MX.sym("theta", self.n_theta)
         K_stack = ca.MX.sym("K", n_u, n_x * T)
         target = ca.MX.sym("target", n_x)
+        constants = ca.MX.sym("constants", n_x * len(self.constant_names))
         gains = [K_stack[:, t * n_x:(t + 1) * n_x] for t in range(T)]
 
-        # ---- safety trajectory
-        centres, shapes, std = predictor.rollout_with_std(x0, k, gains, theta)
+        # ---- safety trajectory (shapes: generator matrices for a zonotope tube)
+        options = {} if not self.constant_names else {
+            "constants": self._constant_columns(constants)}
+        centres, shapes, std = predictor.rollout_with_std(x0, k, gains, theta, **options)
         residual = model.casadi_function()
+        self._tube_function: ca.Function | None = None
+        if self.kind == "zonotope":
+            tube_inputs = [x0, k, K_stack, theta, constants]
+            self._tube_function = ca.Function(
+                "zonotope_tube", tube_inputs, [ca.hcat(centres), ca.hcat(shapes)],
+                ["x0", "k", "K", "theta", "constants"], ["centres", "generators"])
+            self.generator_counts = [int(G.shape[1]) for G in shapes]
 
         # ---- performance trajectory; its inputs beyond the shared ones must be
         # admissible inputs
@@ -164,7 +231,8 @@ class SafeMPCProblem:
         # ---- constraint rows. Every tube constraint backs off by the margin tolerance,
         # so that a solution within Ipopt's tolerances still has non-negative exact
         # margins (re-checked); a free initial state must lie in its set.
-        self.tube = TubeConstraints(config.state_constraints, U, config.terminal_set, n_x)
+        tube_type = ZonotopeTubeConstraints if self.kind == "zonotope" else TubeConstraints
+        self.tube = tube_type(config.state_constraints, U, config.terminal_set, n_x)
         rows = self.tube.add_rows(BlockLayout(), T, lower=config.margin_tolerance)
         rows.add("perf_input", U.n_rows, steps=self.n_free_perf, lower=0.0)
         rows.add("initial_state", X0.n_rows if X0 is not None else 0,
@@ -189,8 +257,26 @@ class SafeMPCProblem:
         free_x0 = [x0] if self.free_initial_state else []
         w = w_layout.vertcat({"k": ca.vec(k), "u_perf": ca.vec(v), "x0": free_x0})
         p = p_layout.vertcat({"x0": [] if self.free_initial_state else [x0],
-                              "theta": theta, "K": ca.vec(K_stack), "target": target})
+                              "theta": theta, "K": ca.vec(K_stack), "target": target,
+                              "constants": [constants] if self.constant_names else []})
         self.nlp = NLPProblem(x=w, p=p, f=f, g=g)
+        if self.kind == "ellipsoid":
+            self._rollout = predictor.rollout_function(T)
+
+    def _constant_columns(self, stacked: ca.MX) -> dict[str, ca.MX]:
+        """The ``"constants"`` symbol split into its named (n_x, 1) columns."""
+        n_x = self.n_x
+        return {name: stacked[i * n_x:(i + 1) * n_x]
+                for i, name in enumerate(self.constant_names)}
+
+    def constant_values(self) -> NDArray[np.float64]:
+        """The predictor's remainder constants now, stacked in :attr:`constant_names`
+        order, shape (n_x * len(constant_names),)."""
+        if not self.constant_names:
+            return np.zeros(0)
+        values = self.predictor.remainder_constants()
+        return np.concatenate([np.asarray(values[name], dtype=float).ravel()
+                               for name in self.constant_names])
 
     @property
     def lbx(self) -> NDArray[np.float64]:
@@ -214,15 +300,53 @@ class SafeMPCProblem:
 
     # ---- numbers in and out ----------------------------------------------------------
     def parameters(self, x0: NDArray[np.float64], theta: NDArray[np.float64],
-                   gains: NDArray[np.float64], target: NDArray[np.float64]
-                   ) -> NDArray[np.float64]:
+                   gains: NDArray[np.float64], target: NDArray[np.float64],
+                   constants: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
         """The parameter vector for state ``x0`` (n_x,), model parameters ``theta``
-        (n_theta,), gains (T, n_u, n_x) and tracking target (n_x,). With a free initial
-        state, ``x0`` is not a parameter and is ignored."""
+        (n_theta,), gains (T, n_u, n_x), tracking target (n_x,) and remainder constants
+        (default :meth:`constant_values`). With a free initial state, ``x0`` is not a
+        parameter and is ignored."""
         K_steps = [np.asarray(G, dtype=float).ravel(order="F") for G in gains]
         return self.parameter_layout.join({
             "x0": np.zeros(0) if self.free_initial_state else x0, "theta": theta,
-            "K": np.concatenate(K_steps), "target": target})
+            "K": np.concatenate(K_steps), "target": target,
+            "constants": self.constant_values() if constants is None else constants})
+
+    def rollout(self, x0: NDArray[np.float64], k: NDArray[np.float64],
+                gains: NDArray[np.float64], theta: NDArray[np.float64],
+                constants: NDArray[np.float64] | None = None
+                ) -> tuple[NDArray[np.float64], TubeSets]:
+        """The numeric tube of inputs ``k`` (T, n_u) from ``x0`` (n_x,) with gains
+        (T, n_u, n_x), model parameters ``theta`` and (for a predictor that takes them)
+        the remainder constants (default :meth:`constant_values`).
+
+        Returns
+        -------
+        centres : ndarray, shape (T, n_x)
+        sets : ndarray, shape (T, n_x, n_x), the shapes of an ellipsoid tube; or a list
+            of T generator matrices, shape (n_x, m_t), of a zonotope tube.
+        """
+        n_x, T = self.n_x, self.horizon
+        K_stack = np.hstack(list(gains))
+        if self._tube_function is None:
+            centres, shapes = self._rollout(x0, k.T, K_stack, theta)
+            shapes = np.asarray(shapes).reshape(n_x, T, n_x).transpose(1, 0, 2)
+            return np.asarray(centres).T, shapes
+        constants = self.constant_values() if constants is None else constants
+        centres, stacked = self._tube_function(x0, k.T, K_stack, theta, constants)
+        return (np.asarray(centres).T,
+                split_generators(np.asarray(stacked), self.generator_counts))
+
+    def margins(self, centres: NDArray[np.float64], sets: TubeSets,
+                k: NDArray[np.float64], gains: NDArray[np.float64]
+                ) -> dict[str, NDArray[np.float64]]:
+        """Exact numeric margins of a tube from :meth:`rollout` (centres (T, n_x)), in
+        NumPy: (4.40)-(4.41) for ellipsoids, ``h - H c - sum_i |H g_i|`` for zonotopes.
+        See :meth:`TubeConstraints.margins`."""
+        if self.kind == "zonotope":
+            return self.tube.margins(np.asarray(centres).T, list(sets), k.T,
+                                     np.asarray(gains))
+        return self.tube.margins(list(centres), list(sets), k.T, list(gains))
 
     def split(self, w: NDArray[np.float64]) -> Solution:
         """Split a decision vector into safety and performance inputs."""

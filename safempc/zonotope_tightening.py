@@ -24,6 +24,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from safempc.models.exceptions import DimensionError, ParameterError
+from safempc.layout import BlockLayout
 from safempc.polytope import Polytope
 from safempc.zonotope import EPS_ABS, exact_halfspace_margins, halfspace_margins
 
@@ -86,8 +87,9 @@ class ZonotopeTubeConstraints:
 
     Notes
     -----
-    Order of the rows of ``g``: state (t = 1..T-1, each ``state.n_rows``), inputs
-    (t = 0..T-1, each ``inputs.n_rows``), terminal (``terminal.n_rows``).
+    The rows of ``g`` are the blocks of :meth:`add_rows`: state (t = 1..T-1, each
+    ``state.n_rows``), inputs (t = 0..T-1, each ``inputs.n_rows``), terminal
+    (``terminal.n_rows``).
     """
 
     state: Polytope | None
@@ -132,9 +134,7 @@ class ZonotopeTubeConstraints:
 
     def n_constraints(self, horizon: int) -> int:
         """Number of rows of ``g`` for a tube of ``horizon`` steps."""
-        n_state = 0 if self.state is None else self.state.n_rows * self._state_steps(horizon)
-        n_terminal = 0 if self.terminal is None else self.terminal.n_rows
-        return n_state + self.inputs.n_rows * horizon + n_terminal
+        return self.add_rows(BlockLayout(), horizon).size
 
     def _check(self, cs: list, Gs: list, ks: list, Ks: list) -> int:
         horizon = len(cs)
@@ -147,9 +147,30 @@ class ZonotopeTubeConstraints:
                                      f"shape {G.shape}")
         return horizon
 
-    def symbolic(self, centres: Expr | Sequence[Expr], generators: Sequence[Expr],
-                 k: Expr, K: Expr | Sequence[Expr]) -> tuple[Expr, NDArray, NDArray]:
-        """All margins as one CasADi column (smooth, sound), with ``0 <= g <= inf``.
+    def add_rows(self, layout: BlockLayout, horizon: int, lower: float = 0.0) -> BlockLayout:
+        """Append the tube's row blocks to ``layout``, with bounds ``lower <= g <= inf``.
+
+        The same blocks as :meth:`safempc.tightening.TubeConstraints.add_rows`:
+        ``"state"`` (``state.n_rows`` per step, one step per tube set it applies to),
+        ``"input"`` (``inputs.n_rows`` per step, t = 0..T-1) and ``"terminal"``
+        (``terminal.n_rows``, not stepped); a missing polytope gives an empty block.
+
+        Returns
+        -------
+        BlockLayout
+            ``layout`` itself.
+        """
+        n_state = 0 if self.state is None else self.state.n_rows
+        layout.add("state", n_state, steps=self._state_steps(horizon), lower=lower)
+        layout.add("input", self.inputs.n_rows, steps=horizon, lower=lower)
+        layout.add("terminal", 0 if self.terminal is None else self.terminal.n_rows,
+                   lower=lower)
+        return layout
+
+    def symbolic_parts(self, centres: Expr | Sequence[Expr], generators: Sequence[Expr],
+                       k: Expr, K: Expr | Sequence[Expr]) -> dict[str, list[Expr]]:
+        """The smooth, sound margins by row block (see :meth:`add_rows`), one column per
+        step.
 
         Parameters
         ----------
@@ -160,29 +181,44 @@ class ZonotopeTubeConstraints:
 
         Returns
         -------
-        g : shape (n_constraints, 1)
-        lbg, ubg : ndarrays, shape (n_constraints,): zeros and inf
+        dict
+            ``"state"``, ``"input"`` and ``"terminal"``, each a list of CasADi columns;
+            every entry is at most the exact margin (by at most ``m eps``).
         """
         cs = _columns(centres, self.n_x, "centres")
         Gs = list(generators)
         ks = _columns(k, self.n_u, "k")
         Ks = _gains(K, self.n_u, self.n_x)
         horizon = self._check(cs, Gs, ks, Ks)
-        rows: list[Expr] = []
+        state: list[Expr] = []
         if self.state is not None:
-            for t in range(self._state_steps(horizon)):
-                rows.append(halfspace_margins(self.state.H, self.state.h, cs[t], Gs[t],
-                                              self.eps))
-        rows.append(ca.DM(self.inputs.h[:, None]) - ca.mtimes(ca.DM(self.inputs.H), ks[0]))
-        for t in range(1, horizon):
-            rows.append(zonotope_input_margins(self.inputs.H, self.inputs.h, Gs[t - 1],
-                                               Ks[t], ks[t], self.eps))
-        if self.terminal is not None:
-            rows.append(halfspace_margins(self.terminal.H, self.terminal.h, cs[-1], Gs[-1],
-                                          self.eps))
-        g = ca.vertcat(*rows)
-        n = g.shape[0]
-        return g, np.zeros(n), np.full(n, np.inf)
+            state = [halfspace_margins(self.state.H, self.state.h, cs[t], Gs[t], self.eps)
+                     for t in range(self._state_steps(horizon))]
+        inputs = [ca.DM(self.inputs.h[:, None]) - ca.mtimes(ca.DM(self.inputs.H), ks[0])]
+        inputs += [zonotope_input_margins(self.inputs.H, self.inputs.h, Gs[t - 1], Ks[t],
+                                          ks[t], self.eps) for t in range(1, horizon)]
+        terminal = [] if self.terminal is None else [
+            halfspace_margins(self.terminal.H, self.terminal.h, cs[-1], Gs[-1], self.eps)]
+        return {"state": state, "input": inputs, "terminal": terminal}
+
+    def symbolic(self, centres: Expr | Sequence[Expr], generators: Sequence[Expr],
+                 k: Expr, K: Expr | Sequence[Expr]) -> tuple[Expr, NDArray, NDArray]:
+        """All margins as one CasADi column (smooth, sound), with ``0 <= g <= inf``.
+
+        Parameters
+        ----------
+        centres, generators, k, K
+            As in :meth:`symbolic_parts`.
+
+        Returns
+        -------
+        g : shape (n_constraints, 1)
+            The blocks of :meth:`add_rows` in order.
+        lbg, ubg : ndarrays, shape (n_constraints,): zeros and inf
+        """
+        parts = self.symbolic_parts(centres, generators, k, K)
+        layout = self.add_rows(BlockLayout(), len(parts["input"]))
+        return layout.vertcat(parts), layout.lower, layout.upper
 
     def margins(self, centres: ArrayLike, generators: Sequence[ArrayLike], k: ArrayLike,
                 K: ArrayLike) -> dict[str, NDArray[np.float64]]:
