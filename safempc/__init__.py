@@ -26,8 +26,8 @@ from safempc.models.transitions import policy_transitions, random_transitions
 from safempc.backup import LQRBackup
 from safempc.cautious import CautiousMPC, CautiousPredictor
 from safempc.certificate import SafeSetCertificate, certify_safe_set, largest_level_inside
-from safempc.config import (CautiousMPCConfig, MPCConfig, PerformanceTrajectory, SafeMPCConfig,
-                            TrackingCost)
+from safempc.config import (TUBES, CautiousMPCConfig, MPCConfig, PerformanceTrajectory,
+                            SafeMPCConfig, TrackingCost)
 from safempc.controller import SafeMPC, TubeMPC, default_gain
 from safempc.eigen_bounds import EIGENVALUE_BOUNDS, lambda_max_upper_bound
 from safempc.ellipsoid import Ellipsoid, box_to_ellipsoid_shape
@@ -41,12 +41,15 @@ from safempc.exceptions import (
 )
 from safempc.objectives import TrajectorySymbols
 from safempc.plan import InputSource, Plan, StepInfo
-from safempc.plotting import plot_polytope, plot_tube
+from safempc.plotting import plot_polytope, plot_tube, zonotope_outline
 from safempc.polytope import Polytope
 from safempc.predictor import EllipsoidalPredictor
 from safempc.safe_set import SafeSetReport, largest_verified_scale, verify_safe_set
 from safempc.simulation import SimulationRecord, simulate
 from safempc.tightening import TubeConstraints
+from safempc.zonotope import Zonotope
+from safempc.zonotope_predictor import ZonotopePredictor
+from safempc.zonotope_tightening import ZonotopeTubeConstraints
 from safempc.solvers import IpoptOptions
 
 try:
@@ -66,6 +69,7 @@ __all__ = [
     "ResidualModel", "LipschitzConstants",
     # controllers
     "MPCConfig", "SafeMPCConfig", "CautiousMPCConfig", "TrackingCost", "PerformanceTrajectory",
+    "TUBES",
     "TubeMPC", "SafeMPC", "CautiousMPC", "CautiousPredictor", "LQRBackup", "default_gain",
     "IpoptOptions", "TrajectorySymbols",
     "Plan", "StepInfo", "InputSource",
@@ -75,8 +79,9 @@ __all__ = [
     "largest_verified_scale",
     # geometry
     "Polytope", "Ellipsoid", "EllipsoidalPredictor", "TubeConstraints",
+    "Zonotope", "ZonotopePredictor", "ZonotopeTubeConstraints",
     "box_to_ellipsoid_shape", "lambda_max_upper_bound", "EIGENVALUE_BOUNDS", "plot_tube",
-    "plot_polytope",
+    "plot_polytope", "zonotope_outline",
     # errors
     "SafeMPCError", "DimensionError", "NonFiniteError", "ParameterError",
     "NotFittedError", "PlanningError",

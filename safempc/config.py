@@ -271,6 +271,12 @@ class SafeMPCConfig(MPCConfig):
         remainder box are exact, and the margins are the support function
         ``h - H c - sum_i |H g_i|`` (smoothed on the safe side in the NLP, exact in the
         re-check of a plan; :mod:`safempc.zonotope_tightening`).
+    zonotope_margins : {"smooth", "slack"}, default "smooth"
+        How the NLP writes a zonotope's ``sum_i |H g_i|``: "smooth" with
+        ``sqrt(a^2 + eps^2) >= |a|`` (sound, no extra variables), "slack" with one slack
+        variable per entry and two linear rows (exact at the optimum; more variables and
+        rows). Either way the plan is re-checked with the exact margins. Ignored for
+        ``tube="ellipsoid"``.
     eigenvalue_bound : str, optional
         Upper bound of the largest eigenvalue in the ellipsoid's reach radius (see
         :mod:`safempc.eigen_bounds`); default: that module's default. Irrelevant for
@@ -284,6 +290,7 @@ class SafeMPCConfig(MPCConfig):
     safe_set: Polytope
     lipschitz: LipschitzConstants
     tube: str = "ellipsoid"
+    zonotope_margins: str = "smooth"
     eigenvalue_bound: str | None = None
     noise_shape: NDArray[np.float64] | None = None
 
@@ -295,6 +302,9 @@ class SafeMPCConfig(MPCConfig):
             raise ParameterError("lipschitz must be a LipschitzConstants")
         if not isinstance(self.tube, str) or self.tube not in TUBES:
             raise ParameterError(f"tube must be one of {TUBES}, got {self.tube!r}")
+        if self.zonotope_margins not in ("smooth", "slack"):
+            raise ParameterError(f"zonotope_margins must be one of ('smooth', 'slack'), got "
+                                 f"{self.zonotope_margins!r}")
         n_x = self.n_x
         if self.lipschitz.n_outputs != n_x:
             raise DimensionError(f"lipschitz has {self.lipschitz.n_outputs} outputs, the "

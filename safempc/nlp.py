@@ -6,11 +6,14 @@ Its layout is owned by three :class:`safempc.layout.BlockLayout` objects:
   trajectory's feed-forward inputs ``k_0 .. k_{T-1}`` (single shooting over the tube
   predictor); ``"u_perf"``, with a performance trajectory, its free inputs
   ``u_perf_r .. u_perf_{H-1}`` (the first r are the shared ``k_t``); ``"x0"``, the initial
-  state when it is optimised (empty otherwise);
+  state when it is optimised (empty otherwise); ``"slack"``, the slack variables of a
+  zonotope tube's margins in the "slack" form
+  (:meth:`ZonotopeTubeConstraints.n_slacks`; empty otherwise);
 - constraint rows ``g`` (:attr:`SafeMPCProblem.rows`): the tube's ``"state"``,
   ``"input"`` and ``"terminal"`` blocks (:meth:`TubeConstraints.add_rows`, or
-  :meth:`ZonotopeTubeConstraints.add_rows` for a zonotope tube: the same blocks), then
-  ``"perf_input"`` and ``"initial_state"``;
+  :meth:`ZonotopeTubeConstraints.add_rows` for a zonotope tube: the same blocks, then
+  its ``"slack"`` rows, empty in the default "smooth" form), then ``"perf_input"`` and
+  ``"initial_state"``;
 - parameters ``p`` (:attr:`SafeMPCProblem.parameter_layout`): ``"x0"`` (empty when it is
   optimised), the residual model's parameter vector ``"theta"``, the feedback gains
   ``"K"``, the tracking ``"target"`` and the predictor's remainder ``"constants"``. New
@@ -21,8 +24,8 @@ The tube's kind follows the predictor (:func:`tube_kind`): an ellipsoid tube
 matrices and the margins of :mod:`safempc.tightening`; a zonotope tube
 (:class:`safempc.ZonotopePredictor`) has generator matrices and the smooth, sound
 support-function margins of :mod:`safempc.zonotope_tightening` (each at most the exact
-margin ``h - H c - sum_i |H g_i|``, by at most ``m eps``; the re-check of a plan uses the
-exact one).
+margin ``h - H c - sum_i |H g_i|``: by at most ``m eps`` in the "smooth" form, with
+equality at the optimum in the "slack" form; the re-check of a plan uses the exact one).
 
 The ``"constants"`` block holds, in :attr:`SafeMPCProblem.constant_names` order, the
 constants of a predictor that offers them (``remainder_constants()`` and a
@@ -43,7 +46,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from safempc.models.dynamics import PriorModel
-from safempc.models.exceptions import ParameterError
+from safempc.models.exceptions import DimensionError, ParameterError
 from safempc.models.residual import ResidualModel
 from safempc.config import MPCConfig
 from safempc.layout import BlockLayout
@@ -177,6 +180,16 @@ class SafeMPCProblem:
         w_layout.add("k", n_u, steps=T, lower=low, upper=high)
         w_layout.add("u_perf", n_u, steps=self.n_free_perf, lower=low, upper=high)
         w_layout.add("x0", x_low.shape[0], lower=x_low, upper=x_high)
+        if self.kind == "zonotope":
+            self.tube = ZonotopeTubeConstraints(
+                config.state_constraints, U, config.terminal_set, n_x,
+                form=getattr(config, "zonotope_margins", "smooth"))
+            self.generator_counts = list(predictor.generator_counts(T))
+        else:
+            self.tube = TubeConstraints(config.state_constraints, U, config.terminal_set, n_x)
+            self.generator_counts = []
+        n_slack = self.tube.n_slacks(self.generator_counts) if self.kind == "zonotope" else 0
+        w_layout.add("slack", n_slack, lower=0.0)
         self.variables = w_layout
         p_layout = BlockLayout()
         p_layout.add("x0", 0 if self.free_initial_state else n_x)
@@ -190,6 +203,7 @@ class SafeMPCProblem:
         k = ca.MX.sym("k", n_u, T)
         v = ca.MX.sym("u_perf", n_u, self.n_free_perf)
         x0 = ca.MX.sym("x0", n_x)
+        slack = ca.MX.sym("slack", n_slack)
         theta = ca.MX.sym("theta", self.n_theta)
         K_stack = ca.MX.sym("K", n_u, n_x * T)
         target = ca.MX.sym("target", n_x)
@@ -207,7 +221,9 @@ class SafeMPCProblem:
             self._tube_function = ca.Function(
                 "zonotope_tube", tube_inputs, [ca.hcat(centres), ca.hcat(shapes)],
                 ["x0", "k", "K", "theta", "constants"], ["centres", "generators"])
-            self.generator_counts = [int(G.shape[1]) for G in shapes]
+            if self.generator_counts != [int(G.shape[1]) for G in shapes]:
+                raise DimensionError("the predictor's generator_counts do not match its "
+                                     "rollout")
 
         # ---- performance trajectory; its inputs beyond the shared ones must be
         # admissible inputs
@@ -231,15 +247,20 @@ class SafeMPCProblem:
         # ---- constraint rows. Every tube constraint backs off by the margin tolerance,
         # so that a solution within Ipopt's tolerances still has non-negative exact
         # margins (re-checked); a free initial state must lie in its set.
-        tube_type = ZonotopeTubeConstraints if self.kind == "zonotope" else TubeConstraints
-        self.tube = tube_type(config.state_constraints, U, config.terminal_set, n_x)
-        rows = self.tube.add_rows(BlockLayout(), T, lower=config.margin_tolerance)
+        if self.kind == "zonotope":
+            rows = self.tube.add_rows(BlockLayout(), T, lower=config.margin_tolerance,
+                                      generator_counts=self.generator_counts)
+            tube_parts = self.tube.symbolic_parts(centres, shapes, k, gains,
+                                                  slack if n_slack else None)
+        else:
+            rows = self.tube.add_rows(BlockLayout(), T, lower=config.margin_tolerance)
+            tube_parts = self.tube.symbolic_parts(centres, shapes, k, gains)
         rows.add("perf_input", U.n_rows, steps=self.n_free_perf, lower=0.0)
         rows.add("initial_state", X0.n_rows if X0 is not None else 0,
                  lower=config.margin_tolerance)
         self.rows = rows
         g = rows.vertcat({
-            **self.tube.symbolic_parts(centres, shapes, k, gains),
+            **tube_parts,
             "perf_input": perf_rows,
             "initial_state": [] if X0 is None else [ca.DM(X0.h) - ca.mtimes(ca.DM(X0.H),
                                                                              x0)]})
@@ -255,7 +276,8 @@ class SafeMPCProblem:
         f = build_objective(config, self.symbols)
 
         free_x0 = [x0] if self.free_initial_state else []
-        w = w_layout.vertcat({"k": ca.vec(k), "u_perf": ca.vec(v), "x0": free_x0})
+        w = w_layout.vertcat({"k": ca.vec(k), "u_perf": ca.vec(v), "x0": free_x0,
+                              "slack": [slack] if n_slack else []})
         p = p_layout.vertcat({"x0": [] if self.free_initial_state else [x0],
                               "theta": theta, "K": ca.vec(K_stack), "target": target,
                               "constants": [constants] if self.constant_names else []})

@@ -7,11 +7,22 @@ Every constraint is a margin that must be ``>= 0`` (compare :mod:`safempc.tighte
   in ``{u : H_u u <= h_u}``: the same margin with ``(k, K G)``;
 - the first input ``u_0 = k_0`` is a point: ``h_u - H_u k_0``.
 
-:meth:`ZonotopeTubeConstraints.symbolic` builds them for an NLP with
-:func:`safempc.zonotope.smooth_abs` (``|a| <= sqrt(a^2 + eps^2)``, so each margin is at most
-the exact one: sound); :meth:`ZonotopeTubeConstraints.margins` computes the exact margins
-in NumPy, independently, for checking a solver's answer. The rows are in the order of
-:class:`safempc.tightening.TubeConstraints`.
+:meth:`ZonotopeTubeConstraints.symbolic` builds them for an NLP in one of two forms
+(``form``):
+
+- ``"smooth"`` (default): ``|a|`` replaced by :func:`safempc.zonotope.smooth_abs`
+  ``sqrt(a^2 + eps^2) >= |a|``, so each margin is at most the exact one (sound) and at
+  least the exact one minus ``m eps``; no extra variables;
+- ``"slack"``: one slack variable ``s >= 0`` per entry ``a`` of every ``H G`` (a decision
+  block, :meth:`ZonotopeTubeConstraints.n_slacks` entries) with the linear rows
+  ``s - a >= 0`` and ``s + a >= 0`` (row block ``"slack"``) and ``sum_i s_i`` in place
+  of ``sum_i |a_i|``: wherever the slack rows hold, ``s >= |a|`` and the margin is at most
+  the exact one, with equality at the slacks' optimum; exact and smooth, at the price of
+  variables and rows.
+
+:meth:`ZonotopeTubeConstraints.margins` computes the exact margins in NumPy,
+independently, for checking a solver's answer. The rows are in the order of
+:class:`safempc.tightening.TubeConstraints` (then the slack rows).
 """
 
 from __future__ import annotations
@@ -28,7 +39,12 @@ from safempc.layout import BlockLayout
 from safempc.polytope import Polytope
 from safempc.zonotope import EPS_ABS, exact_halfspace_margins, halfspace_margins
 
-__all__ = ["ZonotopeTubeConstraints", "zonotope_input_margins", "split_generators"]
+__all__ = ["ZonotopeTubeConstraints", "zonotope_input_margins", "split_generators",
+           "MARGIN_FORMS"]
+
+#: The forms of the symbolic margins: "smooth" (:func:`safempc.zonotope.smooth_abs`) and
+#: "slack" (one slack variable per entry of ``H G``).
+MARGIN_FORMS = ("smooth", "slack")
 
 Expr = Union[ca.SX, ca.MX, ca.DM]
 
@@ -83,7 +99,10 @@ class ZonotopeTubeConstraints:
         (and ``R_T`` without a terminal set), ``inputs`` on ``u_0 = k_0`` and on the input
         zonotopes ``Z(k_t, K_t G_{t-1})``, ``t = 1..T-1``, ``terminal`` on ``R_T``.
     eps : float, default EPS_ABS
-        Smoothing of ``|.|`` in the symbolic margins (safe side; costs at most ``m eps``).
+        Smoothing of ``|.|`` in the symbolic margins of the "smooth" form (safe side;
+        costs at most ``m eps``).
+    form : {"smooth", "slack"}, default "smooth"
+        The symbolic margins' form (module docstring).
 
     Notes
     -----
@@ -97,8 +116,11 @@ class ZonotopeTubeConstraints:
     terminal: Polytope | None
     state_dim: int | None = None
     eps: float = EPS_ABS
+    form: str = "smooth"
 
     def __post_init__(self) -> None:
+        if self.form not in MARGIN_FORMS:
+            raise ParameterError(f"form must be one of {MARGIN_FORMS}, got {self.form!r}")
         if not isinstance(self.inputs, Polytope):
             raise ParameterError("inputs must be a Polytope")
         for name in ("state", "terminal"):
@@ -132,9 +154,12 @@ class ZonotopeTubeConstraints:
             return 0
         return horizon if self.terminal is None else horizon - 1
 
-    def n_constraints(self, horizon: int) -> int:
-        """Number of rows of ``g`` for a tube of ``horizon`` steps."""
-        return self.add_rows(BlockLayout(), horizon).size
+    def n_constraints(self, horizon: int, generator_counts: Sequence[int] | None = None
+                      ) -> int:
+        """Number of rows of ``g`` for a tube of ``horizon`` steps (the slack form needs
+        the ``generator_counts`` of its sets)."""
+        return self.add_rows(BlockLayout(), horizon,
+                             generator_counts=generator_counts).size
 
     def _check(self, cs: list, Gs: list, ks: list, Ks: list) -> int:
         horizon = len(cs)
@@ -147,13 +172,41 @@ class ZonotopeTubeConstraints:
                                      f"shape {G.shape}")
         return horizon
 
-    def add_rows(self, layout: BlockLayout, horizon: int, lower: float = 0.0) -> BlockLayout:
+    def _spread_shapes(self, counts: Sequence[int]) -> list[tuple[int, int]]:
+        """``(rows, generators)`` of every ``H G`` of the tube, in row-block order: state
+        sets, input sets t = 1..T-1 (``K G_{t-1}``), the terminal set."""
+        horizon = len(counts)
+        shapes = [] if self.state is None else [
+            (self.state.n_rows, int(counts[t])) for t in range(self._state_steps(horizon))]
+        shapes += [(self.inputs.n_rows, int(counts[t - 1])) for t in range(1, horizon)]
+        if self.terminal is not None:
+            shapes.append((self.terminal.n_rows, int(counts[-1])))
+        return shapes
+
+    def n_slacks(self, generator_counts: Sequence[int]) -> int:
+        """Slack variables of the "slack" form for a tube with ``generator_counts`` (m_t
+        of R_1..R_T): one per entry of every ``H G``; 0 for the "smooth" form."""
+        if self.form != "slack":
+            return 0
+        return sum(r * m for r, m in self._spread_shapes(generator_counts))
+
+    def add_variables(self, layout: BlockLayout, generator_counts: Sequence[int]
+                      ) -> BlockLayout:
+        """Append the decision block ``"slack"`` (:meth:`n_slacks` entries, ``>= 0``; empty
+        for the "smooth" form) to ``layout``; returns ``layout``."""
+        layout.add("slack", self.n_slacks(generator_counts), lower=0.0)
+        return layout
+
+    def add_rows(self, layout: BlockLayout, horizon: int, lower: float = 0.0,
+                 generator_counts: Sequence[int] | None = None) -> BlockLayout:
         """Append the tube's row blocks to ``layout``, with bounds ``lower <= g <= inf``.
 
         The same blocks as :meth:`safempc.tightening.TubeConstraints.add_rows`:
         ``"state"`` (``state.n_rows`` per step, one step per tube set it applies to),
         ``"input"`` (``inputs.n_rows`` per step, t = 0..T-1) and ``"terminal"``
-        (``terminal.n_rows``, not stepped); a missing polytope gives an empty block.
+        (``terminal.n_rows``, not stepped); a missing polytope gives an empty block. Then
+        ``"slack"``: ``2 n_slacks`` rows ``s - a >= 0``, ``s + a >= 0`` of the "slack"
+        form (empty for the "smooth" form), which needs ``generator_counts``.
 
         Returns
         -------
@@ -165,12 +218,16 @@ class ZonotopeTubeConstraints:
         layout.add("input", self.inputs.n_rows, steps=horizon, lower=lower)
         layout.add("terminal", 0 if self.terminal is None else self.terminal.n_rows,
                    lower=lower)
+        if self.form == "slack" and generator_counts is None:
+            raise ParameterError("the slack form needs generator_counts")
+        layout.add("slack", 0 if generator_counts is None
+                   else 2 * self.n_slacks(generator_counts), lower=0.0)
         return layout
 
     def symbolic_parts(self, centres: Expr | Sequence[Expr], generators: Sequence[Expr],
-                       k: Expr, K: Expr | Sequence[Expr]) -> dict[str, list[Expr]]:
-        """The smooth, sound margins by row block (see :meth:`add_rows`), one column per
-        step.
+                       k: Expr, K: Expr | Sequence[Expr], slack: Expr | None = None
+                       ) -> dict[str, list[Expr]]:
+        """The sound margins by row block (see :meth:`add_rows`), one column per step.
 
         Parameters
         ----------
@@ -178,36 +235,62 @@ class ZonotopeTubeConstraints:
         generators : list of T (n_x, m_t); see :func:`split_generators`
         k : (n_u, T)
         K : (n_u, n_x T) or list of T (n_u, n_x); ``K[0]`` unused.
+        slack : (n_slacks, 1), optional
+            The slack variables of the "slack" form (required there, unused otherwise),
+            ordered set by set as :meth:`add_rows` orders the sets, each ``H G`` block
+            column-major.
 
         Returns
         -------
         dict
-            ``"state"``, ``"input"`` and ``"terminal"``, each a list of CasADi columns;
-            every entry is at most the exact margin (by at most ``m eps``).
+            ``"state"``, ``"input"``, ``"terminal"`` and ``"slack"``, each a list of
+            CasADi columns. "smooth": every margin is at most the exact one (by at most
+            ``m eps``); "slack": at most the exact one wherever the slack rows hold.
         """
         cs = _columns(centres, self.n_x, "centres")
         Gs = list(generators)
         ks = _columns(k, self.n_u, "k")
         Ks = _gains(K, self.n_u, self.n_x)
         horizon = self._check(cs, Gs, ks, Ks)
+        counts = [int(G.shape[1]) for G in Gs]
+        if self.form == "slack":
+            n = self.n_slacks(counts)
+            if slack is None or slack.shape != (n, 1):
+                raise DimensionError(f"the slack form needs slack of shape ({n}, 1), got "
+                                     f"{None if slack is None else slack.shape}")
+        offset = [0]
+        slack_rows: list[Expr] = []
+
+        def margin(H: NDArray, h: NDArray, c: Expr, G: Expr) -> Expr:
+            if self.form == "smooth":
+                return halfspace_margins(H, h, c, G, self.eps)
+            HG = ca.mtimes(ca.DM(H), G)
+            r, m = HG.shape
+            S = ca.reshape(slack[offset[0]:offset[0] + r * m], r, m)
+            offset[0] += r * m
+            slack_rows.extend([ca.vec(S - HG), ca.vec(S + HG)])
+            base = ca.DM(np.reshape(h, (-1, 1))) - ca.mtimes(ca.DM(H), c)
+            return base - ca.sum2(S) if m else base
+
         state: list[Expr] = []
         if self.state is not None:
-            state = [halfspace_margins(self.state.H, self.state.h, cs[t], Gs[t], self.eps)
+            state = [margin(self.state.H, self.state.h, cs[t], Gs[t])
                      for t in range(self._state_steps(horizon))]
         inputs = [ca.DM(self.inputs.h[:, None]) - ca.mtimes(ca.DM(self.inputs.H), ks[0])]
-        inputs += [zonotope_input_margins(self.inputs.H, self.inputs.h, Gs[t - 1], Ks[t],
-                                          ks[t], self.eps) for t in range(1, horizon)]
+        inputs += [margin(self.inputs.H, self.inputs.h, ks[t], ca.mtimes(Ks[t], Gs[t - 1]))
+                   for t in range(1, horizon)]
         terminal = [] if self.terminal is None else [
-            halfspace_margins(self.terminal.H, self.terminal.h, cs[-1], Gs[-1], self.eps)]
-        return {"state": state, "input": inputs, "terminal": terminal}
+            margin(self.terminal.H, self.terminal.h, cs[-1], Gs[-1])]
+        return {"state": state, "input": inputs, "terminal": terminal, "slack": slack_rows}
 
     def symbolic(self, centres: Expr | Sequence[Expr], generators: Sequence[Expr],
-                 k: Expr, K: Expr | Sequence[Expr]) -> tuple[Expr, NDArray, NDArray]:
-        """All margins as one CasADi column (smooth, sound), with ``0 <= g <= inf``.
+                 k: Expr, K: Expr | Sequence[Expr], slack: Expr | None = None
+                 ) -> tuple[Expr, NDArray, NDArray]:
+        """All margins as one CasADi column (sound), with ``0 <= g <= inf``.
 
         Parameters
         ----------
-        centres, generators, k, K
+        centres, generators, k, K, slack
             As in :meth:`symbolic_parts`.
 
         Returns
@@ -216,8 +299,9 @@ class ZonotopeTubeConstraints:
             The blocks of :meth:`add_rows` in order.
         lbg, ubg : ndarrays, shape (n_constraints,): zeros and inf
         """
-        parts = self.symbolic_parts(centres, generators, k, K)
-        layout = self.add_rows(BlockLayout(), len(parts["input"]))
+        parts = self.symbolic_parts(centres, generators, k, K, slack)
+        layout = self.add_rows(BlockLayout(), len(parts["input"]),
+                               generator_counts=[int(G.shape[1]) for G in generators])
         return layout.vertcat(parts), layout.lower, layout.upper
 
     def margins(self, centres: ArrayLike, generators: Sequence[ArrayLike], k: ArrayLike,

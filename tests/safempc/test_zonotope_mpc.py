@@ -153,6 +153,44 @@ def test_nlp_margins_are_never_above_the_exact_margins() -> None:
             assert np.all(smooth[name] >= exact[name] - width * 1e-8 - 1e-12), name
 
 
+def test_slack_form_gives_the_exact_margins_and_the_same_plan() -> None:
+    """The "slack" form: with every slack at |H G|, the NLP's margin rows are the exact
+    margins and the slack rows s -+ a are >= 0; a larger slack only
+    lowers the margin. On the linear problem it finds the smooth form's plan."""
+    smooth = _controller(3)
+    controller = _controller(3, zonotope_margins="slack")
+    problem = controller.problem
+    n = problem.variables["slack"].size
+    assert n == problem.tube.n_slacks(problem.generator_counts) > 0
+    assert problem.rows["slack"].size == 2 * n
+    assert smooth.problem.variables["slack"].size == smooth.problem.rows["slack"].size == 0
+    theta = controller.model.parameter_vector()
+    k = np.array([[0.4], [-0.3], [0.2]])
+    x0 = np.array([0.05, -0.1])
+    centres, generators = problem.rollout(x0, k, controller.gains, theta)
+    exact = problem.margins(centres, generators, k, controller.gains)
+    U, X = controller.config.input_constraints, controller.config.safe_set
+    blocks = [U.H @ controller.gains[t] @ generators[t - 1] for t in (1, 2)] + \
+        [X.H @ generators[-1]]
+    s_exact = np.concatenate([np.abs(b).ravel(order="F") for b in blocks])
+    g = ca.Function("g", [problem.nlp.x, problem.nlp.p], [problem.nlp.g])
+    p = problem.parameters(x0, theta, controller.gains, np.zeros(2))
+    w = problem.variables.join({"k": k, "slack": s_exact})
+    rows = problem.rows.split(np.asarray(g(w, p)).ravel())
+    for name in ("input", "terminal"):
+        np.testing.assert_allclose(rows[name], exact[name], rtol=0, atol=1e-12)
+    pairs = rows["slack"].reshape(-1)
+    assert np.all(pairs >= -1e-12)
+    larger = problem.variables.join({"k": k, "slack": s_exact + 0.01})
+    assert np.all(problem.rows.split(np.asarray(g(larger, p)).ravel())["terminal"]
+                  < rows["terminal"])
+    for c in (smooth, controller):
+        c.step(np.zeros(2))
+        assert c.info.source is InputSource.PLAN
+    np.testing.assert_allclose(controller.plan.k, smooth.plan.k, atol=1e-4)
+    assert controller.plan.min_margin >= 0.0
+
+
 def _lying(bad_after: int, value: float):
     """A solver that returns real solutions ``bad_after`` times, then claims success
     with every input set to ``value``."""
@@ -334,6 +372,11 @@ def test_plot_tube_draws_zonotopes() -> None:
 def test_unknown_tube_names_the_valid_ones(tube) -> None:
     with pytest.raises(sm.ParameterError, match="tube must be one of .*ellipsoid.*zonotope"):
         _config(2, tube=tube)
+
+
+def test_unknown_margin_form_is_refused() -> None:
+    with pytest.raises(sm.ParameterError, match="zonotope_margins must be one of"):
+        _config(2, zonotope_margins="abs")
 
 
 def test_a_predictor_of_another_kind_than_the_config_is_refused() -> None:
