@@ -6,9 +6,9 @@ Its layout is owned by three :class:`safempc.layout.BlockLayout` objects:
   trajectory's feed-forward inputs ``k_0 .. k_{T-1}`` (single shooting over the tube
   predictor); ``"u_perf"``, with a performance trajectory, its free inputs
   ``u_perf_r .. u_perf_{H-1}`` (the first r are the shared ``k_t``); ``"x0"``, the initial
-  state when it is optimised (empty otherwise); ``"slack"``, the slack variables of a
-  zonotope tube's margins in the "slack" form
-  (:meth:`ZonotopeTubeConstraints.n_slacks`; empty otherwise);
+  state when it is optimised (empty otherwise); for a zonotope tube, ``"slack"``, the
+  slack variables of its margins in the "slack" form
+  (:meth:`ZonotopeTubeConstraints.n_slacks`; empty in the "smooth" form);
 - constraint rows ``g`` (:attr:`SafeMPCProblem.rows`): the tube's ``"state"``,
   ``"input"`` and ``"terminal"`` blocks (:meth:`TubeConstraints.add_rows`, or
   :meth:`ZonotopeTubeConstraints.add_rows` for a zonotope tube: the same blocks, then
@@ -188,8 +188,10 @@ class SafeMPCProblem:
         else:
             self.tube = TubeConstraints(config.state_constraints, U, config.terminal_set, n_x)
             self.generator_counts = []
-        n_slack = self.tube.n_slacks(self.generator_counts) if self.kind == "zonotope" else 0
-        w_layout.add("slack", n_slack, lower=0.0)
+        n_slack = 0
+        if self.kind == "zonotope":
+            n_slack = self.tube.n_slacks(self.generator_counts)
+            self.tube.add_variables(w_layout, self.generator_counts)
         self.variables = w_layout
         p_layout = BlockLayout()
         p_layout.add("x0", 0 if self.free_initial_state else n_x)
@@ -276,8 +278,10 @@ class SafeMPCProblem:
         f = build_objective(config, self.symbols)
 
         free_x0 = [x0] if self.free_initial_state else []
-        w = w_layout.vertcat({"k": ca.vec(k), "u_perf": ca.vec(v), "x0": free_x0,
-                              "slack": [slack] if n_slack else []})
+        w_parts = {"k": ca.vec(k), "u_perf": ca.vec(v), "x0": free_x0}
+        if self.kind == "zonotope":
+            w_parts["slack"] = [slack] if n_slack else []
+        w = w_layout.vertcat(w_parts)
         p = p_layout.vertcat({"x0": [] if self.free_initial_state else [x0],
                               "theta": theta, "K": ca.vec(K_stack), "target": target,
                               "constants": [constants] if self.constant_names else []})

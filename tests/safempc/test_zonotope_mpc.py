@@ -164,6 +164,7 @@ def test_slack_form_gives_the_exact_margins_and_the_same_plan() -> None:
     assert n == problem.tube.n_slacks(problem.generator_counts) > 0
     assert problem.rows["slack"].size == 2 * n
     assert smooth.problem.variables["slack"].size == smooth.problem.rows["slack"].size == 0
+    assert "slack" not in _controller(3, tube="ellipsoid").problem.variables
     theta = controller.model.parameter_vector()
     k = np.array([[0.4], [-0.3], [0.2]])
     x0 = np.array([0.05, -0.1])
