@@ -294,12 +294,14 @@ def test_ellipsoid_is_the_default_and_unchanged_by_the_tube_field() -> None:
 
 # ---- closed loop on the pendulum -----------------------------------------------------------
 @pytest.mark.slow
-@pytest.mark.parametrize("horizon", [1, 3, 5])
-def test_pendulum_closed_loop_with_a_zonotope_tube(horizon: int, long_run: bool) -> None:
+@pytest.mark.parametrize("horizon,form", [(1, "smooth"), (3, "smooth"), (5, "smooth"),
+                                          (3, "slack")])
+def test_pendulum_closed_loop_with_a_zonotope_tube(horizon: int, form: str,
+                                                   long_run: bool) -> None:
     """Dynamic exploration on the noisy pendulum from the origin: plans are found, no
     input violation, and every applied plan's exact margins (recomputed from its Zonotope
     objects) are >= 0."""
-    setup = pendulum_setup(horizon, tube="zonotope")
+    setup = pendulum_setup(horizon, tube="zonotope", zonotope_margins=form)
     controller = setup.controller
     plans: list[Plan] = []
 
