@@ -180,18 +180,18 @@ class SafeMPCProblem:
         w_layout.add("k", n_u, steps=T, lower=low, upper=high)
         w_layout.add("u_perf", n_u, steps=self.n_free_perf, lower=low, upper=high)
         w_layout.add("x0", x_low.shape[0], lower=x_low, upper=x_high)
+        # the tube's constraints; a zonotope's slack variables (empty unless "slack")
+        self.generator_counts: list[int] = []
+        n_slack = 0
         if self.kind == "zonotope":
             self.tube = ZonotopeTubeConstraints(
                 config.state_constraints, U, config.terminal_set, n_x,
                 form=getattr(config, "zonotope_margins", "smooth"))
             self.generator_counts = list(predictor.generator_counts(T))
-        else:
-            self.tube = TubeConstraints(config.state_constraints, U, config.terminal_set, n_x)
-            self.generator_counts = []
-        n_slack = 0
-        if self.kind == "zonotope":
             n_slack = self.tube.n_slacks(self.generator_counts)
             self.tube.add_variables(w_layout, self.generator_counts)
+        else:
+            self.tube = TubeConstraints(config.state_constraints, U, config.terminal_set, n_x)
         self.variables = w_layout
         p_layout = BlockLayout()
         p_layout.add("x0", 0 if self.free_initial_state else n_x)
