@@ -22,7 +22,7 @@ from safempc.polytope import Polytope
 from safempc.solvers import IpoptOptions
 
 __all__ = ["PerformanceTrajectory", "TrackingCost", "MPCConfig", "SafeMPCConfig",
-           "CautiousMPCConfig", "Objective", "OBJECTIVES"]
+           "CautiousMPCConfig", "Objective", "OBJECTIVES", "TUBES"]
 
 #: An objective: a name (one of :data:`OBJECTIVES`) or a
 #: callable receiving :class:`safempc.objectives.TrajectorySymbols` and returning a CasADi
@@ -31,6 +31,10 @@ Objective = Union[str, Callable[..., object]]
 
 #: The objectives known by name.
 OBJECTIVES = ("exploration", "initial_std", "exploration_performance", "tracking")
+
+#: The tubes SafeMPC can plan with: "ellipsoid" (:class:`safempc.EllipsoidalPredictor`,
+#: the method's source) and "zonotope" (:class:`safempc.ZonotopePredictor`).
+TUBES = ("ellipsoid", "zonotope")
 
 
 @dataclass(frozen=True)
@@ -264,15 +268,34 @@ class SafeMPCConfig(MPCConfig):
         data-dependent constants, read from the model's parameter vector at every solve
         (:mod:`safempc.guaranteed_remainder`; the model must then be that
         ``GuaranteedResidual``).
+    tube : {"ellipsoid", "zonotope"}, default "ellipsoid"
+        The confidence tube (one of :data:`TUBES`). "ellipsoid": the ellipsoidal outer
+        bounds of the method's source (:class:`safempc.EllipsoidalPredictor`, margins
+        (4.40)-(4.41)). "zonotope": centre plus generators
+        (:class:`safempc.ZonotopePredictor`): the linear map and the sum with the
+        remainder box are exact, and the margins are the support function
+        ``h - H c - sum_i |H g_i|`` (smoothed on the safe side in the NLP, exact in the
+        re-check of a plan; :mod:`safempc.zonotope_tightening`).
+    zonotope_margins : {"smooth", "slack"}, default "smooth"
+        How the NLP writes a zonotope's ``sum_i |H g_i|``: "smooth" with
+        ``sqrt(a^2 + eps^2) >= |a|`` (sound, no extra variables), "slack" with one slack
+        variable per entry and two linear rows (exact at the optimum; more variables and
+        rows). Either way the plan is re-checked with the exact margins. Ignored for
+        ``tube="ellipsoid"``.
     eigenvalue_bound : str, optional
-        Upper bound of the largest eigenvalue in the reach radius (see
-        :mod:`safempc.eigen_bounds`); default: that module's default.
+        Upper bound of the largest eigenvalue in the ellipsoid's reach radius (see
+        :mod:`safempc.eigen_bounds`); default: that module's default. Irrelevant for
+        ``tube="zonotope"``, whose reach radius is the interval-hull bound of its
+        generators and needs no eigenvalue (the name is still validated).
     noise_shape : array_like, shape (n_x, n_x), optional
-        Ellipsoid bounding additive process noise at the confidence the user wants.
+        Ellipsoid bounding additive process noise at the confidence the user wants (a
+        zonotope tube adds its bounding box ``+- sqrt(W_ii)``).
     """
 
     safe_set: Polytope
     lipschitz: LipschitzConstants | GuaranteedTerms
+    tube: str = "ellipsoid"
+    zonotope_margins: str = "smooth"
     eigenvalue_bound: str | None = None
     noise_shape: NDArray[np.float64] | None = None
 
@@ -284,6 +307,11 @@ class SafeMPCConfig(MPCConfig):
             raise ParameterError("lipschitz must be LipschitzConstants or GuaranteedTerms "
                                  f"(GuaranteedResidual.terms()), got "
                                  f"{type(self.lipschitz).__name__}")
+        if not isinstance(self.tube, str) or self.tube not in TUBES:
+            raise ParameterError(f"tube must be one of {TUBES}, got {self.tube!r}")
+        if self.zonotope_margins not in ("smooth", "slack"):
+            raise ParameterError(f"zonotope_margins must be one of ('smooth', 'slack'), got "
+                                 f"{self.zonotope_margins!r}")
         n_x = self.n_x
         if self.lipschitz.n_outputs != n_x:
             raise DimensionError(f"lipschitz has {self.lipschitz.n_outputs} outputs, the "
