@@ -79,6 +79,8 @@ def as_vector(value: ArrayLike, name: str, length: int | None = None,
 
     A scalar is accepted where ``length`` is 1.
     """
+    if isinstance(value, (str, bytes)):
+        raise DimensionError(f"{name} must be a numeric array, got the string {value!r}")
     array = np.asarray(value, dtype=np.float64) if np.isscalar(value) else value
     if np.ndim(array) == 0 and length == 1:
         array = np.reshape(array, (1,))

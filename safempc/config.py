@@ -7,6 +7,7 @@ A configuration describes the problem; the controller (:class:`safempc.SafeMPC`,
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Any, Callable, Union
 
@@ -37,6 +38,13 @@ OBJECTIVES = ("exploration", "initial_std", "exploration_performance", "tracking
 TUBES = ("ellipsoid", "zonotope")
 
 
+def _check_count(value: Any, name: str) -> None:
+    """Raise ParameterError unless ``value`` is an integer >= 1 (``2.5`` is not truncated)."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) \
+            or value < 1:
+        raise ParameterError(f"{name} must be an integer >= 1, got {value!r}")
+
+
 @dataclass(frozen=True)
 class PerformanceTrajectory:
     """A performance trajectory planned beside the safety trajectory (5.12).
@@ -64,8 +72,8 @@ class PerformanceTrajectory:
     feedback: bool = False
 
     def __post_init__(self) -> None:
-        if int(self.horizon) < 1:
-            raise ParameterError(f"horizon must be >= 1, got {self.horizon}")
+        _check_count(self.horizon, "horizon")
+        _check_count(self.shared_inputs, "shared_inputs")
         if not 1 <= int(self.shared_inputs) <= int(self.horizon):
             raise ParameterError(f"shared_inputs must be in [1, horizon], got "
                                  f"{self.shared_inputs}")
@@ -116,7 +124,7 @@ class TrackingCost:
 
 
 @dataclass(frozen=True, kw_only=True)
-class MPCConfig:
+class MPCConfig(ABC):
     """What every tube MPC of this package shares: horizon, constraints, objective, solver.
 
     The base of :class:`SafeMPCConfig` and :class:`CautiousMPCConfig`, which add what
@@ -159,6 +167,10 @@ class MPCConfig:
         plan counts as feasible only if every margin, re-evaluated numerically, is >= 0.
     strict : bool, default False
         Raise :class:`safempc.exceptions.PlanningError` instead of falling back.
+    failures_before_warning : int, default 10
+        After this many consecutive steps without a new plan, ``step`` warns once
+        (:class:`safempc.exceptions.BackupWarning`) that the controller runs on its
+        backup; ``info.consecutive_failures`` counts them at every step.
     """
 
     horizon: int
@@ -173,6 +185,7 @@ class MPCConfig:
     solver: IpoptOptions = field(default_factory=IpoptOptions)
     margin_tolerance: float = 1e-6
     strict: bool = False
+    failures_before_warning: int = 10
 
     def __post_init__(self) -> None:
         raise TypeError("MPCConfig is the shared base; use SafeMPCConfig or "
@@ -180,8 +193,8 @@ class MPCConfig:
 
     def _check_shared_types(self) -> None:
         """Checks that need no state dimension."""
-        if int(self.horizon) < 1:
-            raise ParameterError(f"horizon must be >= 1, got {self.horizon}")
+        _check_count(self.horizon, "horizon")
+        _check_count(self.failures_before_warning, "failures_before_warning")
         object.__setattr__(self, "horizon", int(self.horizon))
         check_positive(self.beta, "beta")
         check_positive(self.margin_tolerance, "margin_tolerance")
@@ -228,9 +241,9 @@ class MPCConfig:
                                  "state dimension")
 
     @property
+    @abstractmethod
     def n_x(self) -> int:
-        """State dimension."""
-        raise NotImplementedError
+        """State dimension (each configuration knows where its state dimension comes from)."""
 
     @property
     def n_u(self) -> int:
@@ -303,6 +316,9 @@ class SafeMPCConfig(MPCConfig):
         self._check_shared_types()
         if not isinstance(self.safe_set, Polytope):
             raise ParameterError("safe_set must be a Polytope")
+        if not self.safe_set.bounded:
+            raise ParameterError("safe_set must be bounded: the backup is known to be safe "
+                                 "on a bounded set only (Assumption 8)")
         if not isinstance(self.lipschitz, (LipschitzConstants, GuaranteedTerms)):
             raise ParameterError("lipschitz must be LipschitzConstants or GuaranteedTerms "
                                  f"(GuaranteedResidual.terms()), got "

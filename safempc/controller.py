@@ -14,6 +14,7 @@ back.
 from __future__ import annotations
 
 import time
+import warnings
 from typing import Callable, Protocol
 
 import control
@@ -25,7 +26,7 @@ from safempc.models.dynamics import PriorModel
 from safempc.models.exceptions import DimensionError, ParameterError
 from safempc.models.residual import ResidualModel
 from safempc.config import MPCConfig, SafeMPCConfig
-from safempc.exceptions import PlanningError
+from safempc.exceptions import BackupWarning, OutsideConstraintsWarning, PlanningError
 from safempc.nlp import SafeMPCProblem, TubePredictor
 from safempc.plan import InputSource, Plan, StepInfo
 from safempc.predictor import EllipsoidalPredictor
@@ -126,6 +127,9 @@ class TubeMPC:
         self.info: StepInfo | None = None
         self._plan_age = 0
         self._warm: SolveResult | None = None
+        self._failures = 0
+        self._outside = False
+        self._warned_outside = getattr(self, "_warned_outside", False)
 
     def set_target(self, target: ArrayLike) -> None:
         """Change the tracking target, shape (n_x,) (a parameter: no rebuild)."""
@@ -170,17 +174,36 @@ class TubeMPC:
             raise ParameterError("this configuration optimises the initial state "
                                  "(initial_state_set); use plan_once() instead of step()")
         state = as_vector(x, "x", self.config.n_x)
+        self._outside = self._check_inside(state)
         theta = self._model_parameters()
         result = self._solve(state, theta, self._warm_guess())
         plan, reason = self._verify(state, theta, result)
         if plan is not None:
             self.plan, self._plan_age, self._warm = plan, 0, result
+            self._failures = 0
             self.info = self._info(result, True, InputSource.PLAN, 0, plan.min_margin,
                                    result.status)
             return plan.k[0].copy()
         if self.config.strict:
             raise PlanningError(f"no feasible plan at x = {state}: {reason}")
+        self._failures += 1
+        if self._failures == self.config.failures_before_warning:
+            warnings.warn(f"no plan in {self._failures} consecutive steps (last: {reason}): "
+                          "the controller runs on its shifted plan and backup; see "
+                          "info.consecutive_failures", BackupWarning, stacklevel=2)
         return self._fallback(state, result, reason)
+
+    def _check_inside(self, state: NDArray[np.float64]) -> bool:
+        """Whether ``state`` lies outside the state constraints (warned about once)."""
+        constraints = self.config.state_constraints
+        if constraints is None or bool(constraints.contains(state, tol=1e-9)):
+            return False
+        if not self._warned_outside:
+            self._warned_outside = True
+            warnings.warn(f"x = {state} lies outside the state constraints: the guarantee "
+                          "assumes states inside them (info.outside_constraints)",
+                          OutsideConstraintsWarning, stacklevel=3)
+        return True
 
     def plan_once(self, x: ArrayLike, guess: ArrayLike | None = None
                   ) -> tuple[Plan | None, StepInfo]:
@@ -312,7 +335,9 @@ class TubeMPC:
         return StepInfo(feasible=feasible, solver_success=result.success, status=status,
                         iterations=result.iterations, solve_time=result.solve_time,
                         source=source, plan_step=plan_step, min_margin=min_margin,
-                        clipped=clipped, objective=result.f)
+                        clipped=clipped, objective=result.f,
+                        consecutive_failures=self._failures,
+                        outside_constraints=self._outside)
 
 
 class SafeMPC(TubeMPC):

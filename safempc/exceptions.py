@@ -28,4 +28,12 @@ class PlanningError(SafeMPCError, RuntimeError):
     """In strict mode: no feasible, verified plan was found at this step."""
 
 
-__all__ += ["PlanningError"]
+class BackupWarning(UserWarning):
+    """The controller has found no plan for many steps in a row and runs on its backup."""
+
+
+class OutsideConstraintsWarning(UserWarning):
+    """``step`` was given a state outside the state constraints, where no guarantee holds."""
+
+
+__all__ += ["PlanningError", "BackupWarning", "OutsideConstraintsWarning"]

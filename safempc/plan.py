@@ -142,6 +142,11 @@ class StepInfo:
         The input was saturated to the input box (a shifted plan step outside its tube).
     objective : float
         The objective value of the returned solution (NaN if none).
+    consecutive_failures : int
+        Steps in a row, this one included, without a new plan (0 when this step planned).
+    outside_constraints : bool
+        The measured state lay outside the configuration's state constraints: the
+        guarantee assumes it inside, and the plan (if any) starts from where it is.
     """
 
     feasible: bool
@@ -154,3 +159,5 @@ class StepInfo:
     min_margin: float
     clipped: bool = False
     objective: float = float("nan")
+    consecutive_failures: int = 0
+    outside_constraints: bool = False
