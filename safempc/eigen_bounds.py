@@ -105,6 +105,7 @@ __all__ = [
     "EIGENVALUE_BOUNDS",
     "DEFAULT_EIGENVALUE_BOUND",
     "lambda_max_upper_bound",
+    "factor_lambda_max_bound",
     "schatten_bound",
     "trace_bound",
     "check_bound_name",
@@ -283,6 +284,43 @@ def schatten_bound(M: Matrix, k: int) -> Matrix:
         raise ParameterError(f"k must be a power of two, got {k}")
     M = _casadi(M)
     return _schatten(0.5 * (M + ca.transpose(M)), k, 0.0)
+
+
+def factor_lambda_max_bound(Q: Matrix, F: Matrix, method: str = DEFAULT_EIGENVALUE_BOUND,
+                            spread: Matrix | None = None) -> Matrix:
+    """A smooth guaranteed upper bound of ``lambda_max(F Q F^T)`` for any (symbolic) ``F``.
+
+    ``max ||F (x - p)||^2`` over ``E(p, Q)``, for a factor that is itself a CasADi
+    expression (a metric factor read from parameters times ``S = [I; K]``), where
+    :func:`lambda_max_upper_bound` needs a constant metric. The matrix ``F Q F^T`` is formed
+    and symmetrised as in step 1 of the module docstring; the margin that covers forming it
+    is ``2 gamma_(4 n + 3) spread^2 tr(Q)`` (entrywise ``|F| |Q| |F^T|`` with
+    ``|Q_ij| <= sqrt(Q_ii Q_jj)``), and step 2's factor covers the squarings.
+
+    Parameters
+    ----------
+    Q : matrix, shape (n, n)
+        Symmetric positive semi-definite.
+    F : matrix, shape (r, n)
+        Any factor (NumPy, DM, SX or MX).
+    method : str, default ``"schatten8"``
+    spread : scalar, optional
+        An upper bound of ``|| |F| ||_F`` over the exact factor's entries, for a factor
+        that was itself computed, e.g. ``F = R_x + R_u K``: ``||R_x||_F + ||R_u||_F ||K||_F``
+        bounds both it and the rounding of forming it (counted in ``gamma``). Default
+        ``||F||_F`` for a factor given exactly.
+
+    Returns
+    -------
+    scalar (1 x 1 CasADi matrix)
+    """
+    k = check_bound_name(method)
+    Q, F = _casadi(Q), _casadi(F)
+    n = Q.shape[0]
+    A = ca.mtimes(ca.mtimes(F, Q), ca.transpose(F))
+    spread_sq = ca.sumsqr(F) if spread is None else spread ** 2
+    margin = 2.0 * _gamma(4 * n + 3) * spread_sq * ca.trace(Q)
+    return _schatten(0.5 * (A + ca.transpose(A)), k, margin)
 
 
 def lambda_max_upper_bound(Q: Matrix, K: Matrix | None = None,

@@ -38,7 +38,7 @@ from safempc.models.exceptions import DimensionError, NonFiniteError, ParameterE
 from safempc.models.residual import LipschitzConstants, ResidualModel
 from safempc.models.guaranteed_residual import GuaranteedTerms
 from safempc.eigen_bounds import DEFAULT_EIGENVALUE_BOUND, check_bound_name, \
-    lambda_max_upper_bound, schatten_bound
+    factor_lambda_max_bound, lambda_max_upper_bound
 from safempc.ellipsoid import box_to_ellipsoid_shape, minkowski_shape
 from safempc.guaranteed_remainder import GuaranteedRemainder
 
@@ -344,10 +344,10 @@ class EllipsoidalPredictor:
 
     def _factor_reach(self, Q: Expr, K: Expr, F: Expr) -> Expr:
         """``sqrt(lambda_max(F S Q S^T F^T))``, bounded: ``max ||F S (x - p)||`` over E(p, Q)."""
-        FS = F[:, :self.n_x] + ca.mtimes(F[:, self.n_x:], K)
-        A = ca.mtimes(ca.mtimes(FS, Q), ca.transpose(FS))
-        bound = schatten_bound(0.5 * (A + ca.transpose(A)),
-                               check_bound_name(self._eigenvalue_bound))
+        F_x, F_u = F[:, :self.n_x], F[:, self.n_x:]
+        FS = F_x + ca.mtimes(F_u, K)
+        spread = ca.norm_fro(F_x) + ca.norm_fro(F_u) * ca.norm_fro(K)
+        bound = factor_lambda_max_bound(Q, FS, self._eigenvalue_bound, spread)
         return ca.sqrt(bound + EPS_RADIUS)
 
     def _remainder(self, Q: Expr, K: Expr, std: Expr) -> Expr:

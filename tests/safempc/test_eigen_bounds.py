@@ -322,3 +322,34 @@ def test_symmetric_form_is_exactly_symmetric(metric: str) -> None:
     Bs, _ = _symmetric_form(Qs, Ks, W)
     value = np.asarray(ca.Function("B", [Qs, Ks], [Bs])(Q, K))
     assert np.array_equal(value, value.T)
+
+
+def test_the_factor_bound_holds_against_60_digit_eigenvalues() -> None:
+    """factor_lambda_max_bound(Q, F) >= lambda_max(F Q F^T), F symbolic or not, with
+    near-cancelling factors F = R_x + R_u K (the guaranteed remainder's reach)."""
+    import casadi as ca
+    import mpmath
+
+    from safempc.eigen_bounds import factor_lambda_max_bound
+
+    mpmath.mp.dps = 60
+    rng = np.random.default_rng(42)
+    for case in range(60):
+        n, m = 4, 1
+        L = rng.normal(size=(n, n)) * 10.0 ** rng.uniform(-3, 1)
+        Q = L @ L.T if case % 3 else np.outer(L[:, 0], L[:, 0])   # thin Q too
+        K = rng.normal(size=(m, n)) * 10.0 ** rng.uniform(0, 4)
+        R_u = rng.normal(size=(n + m, m))
+        R_x = -R_u @ K + 1e-6 * rng.normal(size=(n + m, n)) if case % 2 else \
+            rng.normal(size=(n + m, n))
+        F = R_x + R_u @ K
+        spread = np.linalg.norm(R_x) + np.linalg.norm(R_u) * np.linalg.norm(K)
+        bound = float(factor_lambda_max_bound(Q, F, spread=spread))
+        exact = mpmath.matrix(F.tolist()) * mpmath.matrix(Q.tolist()) \
+            * mpmath.matrix(F.T.tolist())
+        top = max(mpmath.eigsy(exact)[0])
+        assert bound >= float(top), (case, bound, float(top))
+        # symbolic F: the same number
+        X = ca.SX.sym("F", *F.shape)
+        f = ca.Function("f", [X], [factor_lambda_max_bound(Q, X, spread=spread)])
+        assert abs(float(f(F)) - bound) <= 1e-12 * max(1.0, abs(bound))
