@@ -31,16 +31,15 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from safempc.models._validation import as_array, as_matrix, as_vector, check_positive, \
-    check_symmetric_psd
+from safempc.models._validation import as_array, as_matrix, as_vector, check_symmetric_psd
 from safempc.models.dynamics import PriorModel
 from safempc.models.exceptions import DimensionError, NonFiniteError, ParameterError
-from safempc.models.residual import LipschitzConstants, ResidualModel
 from safempc.models.guaranteed_residual import GuaranteedTerms
-from safempc.eigen_bounds import DEFAULT_EIGENVALUE_BOUND, check_bound_name, \
-    factor_lambda_max_bound, lambda_max_upper_bound
+from safempc.models.residual import LipschitzConstants, ResidualModel
+from safempc.eigen_bounds import DEFAULT_EIGENVALUE_BOUND, factor_lambda_max_bound, \
+    lambda_max_upper_bound
 from safempc.ellipsoid import box_to_ellipsoid_shape, minkowski_shape
-from safempc.guaranteed_remainder import GuaranteedRemainder
+from safempc.tube_predictor import TubePredictorBase
 
 __all__ = ["EllipsoidalPredictor", "remainder_half_widths", "EPS_RADIUS"]
 
@@ -135,7 +134,7 @@ def _matrix(value: ArrayLike | Expr, name: str, rows: int, cols: int) -> Expr:
     return value
 
 
-class EllipsoidalPredictor:
+class EllipsoidalPredictor(TubePredictorBase):
     """Propagates ellipsoidal confidence sets of a prior plus a learned residual.
 
     Parameters
@@ -166,55 +165,13 @@ class EllipsoidalPredictor:
         ``beta <= 0``, an unknown bound, an indefinite or non-symmetric noise shape.
     """
 
-    def __init__(self, prior: PriorModel, model: ResidualModel, lipschitz: LipschitzConstants,
-                 beta: float, *, eigenvalue_bound: str = DEFAULT_EIGENVALUE_BOUND,
+    def __init__(self, prior: PriorModel, model: ResidualModel,
+                 lipschitz: LipschitzConstants | GuaranteedTerms, beta: float, *,
+                 eigenvalue_bound: str = DEFAULT_EIGENVALUE_BOUND,
                  noise_shape: ArrayLike | None = None, weights: str = "auto") -> None:
-        if not isinstance(prior, PriorModel):
-            raise ParameterError(f"prior must be a PriorModel, got {type(prior).__name__}")
-        guaranteed = isinstance(lipschitz, GuaranteedTerms)
-        if guaranteed:
-            n_x = prior.n_x
-            self._guaranteed: GuaranteedRemainder | None = GuaranteedRemainder(
-                lipschitz, n_x, ca.DM(np.asarray(prior.gradient_lipschitz, dtype=float)),
-                check_positive(beta, "beta"), weights)
-            if lipschitz.offset + lipschitz.size != int(model.n_parameters):
-                raise DimensionError("lipschitz (GuaranteedTerms) must end at the model's "
-                                     f"n_parameters = {model.n_parameters}")
-            lipschitz = LipschitzConstants.zeros(n_x)
-        else:
-            self._guaranteed = None
-        if not isinstance(lipschitz, LipschitzConstants):
-            raise ParameterError("lipschitz must be LipschitzConstants, got "
-                                 f"{type(lipschitz).__name__}")
-        n_x, n_u = prior.n_x, prior.n_u
-        if int(model.n_inputs) != n_x + n_u:
-            raise DimensionError(f"model.n_inputs must be n_x + n_u = {n_x + n_u}, "
-                                 f"got {model.n_inputs}")
-        if int(model.n_outputs) != n_x:
-            raise DimensionError(f"model.n_outputs must be n_x = {n_x}, got {model.n_outputs}")
-        if lipschitz.n_outputs != n_x:
-            raise DimensionError(f"lipschitz must have n_outputs = n_x = {n_x}, "
-                                 f"got {lipschitz.n_outputs}")
-        function = model.casadi_function()
-        n_p = int(model.n_parameters)
-        expected = [(n_x + n_u, 1), (n_p, 1)]
-        if function.n_in() != 2 or [function.size_in(i) for i in range(2)] != expected:
-            raise DimensionError(f"model.casadi_function() inputs must have shapes {expected}")
-        out_expected = [(n_x, 1), (n_x, 1), (n_x, n_x + n_u)]
-        if function.n_out() != 3 or [function.size_out(i) for i in range(3)] != out_expected:
-            raise DimensionError(f"model.casadi_function() outputs must have shapes "
-                                 f"{out_expected}")
-        self._beta = check_positive(beta, "beta")
-        check_bound_name(eigenvalue_bound)
-        self._eigenvalue_bound = eigenvalue_bound
-        self._noise: NDArray[np.float64] | None = None
-        if noise_shape is not None:
-            self._noise = check_symmetric_psd(as_matrix(noise_shape, "noise_shape", n_x, n_x),
-                                              "noise_shape")
-        self._prior = prior
-        self._model = model
-        self._residual = function
-        self._n_x, self._n_u, self._n_p = n_x, n_u, n_p
+        lipschitz = self._setup(prior, model, lipschitz, beta, eigenvalue_bound, noise_shape,
+                                weights)
+        n_x, n_u = self._n_x, self._n_u
         prior_curvature = np.asarray(prior.gradient_lipschitz, dtype=float)
         mean_curvature = np.asarray(lipschitz.mean_gradient, dtype=float)
         self._metric: list[ca.DM | None] | None = None
@@ -230,39 +187,6 @@ class EllipsoidalPredictor:
                 else None
         self._std_lipschitz = ca.DM(np.asarray(lipschitz.std))
         self._term_constants = (prior_curvature, mean_curvature)   # for remainder_terms
-        self._h = prior.casadi_function()
-        self._rollouts: dict[int, ca.Function] = {}
-
-    # properties ----------------------------------------------------------------------------
-    @property
-    def n_x(self) -> int:
-        """State dimension."""
-        return self._n_x
-
-    @property
-    def n_u(self) -> int:
-        """Input dimension."""
-        return self._n_u
-
-    @property
-    def n_parameters(self) -> int:
-        """Length of the residual model's parameter vector ``theta``."""
-        return self._n_p
-
-    @property
-    def beta(self) -> float:
-        """Confidence scaling."""
-        return self._beta
-
-    @property
-    def eigenvalue_bound(self) -> str:
-        """Name of the ``lambda_max`` upper bound."""
-        return self._eigenvalue_bound
-
-    @property
-    def noise_shape(self) -> NDArray[np.float64] | None:
-        """Shape of the noise ellipsoid, or None."""
-        return None if self._noise is None else self._noise.copy()
 
     # graph building --------------------------------------------------------------------------
     def _add_noise(self, Q: Expr) -> Expr:
@@ -434,11 +358,6 @@ class EllipsoidalPredictor:
         return self._rollouts[horizon]
 
     # numeric wrappers ------------------------------------------------------------------------
-    def _theta(self, theta: ArrayLike | None) -> NDArray[np.float64]:
-        if theta is None:
-            theta = self._model.parameter_vector()
-        return as_vector(np.ravel(np.asarray(theta, dtype=np.float64)), "theta", self.n_parameters)
-
     def predict(self, x0: ArrayLike, k: ArrayLike, K: ArrayLike,
                 theta: ArrayLike | None = None) -> tuple[NDArray[np.float64],
                                                          NDArray[np.float64]]:

@@ -52,14 +52,13 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from safempc.models._validation import as_array, as_matrix, as_vector, check_positive, \
-    check_symmetric_psd
+from safempc.models._validation import as_array, as_matrix, as_vector, check_positive
 from safempc.models.dynamics import PriorModel
 from safempc.models.exceptions import DimensionError, NonFiniteError, ParameterError
 from safempc.models.guaranteed_residual import GuaranteedTerms
 from safempc.models.residual import LipschitzConstants, ResidualModel
-from safempc.eigen_bounds import DEFAULT_EIGENVALUE_BOUND, check_bound_name
-from safempc.guaranteed_remainder import GuaranteedRemainder
+from safempc.eigen_bounds import DEFAULT_EIGENVALUE_BOUND
+from safempc.tube_predictor import TubePredictorBase
 from safempc.predictor import EPS_RADIUS, call_inline
 from safempc.zonotope import EPS_ABS, box_generators, linear_generators, smooth_abs
 
@@ -149,7 +148,7 @@ def _psd_root(matrix: NDArray[np.float64]) -> NDArray[np.float64]:
     return (vectors * np.sqrt(np.maximum(values, 0.0))) @ vectors.T
 
 
-class ZonotopePredictor:
+class ZonotopePredictor(TubePredictorBase):
     """Propagates zonotopic confidence sets of a prior plus a learned residual.
 
     Parameters
@@ -180,54 +179,17 @@ class ZonotopePredictor:
                  beta: float, *, eigenvalue_bound: str = DEFAULT_EIGENVALUE_BOUND,
                  noise_shape: ArrayLike | None = None, reach_bound: str = "box",
                  abs_eps: float = EPS_ABS, weights: str = "auto") -> None:
-        if not isinstance(prior, PriorModel):
-            raise ParameterError(f"prior must be a PriorModel, got {type(prior).__name__}")
-        self._guaranteed: GuaranteedRemainder | None = None
-        if isinstance(lipschitz, GuaranteedTerms):
-            self._guaranteed = GuaranteedRemainder(
-                lipschitz, prior.n_x, ca.DM(np.asarray(prior.gradient_lipschitz, dtype=float)),
-                check_positive(beta, "beta"), weights)
-            if lipschitz.offset + lipschitz.size != int(model.n_parameters):
-                raise DimensionError("lipschitz (GuaranteedTerms) must end at the model's "
-                                     f"n_parameters = {model.n_parameters}")
-            lipschitz = LipschitzConstants.zeros(prior.n_x)
-        if not isinstance(lipschitz, LipschitzConstants):
-            raise ParameterError("lipschitz must be LipschitzConstants, got "
-                                 f"{type(lipschitz).__name__}")
-        n_x, n_u = prior.n_x, prior.n_u
-        if int(model.n_inputs) != n_x + n_u:
-            raise DimensionError(f"model.n_inputs must be n_x + n_u = {n_x + n_u}, "
-                                 f"got {model.n_inputs}")
-        if int(model.n_outputs) != n_x:
-            raise DimensionError(f"model.n_outputs must be n_x = {n_x}, got {model.n_outputs}")
-        if lipschitz.n_outputs != n_x:
-            raise DimensionError(f"lipschitz must have n_outputs = n_x = {n_x}, "
-                                 f"got {lipschitz.n_outputs}")
-        function = model.casadi_function()
-        n_p = int(model.n_parameters)
-        expected = [(n_x + n_u, 1), (n_p, 1)]
-        if function.n_in() != 2 or [function.size_in(i) for i in range(2)] != expected:
-            raise DimensionError(f"model.casadi_function() inputs must have shapes {expected}")
-        out_expected = [(n_x, 1), (n_x, 1), (n_x, n_x + n_u)]
-        if function.n_out() != 3 or [function.size_out(i) for i in range(3)] != out_expected:
-            raise DimensionError(f"model.casadi_function() outputs must have shapes "
-                                 f"{out_expected}")
+        lipschitz = self._setup(prior, model, lipschitz, beta, eigenvalue_bound, noise_shape,
+                                weights)
+        n_x, n_u = self._n_x, self._n_u
         if reach_bound not in REACH_BOUNDS:
             raise ParameterError(f"reach_bound must be one of {sorted(REACH_BOUNDS)}, "
                                  f"got {reach_bound!r}")
         self._reach_bound = reach_bound
         self._abs_eps = check_positive(abs_eps, "abs_eps")
-        self._beta = check_positive(beta, "beta")
-        check_bound_name(eigenvalue_bound)
-        self._eigenvalue_bound = eigenvalue_bound
-        self._noise: NDArray[np.float64] | None = None
         self._noise_box: ca.DM | None = None
-        if noise_shape is not None:
-            self._noise = check_symmetric_psd(as_matrix(noise_shape, "noise_shape", n_x, n_x),
-                                              "noise_shape")
+        if self._noise is not None:
             self._noise_box = ca.DM(np.diag(np.sqrt(np.maximum(np.diag(self._noise), 0.0))))
-        self._prior, self._model, self._residual = prior, model, function
-        self._n_x, self._n_u, self._n_p = n_x, n_u, n_p
         mean_curvature = np.asarray(lipschitz.mean_gradient, dtype=float)
         # Output j's metric root R_j (None: Euclidean); None in the list: no terms at all.
         self._roots: list[ca.DM | None] | None = None
@@ -240,44 +202,12 @@ class ZonotopePredictor:
             "prior_curvature": ca.DM(np.asarray(prior.gradient_lipschitz, dtype=float)),
             "mean_curvature": ca.DM(mean_curvature),
             "std_lipschitz": ca.DM(np.asarray(lipschitz.std, dtype=float))}
-        self._h = prior.casadi_function()
-        self._rollouts: dict[int, ca.Function] = {}
 
     # properties ------------------------------------------------------------------------------
-    @property
-    def n_x(self) -> int:
-        """State dimension."""
-        return self._n_x
-
-    @property
-    def n_u(self) -> int:
-        """Input dimension."""
-        return self._n_u
-
-    @property
-    def n_parameters(self) -> int:
-        """Length of the residual model's parameter vector ``theta``."""
-        return self._n_p
-
-    @property
-    def beta(self) -> float:
-        """Confidence scaling."""
-        return self._beta
-
-    @property
-    def eigenvalue_bound(self) -> str:
-        """The (unused) eigenvalue bound name, kept for a common signature."""
-        return self._eigenvalue_bound
-
     @property
     def reach_bound(self) -> str:
         """Name of the reach radius bound."""
         return self._reach_bound
-
-    @property
-    def noise_shape(self) -> NDArray[np.float64] | None:
-        """Shape of the noise ellipsoid, or None."""
-        return None if self._noise is None else self._noise.copy()
 
     def remainder_constants(self) -> dict[str, ca.DM]:
         """The constants the remainder uses, each (n_x, 1): ``prior_curvature``,
@@ -451,12 +381,6 @@ class ZonotopePredictor:
         return self._rollouts[horizon]
 
     # numeric wrappers ------------------------------------------------------------------------
-    def _theta(self, theta: ArrayLike | None) -> NDArray[np.float64]:
-        if theta is None:
-            theta = self._model.parameter_vector()
-        return as_vector(np.ravel(np.asarray(theta, dtype=np.float64)), "theta",
-                         self.n_parameters)
-
     def predict(self, x0: ArrayLike, k: ArrayLike, K: ArrayLike,
                 theta: ArrayLike | None = None) -> tuple[NDArray[np.float64],
                                                          list[NDArray[np.float64]]]:
