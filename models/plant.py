@@ -155,22 +155,17 @@ class Plant(ABC, Generic[P]):
         The same as :meth:`continuous_jacobian` for a plant without a hand-written
         Jacobian; for one with, the independent check of it.
 
-        Parameters
-        ----------
-        x : array_like, shape (n_x,)
-        u : array_like, shape (n_u,)
-        parameters : optional
-            Parameters to use instead of the true ones.
-
-        Returns
-        -------
-        A_c : ndarray, shape (n_x, n_x)
-        B_c : ndarray, shape (n_x, n_u)
+        Parameters and returns as :meth:`continuous_jacobian`.
         """
+        return self._jacobian_at(Plant._jacobian, x, u, parameters)
+
+    def _jacobian_at(self, jacobian: Callable[..., tuple[Array, Array]], x: ArrayLike,
+                     u: ArrayLike, parameters: P | None) -> tuple[Array, Array]:
+        """``jacobian(self, x, u, p)`` at a checked point, ``p`` the true parameters by
+        default."""
         xv = as_vector(x, "x", self.n_x)
         uv = as_vector(u, "u", self.n_u)
-        return Plant._jacobian(self, xv, uv,
-                               self._parameters if parameters is None else parameters)
+        return jacobian(self, xv, uv, self._parameters if parameters is None else parameters)
 
     @classmethod
     def from_ode(cls, vector_field: Callable[..., Any], n_x: int, n_u: int, dt: float,
@@ -276,9 +271,7 @@ class Plant(ABC, Generic[P]):
         A_c : ndarray, shape (n_x, n_x)
         B_c : ndarray, shape (n_x, n_u)
         """
-        xv = as_vector(x, "x", self.n_x)
-        uv = as_vector(u, "u", self.n_u)
-        return self._jacobian(xv, uv, self._parameters if parameters is None else parameters)
+        return self._jacobian_at(type(self)._jacobian, x, u, parameters)
 
     # discrete time ---------------------------------------------------------------------
     def step(self, x: ArrayLike, u: ArrayLike,
