@@ -119,25 +119,19 @@ def _np_margins(H: NDArray, h: NDArray, p: NDArray, Q: NDArray) -> NDArray:
 
 
 @dataclass(frozen=True)
-class TubeConstraints:
-    """State, input and terminal constraints on a tube ``R_1..R_T`` with inputs.
+class TubePolytopes:
+    """The polytopes a tube is kept in, checked once for every tube kind.
 
     Parameters
     ----------
     state : Polytope or None
-        State constraints, imposed on ``R_1..R_{T-1}``.
+        State constraints, imposed on ``R_1..R_{T-1}`` (and on ``R_T`` without ``terminal``).
     inputs : Polytope
-        Input constraints (``Polytope.from_box`` for boxes), imposed on the point input
-        ``u_0 = k_0`` and on the input ellipsoids ``u_t(R_t)``, ``t = 1..T-1``.
+        Input constraints, imposed on ``u_0 = k_0`` and on the input sets ``t = 1..T-1``.
     terminal : Polytope or None
-        The safe set; ``R_T`` must lie inside it. ``None`` drops the terminal constraint
-        (the cautious baseline); then the state constraints also apply to ``R_T``.
+        The safe set ``R_T`` must lie in; ``None`` drops the terminal constraint.
     state_dim : int, optional
         The state dimension; needed only when ``state`` and ``terminal`` are both None.
-
-    Notes
-    -----
-    The rows of ``g`` are the blocks of :meth:`add_rows`.
     """
 
     state: Polytope | None
@@ -167,6 +161,11 @@ class TubeConstraints:
         """State dimension."""
         return int(self.state_dim)
 
+    @property
+    def n_u(self) -> int:
+        """Input dimension."""
+        return self.inputs.dim
+
     def _state_steps(self, horizon: int) -> int:
         """Tube sets the state constraints apply to: R_1..R_{T-1}, and R_T without a
         terminal set."""
@@ -174,10 +173,36 @@ class TubeConstraints:
             return 0
         return horizon if self.terminal is None else horizon - 1
 
-    @property
-    def n_u(self) -> int:
-        """Input dimension."""
-        return self.inputs.dim
+    def _add_polytope_rows(self, layout: BlockLayout, horizon: int, lower: float) -> None:
+        """The ``"state"``, ``"input"`` and ``"terminal"`` row blocks (see ``add_rows``)."""
+        n_state = 0 if self.state is None else self.state.n_rows
+        layout.add("state", n_state, steps=self._state_steps(horizon), lower=lower)
+        layout.add("input", self.inputs.n_rows, steps=horizon, lower=lower)
+        layout.add("terminal", 0 if self.terminal is None else self.terminal.n_rows,
+                   lower=lower)
+
+
+@dataclass(frozen=True)
+class TubeConstraints(TubePolytopes):
+    """State, input and terminal constraints on a tube ``R_1..R_T`` with inputs.
+
+    Parameters
+    ----------
+    state : Polytope or None
+        State constraints, imposed on ``R_1..R_{T-1}``.
+    inputs : Polytope
+        Input constraints (``Polytope.from_box`` for boxes), imposed on the point input
+        ``u_0 = k_0`` and on the input ellipsoids ``u_t(R_t)``, ``t = 1..T-1``.
+    terminal : Polytope or None
+        The safe set; ``R_T`` must lie inside it. ``None`` drops the terminal constraint
+        (the cautious baseline); then the state constraints also apply to ``R_T``.
+    state_dim : int, optional
+        The state dimension; needed only when ``state`` and ``terminal`` are both None.
+
+    Notes
+    -----
+    The rows of ``g`` are the blocks of :meth:`add_rows`.
+    """
 
     def n_constraints(self, horizon: int) -> int:
         """Number of rows of ``g`` for a tube of ``horizon`` steps."""
@@ -197,11 +222,7 @@ class TubeConstraints:
         BlockLayout
             ``layout`` itself.
         """
-        n_state = 0 if self.state is None else self.state.n_rows
-        layout.add("state", n_state, steps=self._state_steps(horizon), lower=lower)
-        layout.add("input", self.inputs.n_rows, steps=horizon, lower=lower)
-        layout.add("terminal", 0 if self.terminal is None else self.terminal.n_rows,
-                   lower=lower)
+        self._add_polytope_rows(layout, horizon, lower)
         return layout
 
     def symbolic_parts(self, centres: Expr | Sequence[Expr], shapes: Expr | Sequence[Expr],

@@ -36,8 +36,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from safempc.models.exceptions import DimensionError, ParameterError
 from safempc.layout import BlockLayout
-from safempc.polytope import Polytope
 from safempc.zonotope import EPS_ABS, exact_halfspace_margins, halfspace_margins
+from safempc.tightening import TubePolytopes
 
 __all__ = ["ZonotopeTubeConstraints", "zonotope_input_margins", "split_generators",
            "MARGIN_FORMS"]
@@ -89,7 +89,7 @@ def _gains(value: Expr | Sequence[Expr] | ArrayLike, rows: int, cols: int) -> li
 
 
 @dataclass(frozen=True)
-class ZonotopeTubeConstraints:
+class ZonotopeTubeConstraints(TubePolytopes):
     """State, input and terminal constraints on a zonotope tube ``R_1..R_T`` with inputs.
 
     Parameters
@@ -111,48 +111,15 @@ class ZonotopeTubeConstraints:
     (``terminal.n_rows``).
     """
 
-    state: Polytope | None
-    inputs: Polytope
-    terminal: Polytope | None
-    state_dim: int | None = None
     eps: float = EPS_ABS
     form: str = "smooth"
 
     def __post_init__(self) -> None:
         if self.form not in MARGIN_FORMS:
             raise ParameterError(f"form must be one of {MARGIN_FORMS}, got {self.form!r}")
-        if not isinstance(self.inputs, Polytope):
-            raise ParameterError("inputs must be a Polytope")
-        for name in ("state", "terminal"):
-            value = getattr(self, name)
-            if value is not None and not isinstance(value, Polytope):
-                raise ParameterError(f"{name} must be a Polytope or None")
         if not (np.isfinite(self.eps) and self.eps >= 0):
             raise ParameterError(f"eps must be finite and >= 0, got {self.eps}")
-        dims = {p.dim for p in (self.state, self.terminal) if p is not None}
-        if self.state_dim is not None:
-            dims.add(int(self.state_dim))
-        if not dims:
-            raise ParameterError("state_dim is needed when state and terminal are both None")
-        if len(dims) > 1:
-            raise DimensionError(f"state, terminal and state_dim disagree on the state "
-                                 f"dimension: {sorted(dims)}")
-        object.__setattr__(self, "state_dim", dims.pop())
-
-    @property
-    def n_x(self) -> int:
-        """State dimension."""
-        return int(self.state_dim)
-
-    @property
-    def n_u(self) -> int:
-        """Input dimension."""
-        return self.inputs.dim
-
-    def _state_steps(self, horizon: int) -> int:
-        if self.state is None:
-            return 0
-        return horizon if self.terminal is None else horizon - 1
+        super().__post_init__()
 
     def n_constraints(self, horizon: int, generator_counts: Sequence[int] | None = None
                       ) -> int:
@@ -213,11 +180,7 @@ class ZonotopeTubeConstraints:
         BlockLayout
             ``layout`` itself.
         """
-        n_state = 0 if self.state is None else self.state.n_rows
-        layout.add("state", n_state, steps=self._state_steps(horizon), lower=lower)
-        layout.add("input", self.inputs.n_rows, steps=horizon, lower=lower)
-        layout.add("terminal", 0 if self.terminal is None else self.terminal.n_rows,
-                   lower=lower)
+        self._add_polytope_rows(layout, horizon, lower)
         if self.form == "slack" and generator_counts is None:
             raise ParameterError("the slack form needs generator_counts")
         layout.add("slack", 0 if generator_counts is None
