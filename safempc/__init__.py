@@ -30,6 +30,7 @@ from safempc.certificate import SafeSetCertificate, certify_safe_set, largest_le
 from safempc.config import (TUBES, CautiousMPCConfig, MPCConfig, PerformanceTrajectory,
                             SafeMPCConfig, TrackingCost)
 from safempc.controller import SafeMPC, TubeMPC, default_gain
+from safempc.gains import GainDesign, design_tube_gains, tube_usage
 from safempc.eigen_bounds import EIGENVALUE_BOUNDS, lambda_max_upper_bound
 from safempc.ellipsoid import Ellipsoid
 from safempc.exceptions import (
@@ -74,6 +75,7 @@ __all__ = [
     "MPCConfig", "SafeMPCConfig", "CautiousMPCConfig", "TrackingCost", "PerformanceTrajectory",
     "TUBES",
     "TubeMPC", "SafeMPC", "CautiousMPC", "CautiousPredictor", "LQRBackup", "default_gain",
+    "design_tube_gains", "GainDesign", "tube_usage",
     "IpoptOptions", "TrajectorySymbols",
     "Plan", "StepInfo", "InputSource",
     # simulation and safe sets
