@@ -18,14 +18,14 @@ the batches to rebuild the GP exactly.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Mapping
 
 import numpy as np
 
 import safempc as sm
 from experiments import cartpole_plots
 from experiments.config import CommonConfig, ConfigError
-from experiments.learning import initial_gp, lipschitz_from, prepare_setup, replay
+from experiments.learning import initial_gp, prepare_setup, replay, tube_model
 from experiments.progress import Progress
 from experiments.registry import Finished
 from experiments.results import RunDir, load_npz
@@ -71,7 +71,17 @@ class Config(CommonConfig):
         R.
     feedback_gain_scale : float, default 1.0
         The tube's feedback gains are this multiple of the LQR gain of the prior with the
-        backup's weights (1: the controller's default gains).
+        backup's weights (1: the controller's default gains); the start of the design.
+    tube : str, default "zonotope"
+    constants : str, default "guaranteed"
+        As in :class:`experiments.config.CommonConfig`; the cart-pole defaults are the
+        tube that fits (issue 19), the pendulum experiments keep the ellipsoid.
+    gain_design : bool, default True
+        Before every episode, SafeMPC's gains ``K_1..K_{T-1}`` are redesigned for the
+        current data by :func:`safempc.design_tube_gains` (from the safe set's centre,
+        warm-started at the last episode's gains); the usage it reaches is recorded.
+    gain_design_iterations : int, default 100
+        L-BFGS-B iterations per design.
     region : tuple of float
         Half-widths of the box of ``(x, x', theta, theta', u)`` for the hyperparameter data
         and the Lipschitz estimate.
@@ -92,13 +102,18 @@ class Config(CommonConfig):
     state_weight: tuple[float, ...] = (1.0, 0.1, 0.5, 0.1)
     input_weight: float = 0.1
     feedback_gain_scale: float = 1.0
+    tube: str = "zonotope"
+    constants: str = "guaranteed"
+    gain_design: bool = True
+    gain_design_iterations: int = 100
     region: tuple[float, ...] = (3.0, 1.7, 0.5, 1.5, 4.0)
     initial_spread: tuple[float, ...] = (0.1, 0.1, 0.05, 0.1)
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if self.episodes < 1 or self.episode_length < 1:
-            raise ConfigError("episodes and episode_length must be >= 1")
+        if self.episodes < 1 or self.episode_length < 1 or self.gain_design_iterations < 1:
+            raise ConfigError("episodes, episode_length and gain_design_iterations must be "
+                              ">= 1")
         if min(self.perf_horizons, default=0) < 0 or not self.perf_horizons:
             raise ConfigError("perf_horizons must be non-empty and >= 0 (0: none)")
         if min(self.cautious_horizons, default=1) < 1:
@@ -109,7 +124,7 @@ class Config(CommonConfig):
                 raise ConfigError(f"{name} needs {size} entries")
 
 
-QUICK: dict[str, Any] = {"horizons": (1,), "perf_horizons": (0,), "cautious_horizons": (5,),
+QUICK: dict[str, Any] = {"horizons": (2,), "perf_horizons": (0,), "cautious_horizons": (5,),
                          "seeds": (0,), "episodes": 2, "episode_length": 10,
                          "max_points": 60, "n_hyper": 60, "hyper_iterations": 30,
                          "lipschitz_samples": 100}
@@ -146,8 +161,8 @@ def stage_cost(config: Config, states: np.ndarray, inputs: np.ndarray) -> float:
 
 
 def make_controller(config: Config, unit: dict[str, Any], plant: sm.CartPole,
-                    gp: sm.GPResidualModel, lipschitz: sm.LipschitzConstants) -> sm.TubeMPC:
-    """The unit's SafeMPC or CautiousMPC."""
+                    gp: sm.GPResidualModel, setup: Mapping[str, np.ndarray]) -> sm.TubeMPC:
+    """The unit's SafeMPC (with the config's tube and constants) or CautiousMPC."""
     prior, backup = plant.prior(), sm.LQRBackup.for_plant(plant)
     T, H = unit["horizon"], unit["perf_horizon"]
     tracking = sm.TrackingCost(np.diag(config.state_weight), [[config.input_weight]],
@@ -161,10 +176,28 @@ def make_controller(config: Config, unit: dict[str, Any], plant: sm.CartPole,
                     performance=performance, feedback_gains=gains,
                     solver=config.solver_options())
     if unit["controller"] == "safempc":
-        return sm.SafeMPC(sm.SafeMPCConfig.for_plant(plant, horizon=T, lipschitz=lipschitz,
-                                                     **settings), prior, gp, backup)
+        model, constants = tube_model(config, gp, setup)
+        return sm.SafeMPC(sm.SafeMPCConfig.for_plant(plant, horizon=T, lipschitz=constants,
+                                                     tube=config.tube, **settings),
+                          prior, model, backup)
     return sm.CautiousMPC(sm.CautiousMPCConfig.for_plant(plant, horizon=T, **settings),
                           prior, gp, backup)
+
+
+def redesign_gains(config: Config, controller: sm.TubeMPC) -> float:
+    """Redesign a SafeMPC's gains for its current data (:attr:`Config.gain_design`),
+    from the safe set's centre, warm-started at its current gains; the usage reached
+    (NaN: no design, for a cautious controller, T = 1 or ``gain_design`` off)."""
+    if not (config.gain_design and isinstance(controller, sm.SafeMPC)
+            and controller.config.horizon > 1):
+        return float("nan")
+    mpc = controller.config
+    design = sm.design_tube_gains(controller.predictor, mpc.horizon, mpc.safe_set,
+                                  controller.gains, state_constraints=mpc.state_constraints,
+                                  input_constraints=mpc.input_constraints,
+                                  max_iter=config.gain_design_iterations)
+    controller.set_gains(design.gains)
+    return design.usage
 
 
 def run_unit(config: Config, unit: dict[str, Any], run: RunDir, progress: Progress) -> None:
@@ -179,14 +212,19 @@ def run_unit(config: Config, unit: dict[str, Any], run: RunDir, progress: Progre
          "violating_steps": np.zeros(E, np.int64), "states": np.full((E, L + 1, 4), np.nan),
          "inputs": np.full((E, L, 1), np.nan), "solve_times": np.full((E, L), np.nan),
          "feasible": np.zeros((E, L), bool), "n_plan": np.zeros(E, np.int64),
-         "n_shifted": np.zeros(E, np.int64), "n_backup": np.zeros(E, np.int64)}
+         "n_shifted": np.zeros(E, np.int64), "n_backup": np.zeros(E, np.int64),
+         "gain_usage": np.full(E, np.nan), "gains": np.full((E, unit["horizon"], 1, 4), np.nan)}
     start, rng, m = run.resume_unit(key, m, [seed, unit["horizon"], unit["perf_horizon"],
                                              int(unit["controller"] == "cautious"), _STREAM])
     replay(gp, [_batch(m["states"][e], m["inputs"][e], prior) for e in range(start)])
-    controller = make_controller(config, unit, plant, gp, lipschitz_from(setup))
+    controller = make_controller(config, unit, plant, gp, setup)
+    if start > 0 and np.isfinite(m["gains"][start - 1]).all():
+        controller.set_gains(m["gains"][start - 1])  # the design resumes where it was
     progress.start(E, start, f"cartpole {key}")
     for e in range(start, E):
         controller.reset()
+        m["gain_usage"][e] = redesign_gains(config, controller)
+        m["gains"][e] = controller.gains
         x0 = np.array(config.start) + rng.uniform(-1, 1, 4) * np.array(config.start_spread)
         record = sm.simulate(plant, controller, x0, L, learn=False, rng=rng)
         m["states"][e], m["inputs"][e] = record.states, record.inputs

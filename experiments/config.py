@@ -17,11 +17,14 @@ from typing import Any, Iterable, Mapping, TypeVar
 
 import safempc as sm
 
-__all__ = ["CommonConfig", "ConfigError", "resolve", "parse_assignment", "parse_value",
+__all__ = ["CONSTANTS", "CommonConfig", "ConfigError", "resolve", "parse_assignment", "parse_value",
            "field_kind", "to_dict",
            "from_dict", "to_toml"]
 
 C = TypeVar("C", bound="CommonConfig")
+
+#: Where a SafeMPC tube takes its remainder constants from (``CommonConfig.constants``).
+CONSTANTS = ("sampled", "guaranteed")
 
 
 class ConfigError(ValueError):
@@ -71,6 +74,13 @@ class CommonConfig:
         the numbers depend on that load: the experiments default to none, so the same
         config and seed give the same numbers. The controller's own default is a 1 s cap,
         for real-time use.
+    tube : {"ellipsoid", "zonotope"}, default "ellipsoid"
+        The SafeMPC tube (``SafeMPCConfig.tube``).
+    constants : {"sampled", "guaranteed"}, default "sampled"
+        The remainder constants of the tube: the sampled Lipschitz estimate of the setup
+        (``lipschitz_*`` above; an estimate, not a bound), or the GP's guaranteed,
+        data-dependent constants (``safempc.GuaranteedResidual``), recomputed from the
+        data at every solve.
     """
 
     horizons: tuple[int, ...] = (1, 2, 3, 4, 5)
@@ -87,6 +97,8 @@ class CommonConfig:
     kernel: str = "matern52"
     solver_max_iter: int = 100
     solver_max_cpu_time: float = math.inf
+    tube: str = "ellipsoid"
+    constants: str = "sampled"
 
     def __post_init__(self) -> None:
         for name, value in to_dict(self).items():
@@ -105,6 +117,10 @@ class CommonConfig:
         if self.lipschitz_metric not in sm.LIPSCHITZ_METRICS:
             raise ConfigError(f"lipschitz_metric must be one of {sm.LIPSCHITZ_METRICS}, "
                               f"got {self.lipschitz_metric!r}")
+        if self.tube not in sm.TUBES:
+            raise ConfigError(f"tube must be one of {sm.TUBES}, got {self.tube!r}")
+        if self.constants not in CONSTANTS:
+            raise ConfigError(f"constants must be one of {CONSTANTS}, got {self.constants!r}")
         if not self.solver_max_cpu_time > 0:
             raise ConfigError("solver_max_cpu_time must be > 0 (inf for no cap), "
                               f"got {self.solver_max_cpu_time}")

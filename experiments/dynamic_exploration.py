@@ -22,7 +22,7 @@ import numpy as np
 import safempc as sm
 from experiments import dynamic_plots
 from experiments.config import CommonConfig, ConfigError
-from experiments.learning import initial_gp, lipschitz_from, prepare_setup
+from experiments.learning import initial_gp, prepare_setup, tube_model
 from experiments.progress import Progress
 from experiments.registry import Finished
 from experiments.results import RunDir, load_npz
@@ -106,19 +106,19 @@ def prepare_seed(config: Config, seed: int) -> dict[str, np.ndarray]:
 
 
 def mpc_config(config: Config, plant: Any, setting: str, horizon: int,
-               lipschitz: sm.LipschitzConstants) -> sm.SafeMPCConfig:
+               lipschitz: sm.LipschitzConstants | sm.GuaranteedTerms) -> sm.SafeMPCConfig:
     """The SafeMPC configuration of one setting."""
     if setting == "exploration":
         return sm.SafeMPCConfig.for_plant(plant, horizon=horizon, lipschitz=lipschitz,
                                           beta=config.beta, objective="exploration",
-                                          solver=config.solver_options())
+                                          tube=config.tube, solver=config.solver_options())
     H = config.perf_horizon or horizon
     performance = sm.PerformanceTrajectory(
         H, shared_inputs=min(config.shared_inputs, H, horizon),
         deviation_weight=config.deviation_weight * np.eye(plant.n_x))
     return sm.SafeMPCConfig.for_plant(plant, horizon=horizon, lipschitz=lipschitz,
                                       beta=config.beta, objective="exploration_performance",
-                                      performance=performance,
+                                      performance=performance, tube=config.tube,
                                       solver=config.solver_options())
 
 
@@ -129,8 +129,9 @@ def run_unit(config: Config, unit: dict[str, Any], run: RunDir, progress: Progre
     prior, backup = plant.prior(), sm.LQRBackup.for_plant(plant)
     setup = load_npz(run.setup_path(seed))
     gp = initial_gp(setup, config)
-    controller = sm.SafeMPC(mpc_config(config, plant, setting, T, lipschitz_from(setup)),
-                            prior, gp, backup)
+    model, constants = tube_model(config, gp, setup)
+    controller = sm.SafeMPC(mpc_config(config, plant, setting, T, constants), prior, model,
+                            backup)
     rng = np.random.default_rng([seed, T, SETTINGS.index(setting), _STREAM])
     collected = [np.asarray(setup["Z0"])]
     gains = [gp.information_gain(collected[0])]

@@ -18,8 +18,8 @@ from numpy.typing import NDArray
 
 import safempc as sm
 
-__all__ = ["recipe_from", "prepare_setup", "hyperparameters_from", "lipschitz_from", "initial_gp",
-           "replay"]
+__all__ = ["recipe_from", "prepare_setup", "hyperparameters_from", "lipschitz_from",
+           "tube_model", "initial_gp", "replay"]
 
 _HYPER_FIELDS = ("lengthscales", "signal_variance", "noise_variance", "linear_variance",
                  "target_mean", "target_scale")
@@ -103,6 +103,21 @@ def lipschitz_from(setup: Mapping[str, np.ndarray]) -> sm.LipschitzConstants:
     metric = np.array(setup["lip_metric"]) if "lip_metric" in setup else None
     return sm.LipschitzConstants(np.array(setup["lip_std"]),
                                  np.array(setup["lip_mean_gradient"]), metric)
+
+
+def tube_model(config: Any, gp: sm.GPResidualModel, setup: Mapping[str, np.ndarray]
+               ) -> tuple[sm.ResidualModel, sm.LipschitzConstants | sm.GuaranteedTerms]:
+    """The residual model a SafeMPC plans with and its remainder constants.
+
+    ``config.constants == "sampled"``: the GP itself and the setup's sampled Lipschitz
+    estimate; ``"guaranteed"``: the GP wrapped in :class:`safempc.GuaranteedResidual`,
+    whose guaranteed constants follow the data at every solve. Data are added to ``gp``
+    in both cases.
+    """
+    if config.constants == "guaranteed":
+        model = sm.GuaranteedResidual(gp)
+        return model, model.terms()
+    return gp, lipschitz_from(setup)
 
 
 def initial_gp(setup: Mapping[str, np.ndarray], config: Any,

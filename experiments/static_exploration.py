@@ -25,7 +25,7 @@ import numpy as np
 import safempc as sm
 from experiments import static_plots
 from experiments.config import CommonConfig, ConfigError
-from experiments.learning import initial_gp, lipschitz_from, prepare_setup, replay
+from experiments.learning import initial_gp, prepare_setup, replay, tube_model
 from experiments.progress import Progress
 from experiments.registry import Finished
 from experiments.results import RunDir, load_npz
@@ -113,11 +113,12 @@ def run_unit(config: Config, unit: dict[str, Any], run: RunDir, progress: Progre
         replay(gp, [(np.hstack([m["x0"][i], m["u0"][i]])[None], m["residual"][i][None])
                     for i in done])
     box = np.array(config.state_box)
+    model, constants = tube_model(config, gp, setup)
     mpc_config = sm.SafeMPCConfig.for_plant(
-        plant, horizon=T, lipschitz=lipschitz_from(setup), beta=config.beta,
+        plant, horizon=T, lipschitz=constants, beta=config.beta, tube=config.tube,
         objective="initial_std", initial_state_set=sm.Polytope.from_box(-box, box),
         solver=config.solver_options())
-    controller = sm.SafeMPC(mpc_config, prior, gp, backup)
+    controller = sm.SafeMPC(mpc_config, prior, model, backup)
     progress.start(n, start, f"static {key}")
     for i in range(start, n):
         best, best_objective = None, np.inf

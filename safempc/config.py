@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Union
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from safempc.models._validation import as_array, as_matrix, as_vector, check_positive, \
     check_symmetric_psd
@@ -22,7 +22,7 @@ from safempc.models.residual import LipschitzConstants
 from safempc.polytope import Polytope
 from safempc.solvers import IpoptOptions
 
-__all__ = ["PerformanceTrajectory", "TrackingCost", "MPCConfig", "SafeMPCConfig",
+__all__ = ["check_gains", "PerformanceTrajectory", "TrackingCost", "MPCConfig", "SafeMPCConfig",
            "CautiousMPCConfig", "Objective", "OBJECTIVES", "TUBES"]
 
 #: An objective: a name (one of :data:`OBJECTIVES`) or a
@@ -36,6 +36,28 @@ OBJECTIVES = ("exploration", "initial_std", "exploration_performance", "tracking
 #: The tubes SafeMPC can plan with: "ellipsoid" (:class:`safempc.EllipsoidalPredictor`,
 #: the method's source) and "zonotope" (:class:`safempc.ZonotopePredictor`).
 TUBES = ("ellipsoid", "zonotope")
+
+
+def check_gains(gains: ArrayLike, horizon: int, n_u: int, n_x: int,
+                name: str) -> NDArray[np.float64]:
+    """Feedback gains as a finite array of shape (T, n_u, n_x); one (n_u, n_x) gain is
+    repeated over the horizon.
+
+    Raises
+    ------
+    DimensionError
+        Any other shape (the message names ``name``).
+    NonFiniteError
+        Non-finite entries.
+    """
+    array = as_array(gains, name)
+    if array.ndim == 2:
+        array = np.repeat(array[None], horizon, axis=0)
+    if array.shape != (horizon, n_u, n_x):
+        raise DimensionError(f"{name} must have shape (n_u, n_x) = ({n_u}, {n_x}) or "
+                             f"(T, n_u, n_x) = ({horizon}, {n_u}, {n_x}), got "
+                             f"{np.shape(gains)}")
+    return array
 
 
 def _check_count(value: Any, name: str) -> None:
@@ -212,15 +234,9 @@ class MPCConfig(ABC):
             raise DimensionError(f"state_constraints has dimension "
                                  f"{self.state_constraints.dim}, the state {n_x}")
         if self.feedback_gains is not None:
-            gains = as_array(self.feedback_gains, "feedback_gains")
-            if gains.ndim == 2:
-                gains = np.repeat(gains[None], self.horizon, axis=0)
-            if gains.shape != (self.horizon, self.input_constraints.dim, n_x):
-                raise DimensionError(
-                    f"feedback_gains must have shape (n_u, n_x) = "
-                    f"({self.input_constraints.dim}, {n_x}) or (T, n_u, n_x), got "
-                    f"{np.shape(self.feedback_gains)}")
-            object.__setattr__(self, "feedback_gains", gains)
+            object.__setattr__(self, "feedback_gains", check_gains(
+                self.feedback_gains, self.horizon, self.input_constraints.dim, n_x,
+                "feedback_gains"))
         if isinstance(self.objective, str):
             if self.objective not in OBJECTIVES:
                 raise ParameterError(f"objective must be one of {OBJECTIVES} or a callable, "

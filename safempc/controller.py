@@ -25,7 +25,7 @@ from safempc.models._validation import as_array, as_vector
 from safempc.models.dynamics import PriorModel
 from safempc.models.exceptions import DimensionError, ParameterError
 from safempc.models.residual import ResidualModel
-from safempc.config import MPCConfig, SafeMPCConfig
+from safempc.config import MPCConfig, SafeMPCConfig, check_gains
 from safempc.exceptions import BackupWarning, OutsideConstraintsWarning, PlanningError
 from safempc.nlp import SafeMPCProblem, TubePredictor
 from safempc.plan import InputSource, Plan, StepInfo
@@ -130,6 +130,20 @@ class TubeMPC:
         self._failures = 0
         self._outside = False
         self._warned_outside = getattr(self, "_warned_outside", False)
+
+    def set_gains(self, gains: ArrayLike) -> None:
+        """Change the feedback gains K_t, shape (n_u, n_x) or (T, n_u, n_x) (parameters:
+        no rebuild), e.g. to gains from :func:`safempc.design_tube_gains` as data come in.
+
+        The current plan keeps the gains it was verified with.
+
+        Raises
+        ------
+        DimensionError, NonFiniteError
+            Gains of the wrong shape or not finite.
+        """
+        self.gains = check_gains(gains, self.config.horizon, self.config.n_u, self.config.n_x,
+                                 "gains")
 
     def set_target(self, target: ArrayLike) -> None:
         """Change the tracking target, shape (n_x,) (a parameter: no rebuild)."""

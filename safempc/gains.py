@@ -49,6 +49,7 @@ from scipy.optimize import minimize
 
 from safempc.models._validation import as_array, as_vector
 from safempc.models.exceptions import DimensionError, ParameterError
+from safempc.config import check_gains
 from safempc.nlp import tube_kind
 from safempc.polytope import Polytope
 
@@ -115,16 +116,6 @@ def _slack(poly: Polytope, reference: NDArray[np.float64], name: str) -> NDArray
         raise ParameterError(f"the reference lies on or outside the {name} "
                              f"(smallest slack {slack.min():.3g})")
     return slack
-
-
-def _check_gains(gains: ArrayLike, horizon: int, n_u: int, n_x: int) -> NDArray[np.float64]:
-    arr = as_array(gains, "initial_gains")
-    if arr.shape == (n_u, n_x):
-        arr = np.repeat(arr[None], horizon, axis=0)
-    if arr.shape != (horizon, n_u, n_x):
-        raise DimensionError(f"initial_gains must have shape ({n_u}, {n_x}) or "
-                             f"({horizon}, {n_u}, {n_x}), got {arr.shape}")
-    return arr
 
 
 class _UsageProblem:
@@ -195,7 +186,7 @@ def tube_usage(predictor: Any, gains: ArrayLike, terminal_set: Polytope, *,
         raise DimensionError(f"gains must have shape (T, {n_u}, {n_x}), got {K.shape}")
     problem = _problem(predictor, K.shape[0], terminal_set, state, inputs,
                        state_constraints, input_constraints, theta)
-    K = _check_gains(K, K.shape[0], n_u, n_x)
+    K = check_gains(K, K.shape[0], n_u, n_x, "gains")
     return np.asarray(problem.usage(np.hstack(list(K)))).ravel(), problem.labels
 
 
@@ -283,7 +274,7 @@ def design_tube_gains(predictor: Any, horizon: int, terminal_set: Polytope,
     problem = _problem(predictor, horizon, terminal_set, state, inputs, state_constraints,
                        input_constraints, theta)
     n_x, n_u, T = predictor.n_x, predictor.n_u, int(horizon)
-    K_init = _check_gains(initial_gains, T, n_u, n_x)
+    K_init = check_gains(initial_gains, T, n_u, n_x, "initial_gains")
     stacked = np.hstack(list(K_init))
     smooth_max = problem.objective(float(sharpness))
     free = slice(n_u * n_x, None)  # K_0 (the first n_x columns, column-major) is fixed

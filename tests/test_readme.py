@@ -70,3 +70,15 @@ def test_bring_your_own_system_runs(capsys) -> None:
     report = sm.verify_safe_set(plant, backup, certificate.polytope(), n_samples=300,
                                 rng=np.random.default_rng(1))
     assert report.passed, report
+
+
+def test_gain_design_block_runs_after_the_quickstart(capsys) -> None:
+    """The "Gains that shrink the tube" block, on the quickstart's controller."""
+    namespace: dict = {}
+    exec(compile(_quickstart(), "README.md:quickstart", "exec"), namespace)
+    exec(compile(_section_block("Gains that shrink the tube"), "README.md:gains", "exec"),
+         namespace)
+    design, controller = namespace["design"], namespace["controller"]
+    assert design.usage <= design.initial_usage
+    np.testing.assert_array_equal(controller.gains, design.gains)
+    assert controller.n_builds == 1

@@ -27,13 +27,14 @@ for _name in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_name, "1")
 
 import argparse  # noqa: E402
+import dataclasses  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
 import safempc as sm  # noqa: E402
 from experiments import cartpole_episodes  # noqa: E402
-from experiments.learning import initial_gp, lipschitz_from  # noqa: E402
+from experiments.learning import initial_gp  # noqa: E402
 from experiments.registry import load_config  # noqa: E402
 from experiments.results import RunDir, expand_sweeps, load_npz  # noqa: E402
 
@@ -55,12 +56,14 @@ def tube_growth(run: RunDir, seed: int, horizon: int, state: np.ndarray
         set.
     """
     _, config = load_config(run)
+    # The ellipsoid with the sampled constants: the tube this diagnosis is about.
+    config = dataclasses.replace(config, tube="ellipsoid", constants="sampled",
+                                 gain_design=False)
     setup = load_npz(run.setup_path(seed))
     plant = sm.CartPole()
     gp = initial_gp(setup, config, input_map=cartpole_episodes.INPUT_MAP)
     unit = {"controller": "safempc", "horizon": horizon, "perf_horizon": 0, "seed": seed}
-    controller = cartpole_episodes.make_controller(config, unit, plant, gp,
-                                                   lipschitz_from(setup))
+    controller = cartpole_episodes.make_controller(config, unit, plant, gp, setup)
     predictor, gains = controller.predictor, controller.gains
     safe_set = controller.config.safe_set
     k = np.zeros((plant.n_u, horizon))

@@ -130,3 +130,17 @@ def _toml_file(text: str) -> Path:
     path.write_text(text.split("\n", 1)[1])   # drop the "grid point" line
     return path
 
+
+
+@pytest.mark.parametrize("key, value", [("tube", "box"), ("constants", "exact")])
+def test_tube_and_constants_are_checked(key, value) -> None:
+    with pytest.raises(ConfigError, match=key):
+        resolve(cartpole_episodes.Config, assignments=[(key, value)])
+
+
+def test_the_cartpole_runs_the_tube_that_fits_and_the_pendulum_keeps_its_own() -> None:
+    cartpole = resolve(cartpole_episodes.Config)
+    assert (cartpole.tube, cartpole.constants, cartpole.gain_design) == (
+        "zonotope", "guaranteed", True)
+    dynamic = resolve(dynamic_exploration.Config)
+    assert (dynamic.tube, dynamic.constants) == ("ellipsoid", "sampled")

@@ -78,6 +78,14 @@ def test_cartpole_quick(quick_run) -> None:
         assert m[f"{key}/states"].shape == (E, L + 1, 4)
         assert np.all(np.isfinite(m[f"{key}/states"]))
         assert m[f"{key}/failure"].dtype == bool
+        # SafeMPC (T = 2) redesigns its gains before every episode; cautious MPC does not.
+        usage, gains = m[f"{key}/gain_usage"], m[f"{key}/gains"]
+        assert gains.shape == (E, unit["horizon"], 1, 4) and np.all(np.isfinite(gains))
+        if unit["controller"] == "safempc":
+            assert np.all(np.isfinite(usage)) and np.all(usage > 0)
+            assert not np.array_equal(gains[0, 1], gains[0, 0])  # K_1 designed, K_0 kept
+        else:
+            assert np.all(np.isnan(usage))
     rows = json.loads((run / "summary.json").read_text())["rows"]
     assert {row["controller"] for row in rows} == {"safempc", "cautious"}
 

@@ -139,3 +139,20 @@ def test_bad_input_is_a_typed_error_naming_the_argument(kwargs, match) -> None:
     arguments.update(kwargs)
     with pytest.raises((sm.ParameterError, sm.DimensionError, sm.NonFiniteError), match=match):
         sm.design_tube_gains(**arguments)
+
+
+def test_set_gains_changes_the_next_plan_without_a_rebuild() -> None:
+    """``TubeMPC.set_gains``: the next plan carries the new gains, the NLP is not rebuilt,
+    one gain is repeated over the horizon, and a wrong shape names ``gains``."""
+    setup = pendulum_setup(horizon=3)
+    controller = setup.controller
+    new = 0.5 * controller.gains[0]
+    controller.set_gains(new)
+    controller.step(np.zeros(2))
+    assert controller.n_builds == 1
+    assert controller.info.source is InputSource.PLAN
+    np.testing.assert_array_equal(controller.plan.gains, np.repeat(new[None], 3, axis=0))
+    with pytest.raises(sm.DimensionError, match="gains must have shape"):
+        controller.set_gains(np.zeros((2, 1, 2)))
+    with pytest.raises(sm.NonFiniteError, match="gains"):
+        controller.set_gains(np.full((1, 2), np.inf))
