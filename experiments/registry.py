@@ -13,8 +13,10 @@ and a seed finds it there (:func:`experiments.units.find_unit`,
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import inspect
+import tomllib
 from typing import Any, Callable, Mapping, Protocol, Sequence, runtime_checkable
 
 import numpy as np
@@ -126,7 +128,18 @@ def load_config(run: RunDir) -> tuple[Experiment, Any]:
     (``solver_max_cpu_time = inf``).
     """
     module = experiment(run.meta["experiment"])
-    return module, resolve(module.Config, None, run.file("config.toml"))
+    path = run.file("config.toml")
+    stored = tomllib.loads(path.read_text(encoding="utf-8"))
+    names = {field.name for field in dataclasses.fields(module.Config)}
+    legacy = [(key, value) for key, value in LEGACY_VALUES.items()
+              if key in names and key not in stored]
+    return module, resolve(module.Config, None, path, legacy)
+
+
+#: Keys added after runs were first recorded, with the value that such a run ran with:
+#: a run whose ``config.toml`` lacks one resumes (and redraws) as it ran, not with the
+#: new default.
+LEGACY_VALUES = {"tube": "ellipsoid", "constants": "sampled", "gain_design": "false"}
 
 
 #: The members of :class:`Experiment`, for the error message of a module that lacks some.

@@ -144,3 +144,24 @@ def test_the_cartpole_runs_the_tube_that_fits_and_the_pendulum_keeps_its_own() -
         "zonotope", "guaranteed", True)
     dynamic = resolve(dynamic_exploration.Config)
     assert (dynamic.tube, dynamic.constants) == ("ellipsoid", "sampled")
+
+
+def test_a_run_recorded_before_the_tube_keys_loads_as_it_ran(quick_run, tmp_path) -> None:
+    """A cart-pole run whose config.toml lacks tube, constants and gain_design (as the
+    recorded grid's) loads with the values it ran with, not the new defaults."""
+    import shutil
+
+    from experiments.registry import load_config
+    from experiments.results import RunDir
+    run = tmp_path / "old"
+    shutil.copytree(quick_run("cartpole"), run)
+    path = run / "config.toml"
+    lines = [line for line in path.read_text().splitlines()
+             if not line.startswith(("tube", "constants", "gain_design ="))]
+    path.write_text("\n".join(lines) + "\n")
+    _, config = load_config(RunDir(run))
+    assert (config.tube, config.constants, config.gain_design) == ("ellipsoid", "sampled",
+                                                                   False)
+    _, current = load_config(RunDir(quick_run("cartpole")))
+    assert (current.tube, current.constants, current.gain_design) == ("zonotope",
+                                                                      "guaranteed", True)
