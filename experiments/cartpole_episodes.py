@@ -78,8 +78,9 @@ class Config(CommonConfig):
         tube that fits (issue 19), the pendulum experiments keep the ellipsoid.
     gain_design : bool, default True
         Before every episode, SafeMPC's gains ``K_1..K_{T-1}`` are redesigned for the
-        current data by :func:`safempc.design_tube_gains` (from the safe set's centre,
-        warm-started at the last episode's gains); the usage it reaches is recorded.
+        current data by :func:`safempc.design_tube_gains` (from the origin, where the
+        backup rests, warm-started at the last episode's gains); the usage it reaches is
+        recorded.
     gain_design_iterations : int, default 100
         L-BFGS-B iterations per design.
     region : tuple of float
@@ -186,14 +187,16 @@ def make_controller(config: Config, unit: dict[str, Any], plant: sm.CartPole,
 
 def redesign_gains(config: Config, controller: sm.TubeMPC) -> float:
     """Redesign a SafeMPC's gains for its current data (:attr:`Config.gain_design`),
-    from the safe set's centre, warm-started at its current gains; the usage reached
+    from the backup's equilibrium (the origin), warm-started at its current gains; the
+    usage reached
     (NaN: no design, for a cautious controller, T = 1 or ``gain_design`` off)."""
     if not (config.gain_design and isinstance(controller, sm.SafeMPC)
             and controller.config.horizon > 1):
         return float("nan")
     mpc = controller.config
     design = sm.design_tube_gains(controller.predictor, mpc.horizon, mpc.safe_set,
-                                  controller.gains, state_constraints=mpc.state_constraints,
+                                  controller.gains, state=np.zeros(4),  # the upright rest
+                                  state_constraints=mpc.state_constraints,
                                   input_constraints=mpc.input_constraints,
                                   max_iter=config.gain_design_iterations)
     controller.set_gains(design.gains)

@@ -21,7 +21,7 @@ backup (the LQR of the prior), as Theorem 7 asks.
 
 What is minimised
 -----------------
-From a reference state ``x_ref`` (default: an interior point of the terminal set) with
+From a reference state ``x_ref`` (default: the mean of the terminal set's vertices) with
 feed-forward ``k_t = k_ref``, every constraint row ``H_i y <= h_i`` that the tube must meet
 (state constraints at steps 1..T, input constraints at steps 1..T-1 on the input set
 ``K_t R_t + k_t``, the terminal set at step T) has a *usage*
@@ -53,7 +53,7 @@ from safempc.config import check_gains
 from safempc.nlp import tube_kind
 from safempc.polytope import Polytope
 
-__all__ = ["GainDesign", "design_tube_gains", "tube_usage"]
+__all__ = ["GainDesign", "design_tube_gains", "reference_state", "tube_usage"]
 
 #: Smoothing of ``|.|`` in the zonotope's support (its size does not matter for
 #: soundness: the design only picks gains).
@@ -161,6 +161,16 @@ class _UsageProblem:
         return ca.Function("smooth_max", [self.K], [J, ca.gradient(J, self.K)])
 
 
+def reference_state(terminal_set: Polytope) -> NDArray[np.float64]:
+    """The default reference of the design: the mean of the terminal set's vertices.
+
+    For a set symmetric about the backup's equilibrium (as the shipped safe sets are about
+    the origin) that is the equilibrium; the Chebyshev centre is not unique for an
+    elongated set and can sit near an end of it.
+    """
+    return terminal_set.vertices().mean(axis=0)
+
+
 def tube_usage(predictor: Any, gains: ArrayLike, terminal_set: Polytope, *,
                state: ArrayLike | None = None, inputs: ArrayLike | None = None,
                state_constraints: Polytope | None = None,
@@ -205,7 +215,7 @@ def _problem(predictor: Any, horizon: int, terminal_set: Polytope, state: ArrayL
             raise ParameterError(f"{name} must be a Polytope, got {type(poly).__name__}")
         if poly.dim != dim:
             raise DimensionError(f"{name} has dimension {poly.dim}, needs {dim}")
-    x_ref = (terminal_set.interior_point if state is None
+    x_ref = (reference_state(terminal_set) if state is None
              else as_vector(state, "state", n_x))
     k_ref = np.zeros(n_u) if inputs is None else as_vector(inputs, "inputs", n_u)
     return _UsageProblem(predictor, int(horizon), terminal_set, state_constraints,
@@ -232,7 +242,8 @@ def design_tube_gains(predictor: Any, horizon: int, terminal_set: Polytope,
     initial_gains : array_like, shape (n_u, n_x) or (T, n_u, n_x)
         Where the design starts (``controller.gains``); ``K_0`` is kept.
     state : array_like, shape (n_x,), optional
-        The reference state; default ``terminal_set.interior_point``.
+        The reference state; default :func:`reference_state` (the mean of the terminal
+        set's vertices).
     inputs : array_like, shape (n_u,), optional
         The reference feed-forward input ``k_ref``; default zeros.
     state_constraints, input_constraints : Polytope, optional

@@ -156,3 +156,19 @@ def test_set_gains_changes_the_next_plan_without_a_rebuild() -> None:
         controller.set_gains(np.zeros((2, 1, 2)))
     with pytest.raises(sm.NonFiniteError, match="gains"):
         controller.set_gains(np.full((1, 2), np.inf))
+
+
+def test_the_default_reference_is_the_vertex_mean_not_an_end_of_the_set() -> None:
+    """An elongated box [-10, 2] x [-1, 1]: its vertex mean (-4, 0) is the reference by
+    default (usages from there), where a Chebyshev centre may sit anywhere on the long
+    axis."""
+    from safempc.gains import reference_state
+    box = sm.Polytope.from_box([-10.0, -1.0], [2.0, 1.0])
+    np.testing.assert_allclose(reference_state(box), [-4.0, 0.0], atol=1e-12)
+    predictor = sm.ZonotopePredictor(
+        LinearModel(np.eye(2), np.array([[0.0], [1.0]])), ConstantResidual(2, 1, STD),
+        LipschitzConstants.zeros(2), BETA)
+    gains = np.zeros((1, 1, 2))
+    default, _ = sm.tube_usage(predictor, gains, box)
+    explicit, _ = sm.tube_usage(predictor, gains, box, state=[-4.0, 0.0])
+    np.testing.assert_array_equal(default, explicit)
