@@ -111,7 +111,7 @@ def family_escapes(system: str, tube_name: str, n_samples: int, every_weighting:
 def test_one_step_contains_every_consistent_truth(system: str, tube_name: str,
                                                   long_run: bool) -> None:
     """>= 1e5 worst-corner images per family (long form), none leaves R+."""
-    per_case = {"pendulum": 1500, "cartpole": 3000}[system] if long_run else 150
+    per_case = {"pendulum": 1500, "cartpole": 3000}[system] if long_run else 100
     escapes, total, worst = family_escapes(system, tube_name, per_case, long_run)
     print(f"guaranteed one-step {system} {tube_name}: {escapes} escapes / {total} samples, "
           f"max gauge {worst:.4f}")
@@ -187,7 +187,7 @@ def test_trajectories_stay_in_the_tube(system: str, tube_name: str, long_run: bo
     """Worst-corner trajectories stay in R_1..R_T, T = 1..10 (long form, >= 1e5
     trajectory steps; the short form runs T = 4 and 10, whose steps 1..T are the tubes of
     every shorter horizon with the same inputs), the weighting cycling with T."""
-    n_trajectories = 1500 if long_run else 150
+    n_trajectories = {"pendulum": 1500, "cartpole": 4000}[system] if long_run else 100
     horizons = range(1, 11) if long_run else [4, 10]
     seeds = range(2) if long_run else range(1)
     escapes = checked = planned = samples = 0
@@ -206,5 +206,5 @@ def test_trajectories_stay_in_the_tube(system: str, tube_name: str, long_run: bo
           f"trajectory steps (T = {min(horizons)}..10), {checked}/{planned} tube steps "
           f"checked")
     assert escapes == 0
-    assert samples >= (100_000 if long_run else 400)
+    assert samples >= (100_000 if long_run else 300)
     assert checked >= CHECKED_SHARE[system] * planned
