@@ -52,7 +52,7 @@ from safempc.tightening import TubeConstraints
 from safempc.zonotope import Zonotope
 from safempc.zonotope_predictor import ZonotopePredictor
 from safempc.zonotope_tightening import ZonotopeTubeConstraints
-from safempc.solvers import IpoptOptions
+from safempc.solvers import IpoptOptions, SQPOptions
 
 try:
     __version__ = version("safempc")
@@ -74,7 +74,7 @@ __all__ = [
     "MPCConfig", "SafeMPCConfig", "CautiousMPCConfig", "TrackingCost", "PerformanceTrajectory",
     "TUBES",
     "TubeMPC", "SafeMPC", "CautiousMPC", "CautiousPredictor", "LQRBackup", "default_gain",
-    "IpoptOptions", "TrajectorySymbols",
+    "IpoptOptions", "SQPOptions", "TrajectorySymbols",
     "Plan", "StepInfo", "InputSource",
     # simulation and safe sets
     "simulate", "SimulationRecord", "verify_safe_set", "SafeSetReport",

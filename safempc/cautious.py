@@ -133,7 +133,7 @@ class CautiousMPC(TubeMPC):
         ``backup(x) -> u``, applied when no plan is left; its ``Q`` and ``R`` weights give
         the default feedback gains.
     solver : callable, optional
-        ``solver(problem) -> NLPSolver``; default Ipopt with ``config.solver``.
+        ``solver(problem) -> NLPSolver``; default the backend of ``config.solver``.
 
     Raises
     ------

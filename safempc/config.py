@@ -20,7 +20,8 @@ from safempc.models.exceptions import DimensionError, ParameterError
 from safempc.models.guaranteed_residual import GuaranteedTerms
 from safempc.models.residual import LipschitzConstants
 from safempc.polytope import Polytope
-from safempc.solvers import IpoptOptions
+from safempc.solvers import IpoptOptions, SolverInputError, SolverSpec, backend_name, \
+    solver_options
 
 __all__ = ["PerformanceTrajectory", "TrackingCost", "MPCConfig", "SafeMPCConfig",
            "CautiousMPCConfig", "Objective", "OBJECTIVES", "TUBES"]
@@ -160,7 +161,19 @@ class MPCConfig(ABC):
         Make the initial state a decision variable constrained to this set (static
         exploration: the system can be reset to any state). Use
         :meth:`safempc.TubeMPC.plan_once`; ``step`` needs a measured state and refuses.
-    solver : IpoptOptions, optional
+    solver : {"ipopt", "sqp", "rti"} or IpoptOptions or SQPOptions, default IpoptOptions()
+        The NLP backend (:mod:`safempc.solvers.backends`): a name, which stands for its
+        preset settings (:data:`safempc.solvers.backends.PRESETS`), or an options object,
+        which selects the backend and carries its settings. "ipopt" or an
+        :class:`~safempc.solvers.IpoptOptions`: interior point (the default); "sqp" or an
+        :class:`~safempc.solvers.SQPOptions`: SQP on OSQP, iterated to a KKT point; "rti"
+        or an ``SQPOptions`` in real-time mode (``max_iter=1``, or ``real_time=True``
+        for a fixed few iterations): each step takes one SQP iteration from the shifted
+        previous iterate. After construction the field holds the options object;
+        :attr:`backend` gives the name. Whatever the backend, a plan is used only if its
+        exact margins re-check >= 0; an RTI step whose iterate fails that check is a
+        failed step (Algorithm 3's fallback), and its iterate is still the next step's
+        warm start (a starting point, never a plan).
     margin_tolerance : float, default 1e-6
         Every tube constraint of the NLP is tightened by this back-off, so that a solution
         within the solver's tolerances still satisfies the exact constraints; a returned
@@ -182,7 +195,7 @@ class MPCConfig(ABC):
     tracking: TrackingCost | None = None
     performance: PerformanceTrajectory | None = None
     initial_state_set: Polytope | None = None
-    solver: IpoptOptions = field(default_factory=IpoptOptions)
+    solver: SolverSpec = field(default_factory=IpoptOptions)
     margin_tolerance: float = 1e-6
     strict: bool = False
     failures_before_warning: int = 10
@@ -198,6 +211,10 @@ class MPCConfig(ABC):
         object.__setattr__(self, "horizon", int(self.horizon))
         check_positive(self.beta, "beta")
         check_positive(self.margin_tolerance, "margin_tolerance")
+        try:
+            object.__setattr__(self, "solver", solver_options(self.solver))
+        except SolverInputError as error:
+            raise ParameterError(str(error)) from None
         if not isinstance(self.input_constraints, Polytope):
             raise ParameterError("input_constraints must be a Polytope")
         for name in ("state_constraints", "initial_state_set"):
@@ -249,6 +266,11 @@ class MPCConfig(ABC):
     def n_u(self) -> int:
         """Input dimension."""
         return self.input_constraints.dim
+
+    @property
+    def backend(self) -> str:
+        """The solver backend's name, one of ``("ipopt", "sqp", "rti")``."""
+        return backend_name(self.solver)
 
     @property
     def terminal_set(self) -> Polytope | None:

@@ -5,10 +5,17 @@ gives it the outer-bound predictor of a :class:`SafeMPCConfig`'s ``tube`` (ellip
 zonotopes) and its safe set; :class:`safempc.CautiousMPC` gives it the cautious
 baseline's linearised covariance and no terminal set.
 
-Whatever the tube, a solver's answer becomes a plan only after the tube is rolled out
-again numerically and every exact margin (NumPy, no smoothing: (4.40)-(4.41) for
-ellipsoids, ``h - H c - sum_i |H g_i|`` for zonotopes) is >= 0; otherwise the step falls
-back.
+Whatever the tube and the solver backend (``config.solver``: Ipopt, SQP or the SQP
+real-time iteration, :mod:`safempc.solvers.backends`), a solver's answer becomes a plan
+only after the tube is rolled out again numerically and every exact margin (NumPy, no
+smoothing: (4.40)-(4.41) for ellipsoids, ``h - H c - sum_i |H g_i|`` for zonotopes) is
+>= 0; otherwise the step falls back.
+
+Warm starts: a solve starts from the last verified plan's solution, shifted once per
+step since (with its multipliers); with the "rti" backend, from the last finite iterate,
+verified or not, since one SQP iteration per step converges only over steps. An
+unverified iterate is only ever a starting point, never a plan or a fallback. Once the
+backup acts, every backend restarts from the backup's guess.
 """
 
 from __future__ import annotations
@@ -32,7 +39,7 @@ from safempc.plan import InputSource, Plan, StepInfo
 from safempc.predictor import EllipsoidalPredictor
 from safempc.zonotope_predictor import ZonotopePredictor
 from safempc.safe_set import check_safe_set_inside
-from safempc.solvers import IpoptSolver, NLPProblem, NLPSolver, SolveResult
+from safempc.solvers import NLPProblem, NLPSolver, SolveResult, make_solver
 
 __all__ = ["TubeMPC", "SafeMPC", "BackupController", "SolverFactory", "default_gain"]
 
@@ -43,7 +50,7 @@ class BackupController(Protocol):
     def __call__(self, x: NDArray[np.float64]) -> NDArray[np.float64]: ...
 
 
-#: Builds a solver for an NLP; the default is ``IpoptSolver(problem, config.solver)``.
+#: Builds a solver for an NLP; the default is ``make_solver(problem, config.solver)``.
 SolverFactory = Callable[[NLPProblem], NLPSolver]
 
 
@@ -72,7 +79,9 @@ class TubeMPC:
     predictor : TubePredictor
         The tube's predictor, built on ``prior`` and ``model``.
     solver : callable, optional
-        ``solver(problem) -> NLPSolver``; default Ipopt with ``config.solver``.
+        ``solver(problem) -> NLPSolver``; default the backend of ``config.solver``
+        (:func:`safempc.solvers.make_solver`). Given a factory, ``config.backend`` still
+        decides the warm-start rule (the "rti" one keeps unverified iterates).
 
     Raises
     ------
@@ -111,8 +120,9 @@ class TubeMPC:
                       else np.repeat(default_gain(prior, backup)[None], config.horizon, 0))
         self.predictor = predictor
         self.problem = SafeMPCProblem(config, prior, model, predictor)
-        factory = solver or (lambda nlp: IpoptSolver(nlp, config.solver))
+        factory = solver or (lambda nlp: make_solver(nlp, config.solver))
         self.solver = factory(self.problem.nlp)
+        self._keep_iterates = config.backend == "rti"
         self.n_builds = 1
         low, high = config.input_constraints.bounding_box()
         self._input_low, self._input_high = low, high
@@ -126,7 +136,10 @@ class TubeMPC:
         self.plan: Plan | None = None
         self.info: StepInfo | None = None
         self._plan_age = 0
+        # The warm start, the input each shift appends, and the steps since it was found.
         self._warm: SolveResult | None = None
+        self._warm_tail = np.zeros(self.config.n_u)
+        self._warm_age = 0
         self._failures = 0
         self._outside = False
         self._warned_outside = getattr(self, "_warned_outside", False)
@@ -179,13 +192,18 @@ class TubeMPC:
         result = self._solve(state, theta, self._warm_guess())
         plan, reason = self._verify(state, theta, result)
         if plan is not None:
-            self.plan, self._plan_age, self._warm = plan, 0, result
+            self.plan, self._plan_age = plan, 0
+            self._keep_warm(result, np.asarray(self.backup(plan.centres[-1]), float))
             self._failures = 0
             self.info = self._info(result, True, InputSource.PLAN, 0, plan.min_margin,
                                    result.status)
             return plan.k[0].copy()
         if self.config.strict:
             raise PlanningError(f"no feasible plan at x = {state}: {reason}")
+        self._warm_age += 1
+        if self._keep_iterates and all(np.isfinite(a).all() for a in (  # RTI: go on from
+                result.x, result.lam_x, result.lam_g)):  # its iterate (a start only)
+            self._keep_warm(result, self.problem.split(result.x).k[-1])
         self._failures += 1
         if self._failures == self.config.failures_before_warning:
             warnings.warn(f"no plan in {self._failures} consecutive steps (last: {reason}): "
@@ -248,16 +266,22 @@ class TubeMPC:
                                  f"model with a different structure needs a new controller")
         return theta
 
+    def _keep_warm(self, result: SolveResult, tail: NDArray[np.float64]) -> None:
+        """Make ``result`` (found in this step) the warm start, extended by ``tail``."""
+        self._warm, self._warm_age = result, 0
+        self._warm_tail = np.asarray(tail, float).reshape(-1)
+
     def _warm_guess(self) -> tuple[NDArray[np.float64], NDArray[np.float64],
                                    NDArray[np.float64]] | None:
-        """The last solution shifted to the current step, with its multipliers, if there
-        is one (shifted once per step since it was found: ``_plan_age + 1`` times)."""
-        warm, plan, problem = self._warm, self.plan, self.problem
-        if warm is None or plan is None:
+        """The warm start shifted ``_warm_age + 1`` times, with its multipliers; each shift
+        appends the backup's input at the plan's last centre (an RTI iterate's own last
+        input), or None."""
+        warm, problem = self._warm, self.problem
+        if warm is None:
             return None
-        tail = np.asarray(self.backup(plan.centres[-1]), float).reshape(-1)
+        tail = self._warm_tail
         w, lam_x, lam_g = warm.x, warm.lam_x, warm.lam_g
-        for _ in range(self._plan_age + 1):
+        for _ in range(self._warm_age + 1):
             w = problem.shift(w, tail)
             lam_x = problem.shift_bound_multipliers(lam_x)
             lam_g = problem.shift_constraint_multipliers(lam_g)
@@ -325,7 +349,7 @@ class TubeMPC:
             self.info = self._info(result, False, InputSource.SHIFTED, self._plan_age,
                                    np.nan, reason, clipped=not np.array_equal(u, clipped_u))
             return clipped_u
-        self.plan, self._warm = None, None
+        self.plan, self._warm = None, None  # the backup acts: restart from its guess
         u = np.asarray(self.backup(state), float).reshape(-1)
         self.info = self._info(result, False, InputSource.BACKUP, -1, np.nan, reason)
         return u

@@ -23,6 +23,10 @@ exact-Hessian QP wherever the Hessian is already positive definite. A component 
 ``max_block`` keeps its own pattern plus the diagonal and gets a diagonal (Gershgorin) shift
 ``P_ii += max(0, min_eigenvalue - (H_ii - sum_j |H_ij|))``, which makes it strictly
 diagonally dominant, hence positive definite, at O(nnz) cost (conservative).
+
+A QP on which OSQP reaches its iteration cap is solved once more at a loose tolerance
+from where it stopped, and that solution kept only if polishing succeeds
+(:class:`ConvexQP`'s ``retry_eps``).
 """
 
 from __future__ import annotations
@@ -238,10 +242,17 @@ class ConvexQP:
         Sparsity of the constraint Jacobian; ``A = [J_g; I]``.
     settings : dict
         OSQP settings (``eps_abs``, ``polishing``, ...).
+    retry_eps : float or None, default 1e-3
+        When OSQP ends at its iteration cap, solve once more from where it stopped with
+        ``eps_abs = eps_rel = retry_eps`` and keep that solution only if polishing then
+        succeeds (it solves the KKT system of the identified active set, so the solution
+        is as accurate as a converged one). ADMM stalls this way on degenerate QPs, with
+        as many active rows at a vertex as variables, which the tube MPC's small QPs often
+        are. None: no retry (polishing needs ``settings["polishing"]``).
     """
 
     def __init__(self, hessian: HessianConvexifier, jacobian_sparsity: ca.Sparsity,
-                 settings: dict) -> None:
+                 settings: dict, retry_eps: float | None = 1e-3) -> None:
         n, m = hessian.n, jacobian_sparsity.size1()
         j_rows, j_cols = ccs_indices(jacobian_sparsity)
         eye = np.arange(n, dtype=np.int64)
@@ -261,6 +272,9 @@ class ConvexQP:
         self._osqp = osqp.OSQP()
         self._osqp.setup(P, np.zeros(n), A, -np.ones(m + n), np.ones(m + n), **settings)
         self.setups = 1
+        self._eps = (settings.get("eps_abs", 1e-3), settings.get("eps_rel", 1e-3))
+        self._retry_eps = retry_eps if settings.get("polishing", False) else None
+        self.retries = 0
 
     def set_jacobian(self, j_nonzeros: NDArray[np.float64]) -> None:
         """Put CasADi's Jacobian nonzeros into ``Ax`` (the identity rows stay)."""
@@ -289,6 +303,9 @@ class ConvexQP:
         # with verbose=False; it is discarded (output of other threads meanwhile too).
         with contextlib.redirect_stdout(_DISCARD):
             result = qp.solve(raise_error=False)
+            if (result.info.status_val == SolverStatus.OSQP_MAX_ITER_REACHED
+                    and self._retry_eps is not None):
+                result = self._retry(result)
         status = result.info.status_val
         if status == SolverStatus.OSQP_SIGINT:
             signal.raise_signal(signal.SIGINT)  # a handler that does not raise: failed QP
@@ -297,3 +314,17 @@ class ConvexQP:
                           x=np.array(result.x, dtype=np.float64),
                           y=np.array(result.y, dtype=np.float64),
                           iterations=int(result.info.iter))
+
+    def _retry(self, capped):  # type: ignore[no-untyped-def]
+        """The polished solution at ``retry_eps`` from OSQP's last iterate, or ``capped``."""
+        qp = self._osqp
+        self.retries += 1
+        qp.update_settings(eps_abs=self._retry_eps, eps_rel=self._retry_eps)
+        try:
+            retry = qp.solve(raise_error=False)
+        finally:
+            qp.update_settings(eps_abs=self._eps[0], eps_rel=self._eps[1])
+        polished = retry.info.status_val in _USABLE and retry.info.status_polish == 1
+        if polished or retry.info.status_val == SolverStatus.OSQP_SIGINT:
+            return retry
+        return capped

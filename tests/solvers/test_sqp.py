@@ -319,6 +319,26 @@ def test_iteration_cap_and_qp_failure_are_failed_results() -> None:
     assert not qp_capped.success and qp_capped.status.startswith("QP_Failed")
 
 
+def test_a_qp_at_its_iteration_cap_is_retried_loosely_and_kept_only_if_polished() -> None:
+    """OSQP stalls at its cap on degenerate QPs; the retry at eps 1e-3 from where it
+    stopped is kept only when polishing succeeds, so the solution is the exact one."""
+    problem, (lbx, ubx, lbg, ubg) = _pendulum()
+    args = (np.zeros(problem.n_x), [0.5, 0.0, 1.2], lbx, ubx, lbg, ubg)
+    reference = SQPSolver(problem).solve(*args)
+    assert reference.success and reference.stats["qp_iterations"] > 3 * 25
+    retried = SQPSolver(problem, SQPOptions(qp_max_iter=25))
+    result = retried.solve(*args)
+    assert result.success and retried._qp.retries >= 1
+    np.testing.assert_allclose(result.x, reference.x, atol=1e-8)
+    plain = SQPSolver(problem, SQPOptions(qp_max_iter=25))
+    plain._qp._retry_eps = None
+    assert plain.solve(*args).status == "QP_Failed (maximum iterations reached)"
+    # Too few iterations for polishing to find the active set: still a failed QP.
+    short = SQPSolver(problem, SQPOptions(qp_max_iter=5))
+    assert short.solve(*args).status == "QP_Failed (maximum iterations reached)"
+    assert short._qp.retries == 1
+
+
 def test_a_non_convex_qp_is_a_failed_result() -> None:
     """Injected fault: a convexifier that leaves a negative diagonal; OSQP detects it."""
     solver = SQPSolver(_projection_problem())
