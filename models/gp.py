@@ -17,13 +17,14 @@ from numpy.typing import ArrayLike, NDArray
 
 from ._validation import as_array, as_matrix, check_positive
 from .exceptions import DimensionError, NotFittedError, ParameterError
-from .gp_export import (VARIANCE_FLOOR, ThetaLayout, build_functions, extend_factors,
-                              lipschitz_maxima, pack_theta, posterior_factors)
+from .gp_export import (VARIANCE_FLOOR, ThetaLayout, build_functions, lipschitz_maxima,
+                        pack_theta)
+from .gp_factors import PosteriorFactors
 from .gp_guaranteed import GuaranteedBounds
 from .gp_metric import (LIPSCHITZ_METRICS, check_metric_name, gram, metric_factors,
                               std_lipschitz_bound)
-from .kernels import (KERNELS, GPHyperparameters, kernel_columns,
-                            kernel_diagonal, kernel_matrix, learn_hyperparameters)
+from .kernels import (KERNELS, GPHyperparameters, kernel_diagonal, kernel_matrix,
+                      learn_hyperparameters)
 from .residual import LipschitzConstants
 from .selection import greedy_max_variance
 
@@ -60,7 +61,7 @@ def residual_data(states: ArrayLike, inputs: ArrayLike, next_states: ArrayLike,
     return np.hstack([X, U]), X_next - predicted
 
 
-class GPResidualModel(GuaranteedBounds):
+class GPResidualModel(PosteriorFactors, GuaranteedBounds):
     """Independent exact GPs of the residual ``g(z)``, ``z = (x, u)``, one per output.
 
     Satisfies :class:`safempc.models.residual.ResidualModel`. ``__init__`` stores settings only;
@@ -88,6 +89,12 @@ class GPResidualModel(GuaranteedBounds):
     n_iterations : int, default 100
         Optimiser iterations (a fixed number: fitting is deterministic).
     learning_rate : float, default 0.05
+    reselection : {"incremental", "full"}, default "incremental"
+        How :meth:`add` of ONE point at capacity reselects: "full" runs the greedy sweep
+        on all ``max_points + 1`` candidates and refactorises (the reference);
+        "incremental" computes the same choice in the same order from the stored Cholesky
+        factors (:mod:`safempc.models.reselection`) and runs the full path itself when a
+        decision is a near-tie. Batches and ``refit`` always take the full path.
 
     Attributes
     ----------
@@ -103,7 +110,8 @@ class GPResidualModel(GuaranteedBounds):
                  noise_lower_bound: float = 1e-6,
                  hyperparameters: Optional[GPHyperparameters] = None,
                  input_map: Optional[ArrayLike] = None, optimizer: str = "adam",
-                 n_iterations: int = 100, learning_rate: float = 0.05):
+                 n_iterations: int = 100, learning_rate: float = 0.05,
+                 reselection: str = "incremental"):
         self.kernel = kernel
         self.linear = linear
         self.max_points = max_points
@@ -113,6 +121,7 @@ class GPResidualModel(GuaranteedBounds):
         self.optimizer = optimizer
         self.n_iterations = n_iterations
         self.learning_rate = learning_rate
+        self.reselection = reselection
         self._functions: Optional[tuple[tuple, ca.Function, ca.Function]] = None
 
     def fit(self, Z: ArrayLike, Y: ArrayLike) -> "GPResidualModel":
@@ -173,7 +182,8 @@ class GPResidualModel(GuaranteedBounds):
         if Z_all.shape[0] <= self.max_points:
             for row in range(z_new.shape[0]):
                 self._extend(z_new[row], y_new[row])
-        else:
+        elif not (self.reselection == "incremental" and z_new.shape[0] == 1
+                  and self._reselect(z_new[0], y_new[0])):
             keep = greedy_max_variance(Z_all @ self._map.T, self.hyperparameters_,
                                        self.kernel, self.max_points)
             self.Z_, self.Y_ = Z_all[keep], Y_all[keep]
@@ -379,6 +389,9 @@ class GPResidualModel(GuaranteedBounds):
     def _check_settings(self) -> None:
         if self.kernel not in KERNELS:
             raise ParameterError(f"kernel must be one of {KERNELS}, got {self.kernel!r}")
+        if self.reselection not in ("incremental", "full"):
+            raise ParameterError(f"reselection must be 'incremental' or 'full', got "
+                                 f"{self.reselection!r}")
         if self.optimizer not in ("adam", "lbfgs"):
             raise ParameterError(f"optimizer must be 'adam' or 'lbfgs', got {self.optimizer!r}")
         for name in ("max_points", "n_iterations"):
@@ -429,34 +442,6 @@ class GPResidualModel(GuaranteedBounds):
     def _standardised(self, Y: NDArray[np.float64]) -> NDArray[np.float64]:
         hyp = self.hyperparameters_
         return (Y - hyp.target_mean) / hyp.target_scale
-
-    def _factorise(self) -> None:
-        """``L^{-1}`` and weights of every output from scratch (``O(m^3)`` each)."""
-        mapped = self.Z_ @ self._map.T
-        targets = self._standardised(self.Y_)
-        self._linv, self._alpha = [], []
-        for j in range(self.n_outputs):
-            ls, sf2, slin, noise = self.hyperparameters_.output(j)
-            K = kernel_matrix(self.kernel, mapped, mapped, ls, sf2, slin)
-            linv, alpha = posterior_factors(K + noise * np.eye(K.shape[0]), targets[:, j],
-                                            f"output {j}")
-            self._linv.append(linv)
-            self._alpha.append(alpha)
-        self._pack()
-
-    def _extend(self, z: NDArray[np.float64], y: NDArray[np.float64]) -> None:
-        """Append one point by a rank-one extension of every ``L^{-1}`` (``O(m^2)`` each)."""
-        hyp = self.hyperparameters_
-        new = self._map @ z
-        cross = kernel_columns(self.kernel, self.Z_ @ self._map.T, new, hyp)  # (n_out, m)
-        self.Z_, self.Y_ = np.vstack([self.Z_, z]), np.vstack([self.Y_, y])
-        targets = self._standardised(self.Y_)
-        for j in range(self.n_outputs):
-            _, sf2, slin, noise = hyp.output(j)
-            prior = kernel_diagonal(self.kernel, new[None, :], sf2, slin)[0]
-            self._linv[j], self._alpha[j] = extend_factors(self._linv[j], cross[j], prior,
-                                                           noise, targets[:, j])
-        self._pack()
 
     def _pack(self) -> None:
         self._theta = pack_theta(self.theta_layout, self.Z_ @ self._map.T, self._alpha,

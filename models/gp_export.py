@@ -30,6 +30,7 @@ smooth and strictly positive. ``L_j^{-1}`` is stored column by column (CasADi's 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Optional
 
 import casadi as ca
@@ -40,7 +41,8 @@ from scipy.linalg import cho_solve, lapack
 from .exceptions import ParameterError
 from .kernels import GPHyperparameters, casadi_kernel_terms
 
-__all__ = ["VARIANCE_FLOOR", "STD_EPS", "ThetaLayout", "posterior_factors", "extend_factors",
+__all__ = ["VARIANCE_FLOOR", "STD_EPS", "ThetaLayout", "posterior_factors", "cholesky_of",
+           "cholesky_factors", "extend_factors",
            "pack_theta", "build_functions",
            "lipschitz_maxima"]
 
@@ -119,11 +121,24 @@ def posterior_factors(covariance: NDArray[np.float64], targets: NDArray[np.float
         Lower triangular.
     alpha : ndarray, shape (m,)
     """
+    L = cholesky_of(covariance, name)
+    return cholesky_factors(L, targets, name)
+
+
+def cholesky_of(covariance: NDArray[np.float64], name: str) -> NDArray[np.float64]:
+    """Lower Cholesky factor of ``K + s_n^2 I``, shape (m, m); ParameterError naming ``name``
+    if it is not numerically positive definite."""
     try:
-        L = np.linalg.cholesky(covariance)
+        return np.linalg.cholesky(covariance)
     except np.linalg.LinAlgError:
         raise ParameterError(f"K + noise I of {name} is not numerically positive definite: "
                              f"increase noise_variance") from None
+
+
+def cholesky_factors(L: NDArray[np.float64], targets: NDArray[np.float64], name: str
+                     ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """``L^{-1}`` (lower triangular, shape (m, m)) and ``alpha = (L L^T)^{-1} y``, shape (m,),
+    from the lower Cholesky factor ``L`` and the standardised targets ``y``."""
     linv, info = lapack.dtrtri(L, lower=1)
     if info != 0:
         raise ParameterError(f"the Cholesky factor of {name} is singular")
@@ -164,6 +179,15 @@ def extend_factors(linv: NDArray[np.float64], cross: NDArray[np.float64], prior:
     return extended, extended.T @ (extended @ targets)
 
 
+@lru_cache(maxsize=8)
+def _lower_by_columns(m: int) -> NDArray[np.intp]:
+    """Flat (row-major) indices of the lower triangle of an (m, m) matrix, column by column."""
+    rows, cols = np.triu_indices(m)  # of the transpose
+    indices = cols * m + rows
+    indices.setflags(write=False)
+    return indices
+
+
 def pack_theta(layout: ThetaLayout, inputs: NDArray[np.float64],
                alphas: list[NDArray[np.float64]], linvs: list[NDArray[np.float64]],
                hyperparameters: GPHyperparameters) -> NDArray[np.float64]:
@@ -190,15 +214,17 @@ def pack_theta(layout: ThetaLayout, inputs: NDArray[np.float64],
     padded = np.zeros((layout.n_features, m))
     padded[:, :n_active] = inputs.T
     theta[layout.inputs()] = padded.ravel(order="F")
-    rows, cols = np.triu_indices(m)  # of L^{-T}: the lower triangle of L^{-1} by columns
+    lower = _lower_by_columns(m)
     for j in range(layout.n_outputs):
         block = layout.block(j)
         alpha = np.zeros(m)
         alpha[:n_active] = alphas[j]
-        linv = np.zeros((m, m))
-        linv[:n_active, :n_active] = linvs[j]
+        linv = linvs[j]
+        if n_active < m:
+            linv = np.zeros((m, m))
+            linv[:n_active, :n_active] = linvs[j]
         theta[block["alpha"]] = alpha
-        theta[block["linv"]] = linv.T[rows, cols]
+        theta[block["linv"]] = np.take(linv, lower)
         theta[block["lengthscales"]] = hyperparameters.lengthscales[j]
         for name in _SCALARS:
             theta[block[name]] = getattr(hyperparameters, name)[j]
