@@ -160,7 +160,10 @@ class GPResidualModel(PosteriorFactors, GuaranteedBounds):
         refits both on the kept points plus the new ones (as :meth:`fit`). Below
         ``max_points`` the factors are extended by rank-one updates (``O(m^2)`` per point
         and output); otherwise the subset is reselected from the kept and new points
-        (dropped points are forgotten) and refactorised.
+        (dropped points are forgotten) and refactorised. For one point at capacity with
+        ``reselection="incremental"`` the same subset, in the same order, comes from the
+        stored factors (:mod:`safempc.models.reselection`): ``O(m^2)`` per output when the
+        new point is dropped, a sweep over the steps from the first changed one otherwise.
 
         Parameters
         ----------

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import cho_solve, lapack
+from scipy.linalg import lapack
 
 from .exceptions import ParameterError
 from .gp_export import cholesky_factors, cholesky_of, extend_factors
@@ -101,14 +101,15 @@ class PosteriorFactors:
         k = result.reused
         for j in range(hyp.n_outputs):
             L = self._chol[j]
-            tail, info = lapack.dtrtri(L[k:, k:], lower=1)
+            # LAPACK on U = L^T (L's memory in Fortran order, no copy): inv(U) = inv(L)^T
+            tail, info = lapack.dtrtri(L[k:, k:].T, lower=0)
             if info != 0:
                 raise ParameterError(f"the Cholesky factor of output {j} is singular")
             linv = np.zeros_like(L)
             linv[:k, :k] = self._linv[j][:k, :k]
-            linv[k:, k:] = np.tril(tail)
+            linv[k:, k:] = np.tril(tail.T)
             linv[k:, :k] = -linv[k:, k:] @ (L[k:, :k] @ linv[:k, :k])
             self._linv[j] = linv
-            self._alpha[j] = cho_solve((L, True), targets[:, j])
+            self._alpha[j] = lapack.dpotrs(L.T, targets[:, j], lower=0)[0]
         self._pack()  # type: ignore[attr-defined]
         return True

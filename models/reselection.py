@@ -48,7 +48,7 @@ from typing import Optional
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import solve_triangular
+from scipy.linalg import lapack
 
 from .exceptions import DimensionError
 
@@ -118,8 +118,9 @@ def incremental_reselect(cholesky: NDArray[np.float64], kernels: NDArray[np.floa
                              f"{cross.shape}, prior_new {prior_new.shape} and noise "
                              f"{noise.shape} do not fit together")
     prior = np.diagonal(kernels, axis1=1, axis2=2)                     # (n_out, m)
-    proj = np.stack([solve_triangular(cholesky[j], cross[j], lower=True,
-                                      check_finite=False) for j in range(n_out)])
+    # L x = b as U^T x = b with U = L^T, which is L's memory in Fortran order (no copy)
+    proj = np.stack([lapack.dtrtrs(cholesky[j].T, cross[j], lower=0, trans=1)[0]
+                     for j in range(n_out)])
     score_prior = prior.sum(axis=0)                                   # (m,)
     score_new = float(prior_new.sum())
     gap_min = tolerance * max(float(score_prior.max()), score_new)
@@ -144,10 +145,7 @@ def incremental_reselect(cholesky: NDArray[np.float64], kernels: NDArray[np.floa
     for s in range(r - 1):
         t = k + s
         p = int(total.argmax())
-        best = total[p]
         total[p] = -np.inf
-        if not best - total.max() > gap_min:
-            return None
         pivots[s] = p
         column = block[:, p, :] - np.matmul(factors[:, :, :t], factors[:, p, :t, None])[:, :, 0]
         root = np.sqrt(column[:, p] + noise)
@@ -155,7 +153,9 @@ def incremental_reselect(cholesky: NDArray[np.float64], kernels: NDArray[np.floa
         factors[:, :, t] = column
         roots[:, s] = root
         column *= column
-        total -= column.sum(axis=0)
+        total -= np.add.reduce(column, axis=0)
+    if not _certified(factors, candidate_prior, pivots, k, gap_min):
+        return None
     order = np.concatenate([np.arange(k), k + pivots])
     new = np.zeros((n_out, m, m))
     new[:, :k, :k] = cholesky[:, :k, :k]
@@ -163,6 +163,28 @@ def incremental_reselect(cholesky: NDArray[np.float64], kernels: NDArray[np.floa
     rows = np.arange(k, m)
     new[:, rows, rows] = roots
     return Reselection(order, new, full[:, order][:, :, order], k)
+
+
+def _certified(factors: NDArray[np.float64], candidate_prior: NDArray[np.float64],
+               pivots: NDArray[np.intp], k: int, gap_min: float) -> bool:
+    """Whether every pivot of the restarted sweep beat all remaining rivals by > gap_min.
+
+    The scores are recomputed from the factor columns (not the sweep's running totals):
+    ``V[s, u] = sum_j (k_j(u, u) - sum_{i < k+s} F_j[u, i]^2)`` for the candidates ``u``
+    still available at step ``s``, whose rows of ``F`` are their conditional columns.
+    """
+    r = factors.shape[1]
+    steps = r - 1
+    squares = np.sum(factors[:, :, k:k + steps - 1] ** 2, axis=0)           # (r, steps-1)
+    start = candidate_prior.sum(axis=0) - np.sum(factors[:, :, :k] ** 2, axis=(0, 2))
+    taken = np.zeros((r, steps))
+    np.cumsum(squares, axis=1, out=taken[:, 1:])
+    scores = start[None, :] - taken.T                                         # [s, u]
+    rank = np.full(r, steps)
+    rank[pivots] = np.arange(steps)
+    own = scores[np.arange(steps), pivots]
+    rivals = np.where(rank[None, :] > np.arange(steps)[:, None], scores, -np.inf).max(axis=1)
+    return bool(np.all(own - rivals > gap_min))
 
 
 def _reused_steps(cholesky: NDArray[np.float64], score_prior: NDArray[np.float64],

@@ -1,6 +1,7 @@
 """Benchmark of the GP residual model's CasADi export against GPyTorch's prediction.
 
-Run from the repository root: ``python experiments/benchmarks/bench_gp.py``. For input widths 3
+Run from the repository root: ``python experiments/benchmarks/bench_gp.py`` (add
+``--capacity-only`` for the capacity updates alone). For input widths 3
 (pendulum: 2 states + 1 input, 2 outputs) and 5 (cart-pole: 4 states + 1 input, 4 outputs)
 at 150 training points, Matern-5/2 + linear kernel, it prints microseconds per evaluation
 (median and [min, max] over repeats; each repeat averages many calls):
@@ -16,10 +17,23 @@ at 150 training points, Matern-5/2 + linear kernel, it prints microseconds per e
 and the time of one data update (``add`` one point and read ``parameter_vector``): at
 capacity (greedy reselection of 150 of 151, then refactorisation) and below it (rank-one
 extension), plus a full ``fit`` with fixed hyperparameters for comparison.
+
+Then the model update at capacity on the plants' setups (:class:`safempc.SetupRecipe`
+hyperparameters, 150 points): ``add`` one transition and read ``parameter_vector``, with the
+full reselection (``reselection="full"``, the reference) and the incremental one, on two
+models fed the same stream in the same process (alternating per point). Per stream it
+prints the median and the 10-90 % spread of each path (wall clock; and the median process
+CPU time, less sensitive to other load on the machine), the ratio of the medians, how the
+incremental updates ended (new point dropped, restarted, deferred to the full path on a
+near-tie) and checks that both models kept the same points. Streams: random transitions
+from the recipe's box ``+-region``, and from a quarter of it (denser data, as in a closed
+loop near the origin). Run with ``OPENBLAS_NUM_THREADS=1`` on a shared machine: a
+multithreaded BLAS on two busy cores makes each 150 x 150 Cholesky many times slower.
 """
 
 from __future__ import annotations
 
+import sys
 import time
 from typing import Callable
 
@@ -28,8 +42,11 @@ import gpytorch
 import numpy as np
 import torch
 
+import safempc as sm
+import safempc.models.gp_factors as gp_factors
 from safempc.models.gp import GPHyperparameters, GPResidualModel
 from safempc.models.kernels import gpytorch_model
+from safempc.models.transitions import random_transitions
 
 REPEATS = 15
 STAGES = 20
@@ -138,14 +155,70 @@ def _updates(gp: GPResidualModel, extra: np.ndarray, width: int) -> None:
           f"[{fit[1] / 1e3:8.3f}, {fit[2] / 1e3:8.3f}]")
 
 
+CAPACITY = 150
+STREAM = 300
+
+
+def _capacity_updates(plant_name: str) -> None:
+    """Full against incremental reselection at capacity on a plant's recipe setup."""
+    plant = {"pendulum": sm.InvertedPendulum, "cartpole": sm.CartPole}[plant_name]()
+    recipe = sm.SetupRecipe.for_plant(plant)
+    hyper = recipe.fit_hyperparameters(plant, np.random.default_rng(1234))
+    region = np.array(recipe.region)
+    print(f"{plant_name}: add at capacity {CAPACITY}, {hyper.n_outputs} outputs, "
+          f"{len(region)} inputs")
+    for label, shrink in (("region", 1.0), ("quarter region", 0.25)):
+        rng = np.random.default_rng(0)
+        Z, Y = random_transitions(plant, shrink * region, CAPACITY + STREAM, rng)
+        models = {mode: recipe.initial_gp(hyper, Z[:CAPACITY], Y[:CAPACITY], CAPACITY)
+                  for mode in ("full", "incremental")}
+        for mode, gp in models.items():
+            gp.reselection = mode
+        outcomes: list[object] = []
+        original = gp_factors.incremental_reselect
+
+        def spy(*args: object, **kwargs: object) -> object:
+            outcomes.append(original(*args, **kwargs))
+            return outcomes[-1]
+        gp_factors.incremental_reselect = spy  # type: ignore[assignment]
+        times: dict[str, list[float]] = {mode: [] for mode in models}
+        cpu: dict[str, list[float]] = {mode: [] for mode in models}
+        try:
+            for i in range(CAPACITY, CAPACITY + STREAM):
+                for mode, gp in models.items():
+                    start, start_cpu = time.perf_counter(), time.process_time()
+                    gp.add(Z[i], Y[i])
+                    gp.parameter_vector()
+                    times[mode].append((time.perf_counter() - start) * 1e3)
+                    cpu[mode].append((time.process_time() - start_cpu) * 1e3)
+                if not np.array_equal(models["full"].Z_, models["incremental"].Z_):
+                    raise AssertionError(f"kept sets differ after point {i}")
+        finally:
+            gp_factors.incremental_reselect = original  # type: ignore[assignment]
+        stats = {mode: (float(np.median(t)), *np.percentile(t, [10, 90]))
+                 for mode, t in times.items()}
+        for mode, (median, low, high) in stats.items():
+            print(f"  {label:<15s} {mode:<12s} {median:8.3f} ms  [p10 {low:7.3f}, "
+                  f"p90 {high:7.3f}]  cpu median {np.median(cpu[mode]):7.3f} ms")
+        dropped = sum(1 for o in outcomes if o is not None and o.unchanged)
+        deferred = sum(1 for o in outcomes if o is None)
+        print(f"  {label:<15s} ratio full / incremental (medians) "
+              f"{stats['full'][0] / stats['incremental'][0]:5.2f}; {STREAM} adds: "
+              f"{dropped} new point dropped, {STREAM - dropped - deferred} restarted, "
+              f"{deferred} deferred to the full path; kept sets identical")
+
+
 def main() -> None:
     # One thread: a one-input query does not profit from more, and idle torch worker
     # threads spinning after each call slow NumPy's BLAS down badly on 2 cores.
     torch.set_num_threads(1)
     print(f"torch threads {torch.get_num_threads()}, casadi {ca.__version__}, "
           f"gpytorch {gpytorch.__version__}")
-    for width, n_out in ((3, 2), (5, 4)):
-        _bench(width, n_out)
+    if "--capacity-only" not in sys.argv[1:]:
+        for width, n_out in ((3, 2), (5, 4)):
+            _bench(width, n_out)
+    for plant_name in ("pendulum", "cartpole"):
+        _capacity_updates(plant_name)
 
 
 if __name__ == "__main__":
