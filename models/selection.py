@@ -7,6 +7,9 @@ the score is the sum over outputs of the latent variance on the **standardised**
 on the physical units of the states. Ties go to the lowest index, so the result is
 deterministic. The incremental update is a pivoted Cholesky factorisation of
 ``K + s_n^2 I`` per output: ``O(N n_select (n_select + d))`` per output for N candidates.
+:mod:`safempc.models.reselection` computes the same choice for the kept points plus one
+new point from the stored factors (the model's update at capacity); this function stays
+the reference.
 """
 
 from __future__ import annotations

@@ -15,8 +15,10 @@ at 150 training points, Matern-5/2 + linear kernel, it prints microseconds per e
   one input (eval mode, caches warm, exact variance), the reference for the ratios;
 
 and the time of one data update (``add`` one point and read ``parameter_vector``): at
-capacity (greedy reselection of 150 of 151, then refactorisation) and below it (rank-one
-extension), plus a full ``fit`` with fixed hyperparameters for comparison.
+capacity, full (greedy reselection of 150 of 151, then refactorisation) and incremental
+(the first add after ``fit`` of 150 points, whose stored order is not a greedy one: the
+sweep restarts near step 0, the incremental path's worst case), and below capacity
+(rank-one extension), plus a full ``fit`` with fixed hyperparameters for comparison.
 
 Then the model update at capacity on the plants' setups (:class:`safempc.SetupRecipe`
 hyperparameters, 150 points): ``add`` one transition and read ``parameter_vector``, with the
@@ -144,10 +146,12 @@ def _updates(gp: GPResidualModel, extra: np.ndarray, width: int) -> None:
         gp.add(z_new, y_new)
         gp.parameter_vector()
 
-    cases = (("update at 150 (select)", lambda: gp.fit(base_Z, base_Y)),
-             ("update 149->150 (rank-1)", lambda: gp.fit(base_Z[:-1], base_Y[:-1])),
-             ("update 49->50 (rank-1)", lambda: gp.fit(base_Z[:49], base_Y[:49])))
-    for name, setup in cases:
+    cases = (("update at 150 (full)", "full", lambda: gp.fit(base_Z, base_Y)),
+             ("update at 150 (incr.)", "incremental", lambda: gp.fit(base_Z, base_Y)),
+             ("update 149->150 (rank-1)", "full", lambda: gp.fit(base_Z[:-1], base_Y[:-1])),
+             ("update 49->50 (rank-1)", "full", lambda: gp.fit(base_Z[:49], base_Y[:49])))
+    for name, mode, setup in cases:
+        gp.reselection = mode
         median, low, high = _time_once(setup, add)
         print(f"  {name:<24s} {median / 1e3:10.3f} ms  [{low / 1e3:8.3f}, {high / 1e3:8.3f}]")
     fit = _time_once(lambda: None, lambda: gp.fit(base_Z, base_Y), 10)
