@@ -11,6 +11,7 @@ Examples::
     python -m experiments plot results/static-... results/static-... --out results/cmp
     python -m experiments cartpole --quick --print-config   # every key, as TOML
     python -m experiments status results/sweep-cartpole-...  # progress, also while it runs
+    python -m experiments bench --quick --out results/bench   # solver backends' timings
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from pathlib import Path
 from typing import Any, Iterator, Sequence
 
 from experiments import plots
+from experiments.benchmarks import command as bench
 from experiments.config import ConfigError, parse_assignment, resolve, to_toml
 from experiments.progress import Interrupted
 from experiments.registry import EXPERIMENTS, experiment
@@ -123,6 +125,8 @@ def build_parser() -> argparse.ArgumentParser:
     plot.add_argument("runs", nargs="+", help="run or sweep directories")
     plot.add_argument("--out", help="directory of the overlay figures (default: the first "
                                     "run)")
+    bench.add_arguments(commands.add_parser(
+        "bench", help="solve-time benchmark of the solver backends in closed loop"))
     return parser
 
 
@@ -196,6 +200,8 @@ def _run_command(args: argparse.Namespace, argv: list[str]) -> int:
             else:
                 print("\n\n".join(describe_status(run) for run in runs))
             return 0
+        if args.command == "bench":
+            return bench.run(args)
         if args.command == "plot":
             runs = expand_sweeps(args.runs)
             written = [p for run in runs for p in plots.plot_run(run)]

@@ -1,0 +1,323 @@
+"""The cases and measurements of ``python -m experiments bench``.
+
+One case is a plant, a safety horizon T, a GP capacity, a solver backend and JIT on or
+off. Per case, one closed-loop run on the true plant (noise on, GP updated after every
+step, as in :mod:`experiments.benchmarks.bench_controller`: the pendulum explores, the
+cart-pole tracks the cart to x = 2.5 m) gives the solve time per step (median, p90, max),
+the median iteration count and the share of steps with a new verified plan, together
+with the NLP build time and the solver build time (with JIT, the C compile is in it).
+
+The **per-step limit** of a case is the time of one evaluation of the constraint
+Jacobian plus the upper triangle of the Lagrangian Hessian ``hess_x(f + lam_g' g)``,
+built once from the case's :class:`NLPProblem` (with the same JIT setting) and evaluated
+at the points the solver returned (its ``x``, the step's parameters and ``lam_g``): the
+least work one Newton-type step needs. Its median over all points is ``limit_ms``, and
+``ratio = median_ms / limit_ms``.
+
+Every case of one plant starts from the same learning setup (hyperparameters fitted once
+from seed 1234, the recipe's initial data and Lipschitz constants from seed 0, the same
+noise seed), so cases differ only in what the grid varies. A case that fails (a JIT
+compile error, say) becomes a row with ``status="error"`` and its message, not an
+exception.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+import time
+from dataclasses import dataclass, field, fields
+from typing import Any, Callable, Iterable, Sequence
+
+import casadi as ca
+import numpy as np
+
+import safempc as sm
+from experiments.config import ConfigError
+from experiments.benchmarks.bench_controller import (CARTPOLE_TRACKING, HYPER_SEED, PLANTS,
+                                                     SEED)
+from safempc.simulation import simulate
+from safempc.solvers import (IpoptOptions, IpoptSolver, NLPProblem, SolveResult,
+                             SQPOptions, SQPSolver)
+from safempc.solvers.sqp import _Buffered
+
+__all__ = ["BACKENDS", "HORIZONS", "SIZES", "JIT_OPTIONS", "Case", "Row", "backend_factory",
+           "make_cases", "per_step_limit", "run_case", "run_suite"]
+
+HORIZONS = (1, 2, 5, 10)
+SIZES = (25, 150, 500)
+BACKENDS = ("ipopt", "sqp", "rti")
+#: CasADi's JIT through the shell compiler (the system's C compiler), without
+#: optimisation flags: ``-O1`` compiled slower and ran no faster on these graphs.
+JIT_OPTIONS: dict[str, Any] = {"jit": True, "compiler": "shell",
+                               "jit_options": {"verbose": False}}
+#: Repeated evaluations of the limit functions per solver point.
+LIMIT_REPEATS = 3
+
+SolverFactory = Callable[[NLPProblem], Any]
+
+
+@dataclass(frozen=True)
+class _JitIpoptOptions(IpoptOptions):
+    """:class:`IpoptOptions` whose ``nlpsol`` is JIT-compiled (every oracle function)."""
+
+    def casadi_options(self, warm: bool) -> dict[str, Any]:
+        return {**super().casadi_options(warm), **JIT_OPTIONS}
+
+
+def _jitted(function: ca.Function) -> ca.Function:
+    """``function`` behind a JIT-compiled MX wrapper (same inputs, outputs, sparsity)."""
+    args = [ca.MX.sym(function.name_in(i), function.sparsity_in(i))
+            for i in range(function.n_in())]
+    out = function(*args)
+    out = list(out) if isinstance(out, (list, tuple)) else [out]
+    return ca.Function(function.name() + "_jit", args, out, JIT_OPTIONS)
+
+
+class _JitSQPSolver(SQPSolver):
+    """:class:`SQPSolver` with its three derivative functions JIT-compiled.
+
+    ``SQPOptions`` has no JIT setting, so the built functions are replaced by compiled
+    wrappers of the same sparsity (the OSQP workspace, built on that sparsity, stays).
+    """
+
+    def __init__(self, problem: NLPProblem, options: SQPOptions | None = None) -> None:
+        super().__init__(problem, options)
+        self._fg, self._derivs, self._hess = (_Buffered(_jitted(b.function))
+                                              for b in (self._fg, self._derivs, self._hess))
+
+
+def backend_factory(name: str, jit: bool) -> SolverFactory:
+    """The ``solver=`` factory of a TubeMPC for backend ``name``.
+
+    Parameters
+    ----------
+    name : {"ipopt", "sqp", "rti"}
+        Ipopt with the controller's default options; SQP with OSQP subproblems; its
+        real-time iteration ``SQPOptions(max_iter=1)``.
+    jit : bool
+        JIT-compile the backend's CasADi functions (:data:`JIT_OPTIONS`).
+
+    Returns
+    -------
+    callable
+        ``factory(problem) -> NLPSolver``.
+    """
+    if name == "ipopt":
+        options = _JitIpoptOptions() if jit else IpoptOptions()
+        return lambda problem: IpoptSolver(problem, options)
+    if name in ("sqp", "rti"):
+        sqp = SQPOptions(max_iter=1) if name == "rti" else SQPOptions()
+        solver = _JitSQPSolver if jit else SQPSolver
+        return lambda problem: solver(problem, sqp)
+    raise ValueError(f"backend must be one of {list(BACKENDS)}, got {name!r}")
+
+
+@dataclass(frozen=True)
+class Case:
+    """One point of the grid."""
+
+    plant: str
+    horizon: int
+    size: int
+    backend: str
+    jit: bool
+
+
+def make_cases(plants: Sequence[str], horizons: Sequence[int], sizes: Sequence[int],
+               backends: Sequence[str], jits: Sequence[bool]) -> list[Case]:
+    """The grid, plant-major, JIT innermost (so a case's JIT twin runs next to it)."""
+    for plant in plants:
+        if plant not in PLANTS:
+            raise ConfigError(f"plant must be one of {sorted(PLANTS)}, got {plant!r}")
+    for backend in backends:
+        if backend not in BACKENDS:
+            raise ConfigError(f"backend must be one of {list(BACKENDS)}, got {backend!r}")
+    for name, values in (("horizon", horizons), ("size", sizes)):
+        if any(int(v) < 1 for v in values):
+            raise ConfigError(f"every {name} must be >= 1, got {list(values)}")
+    return [Case(p, int(t), int(n), b, bool(j))
+            for p, n, t, b, j in itertools.product(plants, sizes, horizons, backends, jits)]
+
+
+@dataclass
+class Row:
+    """The numbers of one case (times in ms, build times in s; NaN where not measured)."""
+
+    plant: str
+    horizon: int
+    size: int
+    backend: str
+    jit: bool
+    status: str = "ok"
+    steps: int = 0
+    feasible: float = math.nan
+    median_ms: float = math.nan
+    p90_ms: float = math.nan
+    max_ms: float = math.nan
+    iterations: float = math.nan
+    nlp_build_s: float = math.nan
+    solver_build_s: float = math.nan
+    limit_ms: float = math.nan
+    ratio: float = math.nan
+    error: str = ""
+
+    @classmethod
+    def columns(cls) -> list[str]:
+        """The field names, in order (the CSV header)."""
+        return [f.name for f in fields(cls)]
+
+
+@dataclass
+class _Prepared:
+    """A plant's shared learning setup."""
+
+    plant: Any
+    hyperparameters: Any
+    learned: Any
+    noise_seed: int
+
+
+#: The cheap learning setup of ``--quick`` (the experiment tests' ``SMALL_SETUP``): the
+#: timings do not depend on the GP's quality, the hyperparameter fit took most of a small
+#: run's time.
+CHEAP_SETUP = {"n_hyper": 20, "hyper_iterations": 5, "lipschitz_samples": 20}
+
+
+def prepare(plant_name: str, cheap: bool = False) -> _Prepared:
+    """The learning setup every case of ``plant_name`` starts from (not timed); ``cheap``
+    uses :data:`CHEAP_SETUP`."""
+    plant = PLANTS[plant_name]()
+    recipe = sm.SetupRecipe.for_plant(plant)
+    if cheap:
+        recipe = dataclasses.replace(recipe, **CHEAP_SETUP)
+    hyper = recipe.fit_hyperparameters(plant, np.random.default_rng(HYPER_SEED))
+    rng = np.random.default_rng(SEED)
+    learned = recipe.prepare(plant, rng, hyperparameters=hyper)
+    return _Prepared(plant, hyper, learned, int(rng.integers(2**31)))
+
+
+@dataclass
+class _Recorder:
+    """Wraps a solver's ``solve`` to keep the points it returned (for the limit)."""
+
+    solver: Any
+    points: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        original = self.solver.solve
+
+        def solve(x0: Any, p: Any, *args: Any, **kwargs: Any) -> SolveResult:
+            result = original(x0, p, *args, **kwargs)
+            if np.all(np.isfinite(result.x)) and np.all(np.isfinite(result.lam_g)):
+                self.points.append((result.x.copy(), np.array(p, float).reshape(-1),
+                                    result.lam_g.copy()))
+            return result
+
+        self.solver.solve = solve
+
+
+def limit_functions(problem: NLPProblem, jit: bool) -> tuple[ca.Function, ca.Function]:
+    """``jac_g(x, p)`` and ``hess_l(x, p, lam_g)`` (upper triangle) of ``problem``."""
+    x, p = problem.x, problem.p
+    lam = type(x).sym("lam_g", problem.n_g)
+    hess, _ = ca.hessian(problem.f + ca.dot(lam, problem.g), x)
+    options = JIT_OPTIONS if jit else {}
+    return (ca.Function("limit_jac_g", [x, p], [ca.jacobian(problem.g, x)], options),
+            ca.Function("limit_hess_l", [x, p, lam], [ca.triu(hess)], options))
+
+
+def per_step_limit(problem: NLPProblem, points: Iterable[tuple[np.ndarray, np.ndarray,
+                                                                np.ndarray]],
+                   jit: bool, repeats: int = LIMIT_REPEATS) -> float:
+    """Median time (ms) of one ``jac_g`` plus one ``hess_l`` evaluation at ``points``.
+
+    Parameters
+    ----------
+    problem : NLPProblem
+    points : iterable of (x, p, lam_g)
+        Arrays of shapes (n_x,), (n_p,), (n_g,).
+    jit : bool
+    repeats : int
+        Timed evaluations per point.
+
+    Returns
+    -------
+    float
+        NaN when there is no point.
+    """
+    jac, hess = (_Buffered(f) for f in limit_functions(problem, jit))
+    times = []
+    for x, p, lam in points:
+        for _ in range(repeats):
+            start = time.perf_counter()
+            jac(x, p)
+            hess(x, p, lam)
+            times.append(time.perf_counter() - start)
+    return float(np.median(times)) * 1e3 if times else math.nan
+
+
+def _controller(prepared: _Prepared, case: Case, gp: Any,
+                factory: SolverFactory) -> sm.SafeMPC:
+    objective: dict[str, Any] = ({"objective": "exploration"} if case.plant == "pendulum"
+                                 else {"objective": "tracking",
+                                       "tracking": CARTPOLE_TRACKING})
+    config = sm.SafeMPCConfig.for_plant(prepared.plant, horizon=case.horizon,
+                                        lipschitz=prepared.learned.lipschitz, **objective)
+    return sm.SafeMPC(config, prepared.plant.prior(), gp,
+                      sm.LQRBackup.for_plant(prepared.plant), solver=factory)
+
+
+def run_case(case: Case, steps: int, prepared: _Prepared) -> Row:
+    """One closed-loop run of ``case``; a failure is a row with ``status="error"``."""
+    row = Row(case.plant, case.horizon, case.size, case.backend, case.jit)
+    try:
+        learned = prepared.learned
+        gp = learned.recipe.initial_gp(prepared.hyperparameters, learned.Z, learned.Y,
+                                       case.size)
+        inner = backend_factory(case.backend, case.jit)
+        built: list[float] = []
+
+        def factory(problem: NLPProblem) -> Any:
+            start = time.perf_counter()
+            solver = inner(problem)
+            built.append(time.perf_counter() - start)
+            return solver
+
+        start = time.perf_counter()
+        controller = _controller(prepared, case, gp, factory)
+        total = time.perf_counter() - start
+        row.solver_build_s, row.nlp_build_s = built[0], total - built[0]
+        recorder = _Recorder(controller.solver)
+        record = simulate(prepared.plant, controller, np.zeros(prepared.plant.n_x), steps,
+                          learn=True, rng=np.random.default_rng(prepared.noise_seed))
+        times = record.solve_times * 1e3
+        row.steps = record.n_steps
+        row.feasible = float(np.mean(record.feasible))
+        row.median_ms = float(np.median(times))
+        row.p90_ms = float(np.percentile(times, 90))
+        row.max_ms = float(times.max())
+        row.iterations = float(np.median(record.iterations))
+        row.limit_ms = per_step_limit(controller.problem.nlp, recorder.points, case.jit)
+        row.ratio = row.median_ms / row.limit_ms
+    except Exception as error:  # noqa: BLE001 - a failed case is a row of the table
+        row.status, row.error = "error", f"{type(error).__name__}: {error}"[:300]
+    return row
+
+
+def run_suite(cases: Sequence[Case], steps: int,
+              on_row: Callable[[Row], None] | None = None, cheap: bool = False
+              ) -> list[Row]:
+    """Run ``cases`` in order (each plant's setup prepared once, with ``cheap`` from
+    :data:`CHEAP_SETUP`); ``on_row(row)`` after each."""
+    prepared: dict[str, _Prepared] = {}
+    rows = []
+    for case in cases:
+        if case.plant not in prepared:
+            prepared[case.plant] = prepare(case.plant, cheap)
+        row = run_case(case, steps, prepared[case.plant])
+        rows.append(row)
+        if on_row is not None:
+            on_row(row)
+    return rows
