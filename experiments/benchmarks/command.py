@@ -6,8 +6,9 @@ Examples::
     python -m experiments bench --plants pendulum --horizons 1,2,5,10 --sizes 25,150 \\
         --backends ipopt,sqp,rti --steps 30 --out results/bench
 
-Without ``--jit``/``--no-jit`` the full grid runs every case without and with JIT and
-``--quick`` without only; ``--jit`` adds the JIT twins, ``--no-jit`` drops them. Set
+Without ``--jit``/``--no-jit`` the full grid runs every case without and with JIT (each
+next to its twin) and ``--quick`` without only; ``--jit`` runs the JIT cases only,
+``--no-jit`` the others only. Set
 ``OPENBLAS_NUM_THREADS=1`` (and OMP/MKL) before running for steady timings on a small
 machine, and run nothing else at the same time.
 """
@@ -52,8 +53,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--backends", type=_names,
                         help=f"of {','.join(BACKENDS)} (default all)")
     parser.add_argument("--jit", action=argparse.BooleanOptionalAction, default=None,
-                        help="also run every case JIT-compiled (default: yes, with "
-                             "--quick no)")
+                        help="JIT-compiled cases only (--no-jit: without JIT only; "
+                             "default both, with --quick without only)")
     parser.add_argument("--steps", type=int, help="closed-loop steps per case (default 50)")
     parser.add_argument("--quick", action="store_true",
                         help="a tiny grid for smoke tests: pendulum, T 1,2, size 25, "
@@ -66,18 +67,20 @@ def run(args: argparse.Namespace) -> int:
     """Run the grid of ``args``; prints the table as rows finish, then writes the files."""
     defaults = dict(QUICK) if args.quick else {"plants": PLANTS, "horizons": HORIZONS,
                                                "sizes": SIZES, "backends": BACKENDS,
-                                               "steps": 50, "jit": True}
+                                               "steps": 50, "jit": None}
     chosen = {key: getattr(args, key) if getattr(args, key) is not None else value
               for key, value in defaults.items()}
+    jits = (False, True) if chosen["jit"] is None else (bool(chosen["jit"]),)
     if chosen["steps"] < 1:
         raise ConfigError(f"--steps must be >= 1, got {chosen['steps']}")
     cases = make_cases(chosen["plants"], chosen["horizons"], chosen["sizes"],
-                       chosen["backends"], (False, True) if chosen["jit"] else (False,))
+                       chosen["backends"], jits)
     start = time.perf_counter()
     print(f"{len(cases)} cases, {chosen['steps']} closed-loop steps each (GP updated every "
           "step); times per step in ms; limit = one constraint Jacobian + Lagrangian "
-          "Hessian evaluation; ratio = median / limit; nlp s / solver s = build times "
-          "(solver s includes the JIT compile)\n")
+          "Hessian evaluation; ratio = median / limit; cpu = the same in CPU time of the "
+          "solving thread; nlp s / solver s = build times (solver s includes the JIT "
+          "compile)\n")
     print(report.format_table([]), flush=True)
     rows = run_suite(cases, chosen["steps"], cheap=args.quick,
                      on_row=lambda row: print(report.format_row(row), flush=True))

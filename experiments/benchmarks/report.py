@@ -16,7 +16,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from experiments.benchmarks.suite import Row
+from experiments.benchmarks.suite import BACKENDS, Row
 
 __all__ = ["format_row", "format_table", "fit_exponent", "exponents", "write_rows",
            "plot_scaling", "CSV_NAME", "JSON_NAME", "PLOT_NAMES"]
@@ -33,13 +33,15 @@ _COLUMNS = (("plant", "<8", "{}"), ("T", ">3", "{}"), ("size", ">4", "{}"),
             ("med ms", ">8", "{:.2f}"), ("p90 ms", ">8", "{:.2f}"),
             ("max ms", ">8", "{:.2f}"), ("it", ">4", "{:.0f}"), ("nlp s", ">6", "{:.2f}"),
             ("solver s", ">8", "{:.2f}"), ("limit ms", ">8", "{:.3f}"),
-            ("ratio", ">7", "{:.1f}"), ("status", "<6", "{}"))
+            ("ratio", ">7", "{:.1f}"), ("cpu ms", ">8", "{:.2f}"),
+            ("cpu lim", ">8", "{:.3f}"), ("cpu rat", ">7", "{:.1f}"), ("status", "<6", "{}"))
 
 
 def _cells(row: Row) -> list[Any]:
     return [row.plant, row.horizon, row.size, row.backend, "on" if row.jit else "off",
             row.feasible, row.median_ms, row.p90_ms, row.max_ms, row.iterations,
             row.nlp_build_s, row.solver_build_s, row.limit_ms, row.ratio,
+            row.cpu_median_ms, row.cpu_limit_ms, row.cpu_ratio,
             row.status if not row.error else f"{row.status}: {row.error}"]
 
 
@@ -135,6 +137,12 @@ def write_rows(rows: Sequence[Row], out: Path) -> list[Path]:
     return [csv_path, json_path]
 
 
+def _color(backend: str, jit: bool) -> str:
+    """One colour per (backend, JIT), the same in every panel."""
+    index = BACKENDS.index(backend) if backend in BACKENDS else len(BACKENDS)
+    return f"C{(2 * index + int(jit)) % 10}"
+
+
 def plot_scaling(rows: Sequence[Row], out: Path) -> list[Path]:
     """Log-log plots of the median solve time against T and against the GP size.
 
@@ -144,6 +152,7 @@ def plot_scaling(rows: Sequence[Row], out: Path) -> list[Path]:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import NullFormatter
 
     out.mkdir(parents=True, exist_ok=True)
     paths = []
@@ -161,9 +170,13 @@ def plot_scaling(rows: Sequence[Row], out: Path) -> list[Path]:
                 k = fit_exponent(x, y)
                 name = f"{plant} {backend}{' +jit' if jit else ''}"
                 ax.plot(x, y, "o-" if plant == "pendulum" else "s--",
-                        label=name + (f": k = {k:.2f}" if math.isfinite(k) else ""))
+                        color=_color(backend, jit), label=name + (f": k = {k:.2f}" if math.isfinite(k) else ""))
             ax.set_xscale("log")
             ax.set_yscale("log")
+            ticks = sorted({getattr(r, along) for key, group in lines.items()
+                            if key[0] == fixed for r in group})
+            ax.set_xticks(ticks, [str(t) for t in ticks])
+            ax.xaxis.set_minor_formatter(NullFormatter())
             ax.set_xlabel(label)
             ax.set_ylabel("median solve time per step (ms)")
             if fixed is not None:

@@ -12,7 +12,9 @@ Jacobian plus the upper triangle of the Lagrangian Hessian ``hess_x(f + lam_g' g
 built once from the case's :class:`NLPProblem` (with the same JIT setting) and evaluated
 at the points the solver returned (its ``x``, the step's parameters and ``lam_g``): the
 least work one Newton-type step needs. Its median over all points is ``limit_ms``, and
-``ratio = median_ms / limit_ms``.
+``ratio = median_ms / limit_ms``. The same medians in CPU time of the solving thread
+(``cpu_median_ms``, ``cpu_limit_ms``, ``cpu_ratio``) are less sensitive to other
+processes on a shared machine.
 
 Every case of one plant starts from the same learning setup (hyperparameters fitted once
 from seed 1234, the recipe's initial data and Lipschitz constants from seed 0, the same
@@ -143,7 +145,11 @@ def make_cases(plants: Sequence[str], horizons: Sequence[int], sizes: Sequence[i
 
 @dataclass
 class Row:
-    """The numbers of one case (times in ms, build times in s; NaN where not measured)."""
+    """The numbers of one case (times in ms, build times in s; NaN where not measured).
+
+    ``median_ms``, ``p90_ms``, ``max_ms`` and ``limit_ms`` are wall-clock; the ``cpu_``
+    fields the same medians in CPU time of the solving thread.
+    """
 
     plant: str
     horizon: int
@@ -161,6 +167,9 @@ class Row:
     solver_build_s: float = math.nan
     limit_ms: float = math.nan
     ratio: float = math.nan
+    cpu_median_ms: float = math.nan
+    cpu_limit_ms: float = math.nan
+    cpu_ratio: float = math.nan
     error: str = ""
 
     @classmethod
@@ -200,16 +209,21 @@ def prepare(plant_name: str, cheap: bool = False) -> _Prepared:
 
 @dataclass
 class _Recorder:
-    """Wraps a solver's ``solve`` to keep the points it returned (for the limit)."""
+    """Wraps a solver's ``solve`` to keep the points it returned (for the limit) and the
+    CPU time of the calling thread per call (less sensitive to a loaded machine than the
+    wall-clock ``solve_time``; the solvers run in that thread)."""
 
     solver: Any
     points: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=list)
+    cpu_times: list[float] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         original = self.solver.solve
 
         def solve(x0: Any, p: Any, *args: Any, **kwargs: Any) -> SolveResult:
+            start = time.thread_time()
             result = original(x0, p, *args, **kwargs)
+            self.cpu_times.append(time.thread_time() - start)
             if np.all(np.isfinite(result.x)) and np.all(np.isfinite(result.lam_g)):
                 self.points.append((result.x.copy(), np.array(p, float).reshape(-1),
                                     result.lam_g.copy()))
@@ -230,7 +244,7 @@ def limit_functions(problem: NLPProblem, jit: bool) -> tuple[ca.Function, ca.Fun
 
 def per_step_limit(problem: NLPProblem, points: Iterable[tuple[np.ndarray, np.ndarray,
                                                                 np.ndarray]],
-                   jit: bool, repeats: int = LIMIT_REPEATS) -> float:
+                   jit: bool, repeats: int = LIMIT_REPEATS) -> tuple[float, float]:
     """Median time (ms) of one ``jac_g`` plus one ``hess_l`` evaluation at ``points``.
 
     Parameters
@@ -244,18 +258,21 @@ def per_step_limit(problem: NLPProblem, points: Iterable[tuple[np.ndarray, np.nd
 
     Returns
     -------
-    float
-        NaN when there is no point.
+    wall_ms, cpu_ms : float
+        Medians of the wall-clock and of the thread CPU time; NaN when there is no point.
     """
     jac, hess = (_Buffered(f) for f in limit_functions(problem, jit))
-    times = []
+    wall, cpu = [], []
     for x, p, lam in points:
         for _ in range(repeats):
-            start = time.perf_counter()
+            start, start_cpu = time.perf_counter(), time.thread_time()
             jac(x, p)
             hess(x, p, lam)
-            times.append(time.perf_counter() - start)
-    return float(np.median(times)) * 1e3 if times else math.nan
+            cpu.append(time.thread_time() - start_cpu)
+            wall.append(time.perf_counter() - start)
+    if not wall:
+        return math.nan, math.nan
+    return float(np.median(wall)) * 1e3, float(np.median(cpu)) * 1e3
 
 
 def _controller(prepared: _Prepared, case: Case, gp: Any,
@@ -299,8 +316,11 @@ def run_case(case: Case, steps: int, prepared: _Prepared) -> Row:
         row.p90_ms = float(np.percentile(times, 90))
         row.max_ms = float(times.max())
         row.iterations = float(np.median(record.iterations))
-        row.limit_ms = per_step_limit(controller.problem.nlp, recorder.points, case.jit)
+        row.cpu_median_ms = float(np.median(recorder.cpu_times)) * 1e3
+        row.limit_ms, row.cpu_limit_ms = per_step_limit(controller.problem.nlp,
+                                                        recorder.points, case.jit)
         row.ratio = row.median_ms / row.limit_ms
+        row.cpu_ratio = row.cpu_median_ms / row.cpu_limit_ms
     except Exception as error:  # noqa: BLE001 - a failed case is a row of the table
         row.status, row.error = "error", f"{type(error).__name__}: {error}"[:300]
     return row
