@@ -86,6 +86,8 @@ def run(args: argparse.Namespace) -> int:
                      on_row=lambda row: print(report.format_row(row), flush=True))
     print("\nFitted exponents (least squares on log-log of the median):")
     print(report.format_exponents(rows) or "  (no line with two or more points)")
+    print(f"\nFastest per case at Ipopt's feasible share (-{report.FEASIBLE_SLACK:.0%}):")
+    print(report.format_fastest(rows) or "  (no successful row)")
     out = Path(args.out)
     written = report.write_rows(rows, out) + report.plot_scaling(rows, out)
     (out / "table.txt").write_text(report.format_table(rows) + "\n")

@@ -10,7 +10,7 @@ from __future__ import annotations
 import csv
 import json
 import math
-from dataclasses import asdict
+from dataclasses import asdict, fields
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -18,7 +18,8 @@ import numpy as np
 
 from experiments.benchmarks.suite import BACKENDS, Row
 
-__all__ = ["format_row", "format_table", "fit_exponent", "exponents", "write_rows",
+__all__ = ["format_row", "format_table", "fit_exponent", "exponents", "fastest",
+           "format_exponents", "format_fastest", "write_rows", "read_rows",
            "plot_scaling", "CSV_NAME", "JSON_NAME", "PLOT_NAMES"]
 
 CSV_NAME = "bench.csv"
@@ -122,6 +123,37 @@ def format_exponents(rows: Sequence[Row]) -> str:
     return "\n".join(lines)
 
 
+#: Feasible share a backend may lose against Ipopt and still count as "as feasible".
+FEASIBLE_SLACK = 0.01
+
+
+def fastest(rows: Sequence[Row]) -> list[Row]:
+    """Per (plant, T, size): the row with the smallest median among the successful rows
+    whose feasible share is at least Ipopt's (without JIT) minus :data:`FEASIBLE_SLACK`
+    (all successful rows of the case when it has no such Ipopt row)."""
+    cases: dict[tuple[str, int, int], list[Row]] = {}
+    for row in rows:
+        if row.status == "ok" and math.isfinite(row.median_ms):
+            cases.setdefault((row.plant, row.horizon, row.size), []).append(row)
+    best = []
+    for key in sorted(cases):
+        group = cases[key]
+        ref = next((r for r in group if r.backend == "ipopt" and not r.jit), None)
+        keep = ([r for r in group if r.feasible >= ref.feasible - FEASIBLE_SLACK]
+                if ref is not None else group)
+        best.append(min(keep, key=lambda r: r.median_ms))
+    return best
+
+
+def format_fastest(rows: Sequence[Row]) -> str:
+    """:func:`fastest` as text lines."""
+    return "\n".join(
+        f"  {r.plant:<8} T={r.horizon:<2} size={r.size:<4} {r.backend} jit "
+        f"{'on ' if r.jit else 'off'} median {r.median_ms:.2f} ms (cpu {r.cpu_median_ms:.2f}), "
+        f"ratio {r.ratio:.1f} (cpu {r.cpu_ratio:.1f}), feasible {r.feasible:.1%}"
+        for r in fastest(rows))
+
+
 def write_rows(rows: Sequence[Row], out: Path) -> list[Path]:
     """``bench.csv`` (one line per row) and ``bench.json`` (rows and exponents)."""
     out.mkdir(parents=True, exist_ok=True)
@@ -132,7 +164,8 @@ def write_rows(rows: Sequence[Row], out: Path) -> list[Path]:
         for row in rows:
             writer.writerow(asdict(row))
     payload = {"rows": [asdict(row) for row in rows],
-               "exponents": {along: exponents(rows, along) for along in _FIXED}}
+               "exponents": {along: exponents(rows, along) for along in _FIXED},
+               "fastest": [asdict(row) for row in fastest(rows)]}
     json_path.write_text(json.dumps(payload, indent=1, allow_nan=True))
     return [csv_path, json_path]
 
@@ -141,6 +174,15 @@ def _color(backend: str, jit: bool) -> str:
     """One colour per (backend, JIT), the same in every panel."""
     index = BACKENDS.index(backend) if backend in BACKENDS else len(BACKENDS)
     return f"C{(2 * index + int(jit)) % 10}"
+
+
+def read_rows(path: Path) -> list[Row]:
+    """The rows of a ``bench.csv`` (e.g. to merge several runs and redraw them)."""
+    types = {f.name: f.type for f in fields(Row)}
+    convert = {"int": int, "float": float, "str": str, "bool": lambda t: t == "True"}
+    with Path(path).open(newline="") as handle:
+        return [Row(**{k: convert[types[k]](v) for k, v in line.items()})
+                for line in csv.DictReader(handle)]
 
 
 def plot_scaling(rows: Sequence[Row], out: Path) -> list[Path]:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+from dataclasses import asdict
 from pathlib import Path
 
 import casadi as ca
@@ -88,6 +89,10 @@ def test_quick_run_exponents_are_fitted_from_its_rows(quick: tuple[Path, str]) -
         (t1, y1), (t2, y2) = mine
         assert exponent == pytest.approx(math.log(y2 / y1) / math.log(t2 / t1), rel=1e-9)
     assert stored["exponents"]["size"] == []   # one size: no line to fit
+    # the CSV reads back into the same rows
+    again = report.read_rows(out / report.CSV_NAME)
+    assert [asdict(r) for r in again] == stored["rows"]
+    assert report.exponents(again, "horizon") == stored["exponents"]["horizon"]
 
 
 def _synthetic(k_horizon: float, k_size: float) -> list[Row]:
@@ -124,6 +129,20 @@ def test_table_aligns_and_shows_error_rows() -> None:
     table = report.format_table(rows)
     assert "error: boom" in table.splitlines()[-1]
     assert len({len(line.split()) for line in table.splitlines()[1:-1]}) == 1
+
+
+def test_fastest_keeps_ipopts_feasible_share() -> None:
+    def row(backend: str, jit: bool, median: float, feasible: float, T: int = 5) -> Row:
+        return Row("pendulum", T, 25, backend, jit, median_ms=median, feasible=feasible)
+
+    rows = [row("ipopt", False, 10.0, 1.0), row("rti", False, 1.0, 0.5),
+            row("sqp", False, 4.0, 0.995), row("sqp", True, 3.0, 0.98),
+            row("ipopt", False, 8.0, 0.6, T=2), row("rti", True, 2.0, 0.6, T=2),
+            Row("pendulum", 5, 25, "rti", True, status="error")]
+    best = report.fastest(rows)
+    assert [(r.horizon, r.backend, r.jit) for r in best] == [(2, "rti", True),
+                                                             (5, "sqp", False)]
+    assert "sqp jit off median 4.00 ms" in report.format_fastest(rows)
 
 
 def test_limit_functions_are_the_constraint_jacobian_and_lagrangian_hessian() -> None:
