@@ -89,8 +89,10 @@ def _lines(rows: Sequence[Row], along: str) -> dict[tuple[Any, ...], list[Row]]:
             for key, group in sorted(groups.items())}
 
 
-def exponents(rows: Sequence[Row], along: str) -> list[dict[str, Any]]:
-    """The fitted exponent of ``median_ms`` in ``along`` ("horizon" or "size") per line.
+def exponents(rows: Sequence[Row], along: str, metric: str = "median_ms"
+              ) -> list[dict[str, Any]]:
+    """The fitted exponent of ``metric`` (a time field of :class:`Row`) in ``along``
+    ("horizon" or "size") per line.
 
     Returns
     -------
@@ -106,20 +108,21 @@ def exponents(rows: Sequence[Row], along: str) -> list[dict[str, Any]]:
             continue
         out.append({"plant": plant, "backend": backend, "jit": jit, _FIXED[along]: fixed,
                     "exponent": fit_exponent([getattr(r, along) for r in group],
-                                             [r.median_ms for r in group]),
+                                             [getattr(r, metric) for r in group]),
                     "n": len(group)})
     return out
 
 
 def format_exponents(rows: Sequence[Row]) -> str:
-    """The fitted exponents as text lines."""
+    """The fitted exponents (of the wall-clock and of the CPU median) as text lines."""
     lines = []
     for along, label in (("horizon", "T"), ("size", "GP size")):
-        for item in exponents(rows, along):
+        for item, cpu in zip(exponents(rows, along), exponents(rows, along, "cpu_median_ms")):
             fixed = _FIXED[along]
             lines.append(f"  {item['plant']:<8} {item['backend']:<5} "
                          f"jit {'on ' if item['jit'] else 'off'} {fixed}={item[fixed]:<4} "
-                         f"exponent in {label}: {item['exponent']:.2f} ({item['n']} points)")
+                         f"exponent in {label}: {item['exponent']:.2f} (cpu "
+                         f"{cpu['exponent']:.2f}; {item['n']} points)")
     return "\n".join(lines)
 
 
@@ -165,6 +168,8 @@ def write_rows(rows: Sequence[Row], out: Path) -> list[Path]:
             writer.writerow(asdict(row))
     payload = {"rows": [asdict(row) for row in rows],
                "exponents": {along: exponents(rows, along) for along in _FIXED},
+               "cpu_exponents": {along: exponents(rows, along, "cpu_median_ms")
+                                 for along in _FIXED},
                "fastest": [asdict(row) for row in fastest(rows)]}
     json_path.write_text(json.dumps(payload, indent=1, allow_nan=True))
     return [csv_path, json_path]
@@ -212,11 +217,12 @@ def plot_scaling(rows: Sequence[Row], out: Path) -> list[Path]:
                 k = fit_exponent(x, y)
                 name = f"{plant} {backend}{' +jit' if jit else ''}"
                 ax.plot(x, y, "o-" if plant == "pendulum" else "s--",
-                        color=_color(backend, jit), label=name + (f": k = {k:.2f}" if math.isfinite(k) else ""))
+                        color=_color(backend, jit),
+                        label=name + (f": k = {k:.2f}" if math.isfinite(k) else ""))
             ax.set_xscale("log")
             ax.set_yscale("log")
-            ticks = sorted({getattr(r, along) for key, group in lines.items()
-                            if key[0] == fixed for r in group})
+            ticks = sorted({getattr(r, along) for key, line in lines.items()
+                            if key[0] == fixed for r in line})
             ax.set_xticks(ticks, [str(t) for t in ticks])
             ax.xaxis.set_minor_formatter(NullFormatter())
             ax.set_xlabel(label)

@@ -115,6 +115,8 @@ def test_exponents_recover_known_power_laws() -> None:
         assert item["exponent"] == pytest.approx(1.5, abs=1e-9) and item["n"] == 4
     for item in in_size:
         assert item["exponent"] == pytest.approx(0.8, abs=1e-9) and item["n"] == 3
+    for item in report.exponents(rows, "horizon", "cpu_median_ms"):   # NaN: not fitted
+        assert math.isnan(item["exponent"])
     assert "exponent in T: 1.50" in report.format_exponents(rows)
     # noise-free but not a power law: the least-squares slope, not the end points
     x, y = [1, 2, 8], [1.0, 8.0, 8.0]
