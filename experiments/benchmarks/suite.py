@@ -25,9 +25,13 @@ exception.
 
 from __future__ import annotations
 
+import atexit
 import dataclasses
 import itertools
 import math
+import os
+import shutil
+import tempfile
 import time
 from dataclasses import dataclass, field, fields
 from typing import Any, Callable, Iterable, Sequence
@@ -54,6 +58,20 @@ BACKENDS = ("ipopt", "sqp", "rti")
 #: optimisation flags: ``-O1`` compiled slower and ran no faster on these graphs.
 JIT_OPTIONS: dict[str, Any] = {"jit": True, "compiler": "shell",
                                "jit_options": {"verbose": False}}
+_JIT_DIRECTORY: list[str] = []
+
+
+def jit_options() -> dict[str, Any]:
+    """:data:`JIT_OPTIONS` with the compiler's files in a temporary directory of this
+    process (removed at exit) instead of the working directory."""
+    if not _JIT_DIRECTORY:
+        directory = tempfile.mkdtemp(prefix="safempc-jit-")
+        atexit.register(shutil.rmtree, directory, True)
+        _JIT_DIRECTORY.append(directory)
+    return {**JIT_OPTIONS, "jit_options": {**JIT_OPTIONS["jit_options"],
+                                           "directory": _JIT_DIRECTORY[0] + os.sep}}
+
+
 #: Repeated evaluations of the limit functions per solver point.
 LIMIT_REPEATS = 3
 
@@ -65,7 +83,7 @@ class _JitIpoptOptions(IpoptOptions):
     """:class:`IpoptOptions` whose ``nlpsol`` is JIT-compiled (every oracle function)."""
 
     def casadi_options(self, warm: bool) -> dict[str, Any]:
-        return {**super().casadi_options(warm), **JIT_OPTIONS}
+        return {**super().casadi_options(warm), **jit_options()}
 
 
 def _jitted(function: ca.Function) -> ca.Function:
@@ -74,7 +92,7 @@ def _jitted(function: ca.Function) -> ca.Function:
             for i in range(function.n_in())]
     out = function(*args)
     out = list(out) if isinstance(out, (list, tuple)) else [out]
-    return ca.Function(function.name() + "_jit", args, out, JIT_OPTIONS)
+    return ca.Function(function.name() + "_jit", args, out, jit_options())
 
 
 class _JitSQPSolver(SQPSolver):
@@ -99,7 +117,7 @@ def backend_factory(name: str, jit: bool) -> SolverFactory:
         Ipopt with the controller's default options; SQP with OSQP subproblems; its
         real-time iteration ``SQPOptions(max_iter=1)``.
     jit : bool
-        JIT-compile the backend's CasADi functions (:data:`JIT_OPTIONS`).
+        JIT-compile the backend's CasADi functions (:func:`jit_options`).
 
     Returns
     -------
@@ -237,7 +255,7 @@ def limit_functions(problem: NLPProblem, jit: bool) -> tuple[ca.Function, ca.Fun
     x, p = problem.x, problem.p
     lam = type(x).sym("lam_g", problem.n_g)
     hess, _ = ca.hessian(problem.f + ca.dot(lam, problem.g), x)
-    options = JIT_OPTIONS if jit else {}
+    options = jit_options() if jit else {}
     return (ca.Function("limit_jac_g", [x, p], [ca.jacobian(problem.g, x)], options),
             ca.Function("limit_hess_l", [x, p, lam], [ca.triu(hess)], options))
 

@@ -161,6 +161,23 @@ def test_limit_functions_are_the_constraint_jacobian_and_lagrangian_hessian() ->
     assert all(math.isnan(t) for t in suite.per_step_limit(problem, [], jit=False))
 
 
+def test_jit_limit_functions_agree_and_leave_no_files(tmp_path: Path,
+                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    x, p = ca.SX.sym("x", 2), ca.SX.sym("p")
+    problem = NLPProblem(x=x, p=p, f=ca.exp(p * x[0]) * x[1], g=ca.sin(x[0] * x[1]))
+    point, lam, pv = np.array([0.3, -1.2]), np.array([0.7]), 0.9
+
+    def evaluate(f: ca.Function) -> np.ndarray:
+        return np.array(f(point, pv) if f.n_in() == 2 else f(point, pv, lam))
+
+    plain = [evaluate(f) for f in suite.limit_functions(problem, jit=False)]
+    compiled = suite.limit_functions(problem, jit=True)   # alive: their files exist
+    for f, expected in zip(compiled, plain):
+        np.testing.assert_allclose(evaluate(f), expected, rtol=1e-14)
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_failed_jit_is_a_row_not_a_crash(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setitem(suite.JIT_OPTIONS, "jit_options",
                         {"compiler": "/nonexistent/cc", "verbose": False})
