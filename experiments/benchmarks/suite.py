@@ -49,13 +49,14 @@ from safempc.solvers import (IpoptOptions, IpoptSolver, NLPProblem, SolveResult,
 from safempc.solvers.sqp import _Buffered
 
 __all__ = ["BACKENDS", "HORIZONS", "SIZES", "JIT_OPTIONS", "Case", "Row", "backend_factory",
-           "make_cases", "per_step_limit", "run_case", "run_suite"]
+           "jit_options", "make_cases", "prepare", "limit_functions", "per_step_limit",
+           "run_case", "run_suite"]
 
 HORIZONS = (1, 2, 5, 10)
 SIZES = (25, 150, 500)
 BACKENDS = ("ipopt", "sqp", "rti")
 #: CasADi's JIT through the shell compiler (the system's C compiler), without
-#: optimisation flags: ``-O1`` compiled slower and ran no faster on these graphs.
+#: optimisation flags (issue 20 found ``-O1`` slower than none on these graphs).
 JIT_OPTIONS: dict[str, Any] = {"jit": True, "compiler": "shell",
                                "jit_options": {"verbose": False}}
 _JIT_DIRECTORY: list[str] = []
