@@ -154,6 +154,7 @@ def format_fastest(rows: Sequence[Row]) -> str:
         f"  {r.plant:<8} T={r.horizon:<2} size={r.size:<4} {r.backend} jit "
         f"{'on ' if r.jit else 'off'} median {r.median_ms:.2f} ms (cpu {r.cpu_median_ms:.2f}), "
         f"ratio {r.ratio:.1f} (cpu {r.cpu_ratio:.1f}), feasible {r.feasible:.1%}"
+        + (" (no plan at all: the time of failing)" if r.feasible == 0 else "")
         for r in fastest(rows))
 
 

@@ -144,7 +144,9 @@ def test_fastest_keeps_ipopts_feasible_share() -> None:
     best = report.fastest(rows)
     assert [(r.horizon, r.backend, r.jit) for r in best] == [(2, "rti", True),
                                                              (5, "sqp", False)]
-    assert "sqp jit off median 4.00 ms" in report.format_fastest(rows)
+    text = report.format_fastest(rows)
+    assert "sqp jit off median 4.00 ms" in text and "no plan" not in text
+    assert "no plan" in report.format_fastest([row("rti", False, 1.0, 0.0)])
 
 
 def test_limit_functions_are_the_constraint_jacobian_and_lagrangian_hessian() -> None:
