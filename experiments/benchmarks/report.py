@@ -132,8 +132,8 @@ FEASIBLE_SLACK = 0.01
 
 def fastest(rows: Sequence[Row]) -> list[Row]:
     """Per (plant, T, size): the row with the smallest median among the successful rows
-    whose feasible share is at least Ipopt's (without JIT) minus :data:`FEASIBLE_SLACK`
-    (all successful rows of the case when it has no such Ipopt row)."""
+    whose feasible share is at least Ipopt's (without JIT, else with) minus
+    :data:`FEASIBLE_SLACK` (all successful rows of the case when it has no Ipopt row)."""
     cases: dict[tuple[str, int, int], list[Row]] = {}
     for row in rows:
         if row.status == "ok" and math.isfinite(row.median_ms):
@@ -141,7 +141,8 @@ def fastest(rows: Sequence[Row]) -> list[Row]:
     best = []
     for key in sorted(cases):
         group = cases[key]
-        ref = next((r for r in group if r.backend == "ipopt" and not r.jit), None)
+        ipopt = sorted((r for r in group if r.backend == "ipopt"), key=lambda r: r.jit)
+        ref = ipopt[0] if ipopt else None
         keep = ([r for r in group if r.feasible >= ref.feasible - FEASIBLE_SLACK]
                 if ref is not None else group)
         best.append(min(keep, key=lambda r: r.median_ms))

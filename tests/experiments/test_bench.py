@@ -147,6 +147,8 @@ def test_fastest_keeps_ipopts_feasible_share() -> None:
     text = report.format_fastest(rows)
     assert "sqp jit off median 4.00 ms" in text and "no plan" not in text
     assert "no plan" in report.format_fastest([row("rti", False, 1.0, 0.0)])
+    jit_only = [row("ipopt", True, 10.0, 0.7), row("rti", True, 1.0, 0.5)]
+    assert report.fastest(jit_only)[0].backend == "ipopt"
 
 
 def test_limit_functions_are_the_constraint_jacobian_and_lagrangian_hessian() -> None:
