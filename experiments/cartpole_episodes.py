@@ -28,7 +28,8 @@ from experiments.config import CommonConfig, ConfigError
 from experiments.learning import initial_gp, lipschitz_from, prepare_setup, replay
 from experiments.progress import Progress
 from experiments.registry import Finished
-from experiments.results import RunDir, load_npz
+from experiments.results import RunDir
+from experiments.unit_io import UnitIO
 from experiments.units import unit_key
 
 __all__ = ["DESCRIPTION", "Config", "QUICK", "ITERATIONS_FIELD", "PLOTS", "units",
@@ -167,12 +168,12 @@ def make_controller(config: Config, unit: dict[str, Any], plant: sm.CartPole,
                           prior, gp, backup)
 
 
-def run_unit(config: Config, unit: dict[str, Any], run: RunDir, progress: Progress) -> None:
+def run_unit(config: Config, unit: dict[str, Any], io: UnitIO, progress: Progress) -> None:
     """Run (or continue) the episodes of one unit and write its metrics."""
     key, seed = unit["key"], unit["seed"]
     plant = sm.CartPole()
     prior = plant.prior()
-    setup = load_npz(run.setup_path(seed))
+    setup = io.setup(seed)
     gp = initial_gp(setup, config, input_map=INPUT_MAP)
     E, L = config.episodes, config.episode_length
     m = {"cost": np.full(E, np.nan), "failure": np.zeros(E, bool),
@@ -180,7 +181,7 @@ def run_unit(config: Config, unit: dict[str, Any], run: RunDir, progress: Progre
          "inputs": np.full((E, L, 1), np.nan), "solve_times": np.full((E, L), np.nan),
          "feasible": np.zeros((E, L), bool), "n_plan": np.zeros(E, np.int64),
          "n_shifted": np.zeros(E, np.int64), "n_backup": np.zeros(E, np.int64)}
-    start, rng, m = run.resume_unit(key, m, [seed, unit["horizon"], unit["perf_horizon"],
+    start, rng, m = io.resume_unit(key, m, [seed, unit["horizon"], unit["perf_horizon"],
                                              int(unit["controller"] == "cautious"), _STREAM])
     replay(gp, [_batch(m["states"][e], m["inputs"][e], prior) for e in range(start)])
     controller = make_controller(config, unit, plant, gp, lipschitz_from(setup))
@@ -198,9 +199,9 @@ def run_unit(config: Config, unit: dict[str, Any], run: RunDir, progress: Progre
         for name in ("plan", "shifted", "backup"):
             m[f"n_{name}"][e] = counts.get(name, 0)
         gp.add(*_batch(record.states, record.inputs, prior))
-        run.save_checkpoint(key, m, e + 1, rng)
+        io.save_checkpoint(key, m, e + 1, rng)
         progress.tick(cost=m["cost"][e], failures=float(m["failure"][:e + 1].sum()))
-    run.save_unit(key, m)
+    io.save_unit(key, m)
 
 
 def _batch(states: np.ndarray, inputs: np.ndarray, prior: Any

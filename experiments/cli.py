@@ -8,6 +8,8 @@ Examples::
     python -m experiments static --resume results/static-20261213-153000-1a2b3c
     python -m experiments sweep static --horizons 1,2,3 --seeds 0,1 --grid beta=1.5,2 \\
         --workers 2
+    python -m experiments sweep cartpole --executor dask --address scheduler:8786
+    python -m experiments sweep static --quick --executor dask-local --workers 4
     python -m experiments plot results/static-... results/static-... --out results/cmp
     python -m experiments cartpole --quick --print-config   # every key, as TOML
     python -m experiments status results/sweep-cartpole-...  # progress, also while it runs
@@ -21,13 +23,14 @@ import signal
 import sys
 import threading
 import time
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from dataclasses import replace
 from pathlib import Path
 from typing import Any, Iterator, Sequence
 
 from experiments import plots
 from experiments.config import ConfigError, parse_assignment, resolve, to_toml
+from experiments.executors import DEFAULT_TIMEOUT, EXECUTORS, open_backend
 from experiments.progress import Interrupted
 from experiments.registry import EXPERIMENTS, experiment
 from experiments.results import RunDir, expand_sweeps
@@ -95,6 +98,30 @@ def _config_options(parser: argparse.ArgumentParser) -> None:
                              "--config reads) and exit")
 
 
+def _executor_options(parser: argparse.ArgumentParser, workers: int) -> None:
+    parser.add_argument("--executor", choices=EXECUTORS, default="local",
+                        help="where the units run: local worker processes (default), an "
+                             "existing Dask cluster (with --address) or a Dask "
+                             "LocalCluster of --workers processes started for this command")
+    parser.add_argument("--workers", type=int, default=workers,
+                        help=f"worker processes of local and dask-local (default {workers}"
+                             + (": in process)" if workers == 1 else ")"))
+    parser.add_argument("--address", metavar="HOST:PORT",
+                        help="the Dask scheduler of --executor dask")
+    parser.add_argument("--connect-timeout", type=float, default=DEFAULT_TIMEOUT,
+                        metavar="SECONDS",
+                        help=f"give up on an unreachable scheduler after this long "
+                             f"(default {DEFAULT_TIMEOUT:g})")
+
+
+def _backend(args: argparse.Namespace) -> Any:
+    """The executor of ``args`` as a context manager (None for local processes, which
+    :func:`execute` starts only when there is more than one unit to run)."""
+    if args.executor == "local" and args.address is None:
+        return nullcontext(None)
+    return open_backend(args.executor, args.workers, args.address, args.connect_timeout)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with one sub-command per experiment plus plot and sweep."""
     parser = argparse.ArgumentParser(prog="python -m experiments",
@@ -103,17 +130,17 @@ def build_parser() -> argparse.ArgumentParser:
     for name in EXPERIMENTS:
         sub = commands.add_parser(name, help=experiment(name).DESCRIPTION)
         _config_options(sub)
-        sub.add_argument("--workers", type=int, default=1,
-                         help="worker processes over the units (default 1: in process)")
+        _executor_options(sub, workers=1)
         sub.add_argument("--stop-after", type=int, metavar="N",
                          help="stop after N completed iterations, as a kill would "
                               "(for testing --resume)")
-    sweep = commands.add_parser("sweep", help="run a grid in parallel worker processes")
+    sweep = commands.add_parser("sweep", help="run a grid on parallel workers (local "
+                                              "processes or a Dask cluster)")
     sweep.add_argument("name", choices=sorted(EXPERIMENTS))
     _config_options(sweep)
     sweep.add_argument("--grid", metavar="KEY=V1,V2", action="append", default=[],
                        help="a setting to sweep (repeatable; tuple values split by ';')")
-    sweep.add_argument("--workers", type=int, default=2)
+    _executor_options(sweep, workers=2)
     status = commands.add_parser("status", help="progress and finished results of runs "
                                                 "(also while they run)")
     status.add_argument("runs", nargs="+", help="run or sweep directories")
@@ -206,25 +233,31 @@ def _run_command(args: argparse.Namespace, argv: list[str]) -> int:
             print(_printed_config(args), end="")
             return 0
         if args.command == "sweep":
-            if args.resume:
-                sweep = RunDir(args.resume)
-            else:
-                config = resolve_config(args.name, args)
-                grid = [parse_assignment(text) for text in args.grid]
-                sweep, _ = start_sweep(args.name, config, grid, args.out, argv)
-            target = sweep
-            rows = run_sweep(sweep, workers=args.workers, quiet=args.quiet)
+            # The executor first: an unreachable cluster writes nothing.
+            with _backend(args) as backend:
+                if args.resume:
+                    sweep = RunDir(args.resume)
+                else:
+                    config = resolve_config(args.name, args)
+                    grid = [parse_assignment(text) for text in args.grid]
+                    sweep, _ = start_sweep(args.name, config, grid, args.out, argv)
+                target = sweep
+                rows = run_sweep(sweep, workers=args.workers, quiet=args.quiet,
+                                 backend=backend)
             print(format_table(rows))
             print(f"sweep: {sweep.path} ({time.perf_counter() - start:.1f} s)")
             return 0
-        if args.resume:
-            run = RunDir(args.resume)
-            if run.meta["experiment"] != args.command:
-                raise ConfigError(f"{run.path} is a {run.meta['experiment']!r} run")
-        else:
-            run = start_run(args.command, resolve_config(args.command, args), args.out, argv)
-        target = run
-        execute([run], workers=args.workers, quiet=args.quiet, stop_after=args.stop_after)
+        with _backend(args) as backend:
+            if args.resume:
+                run = RunDir(args.resume)
+                if run.meta["experiment"] != args.command:
+                    raise ConfigError(f"{run.path} is a {run.meta['experiment']!r} run")
+            else:
+                run = start_run(args.command, resolve_config(args.command, args), args.out,
+                                argv)
+            target = run
+            execute([run], workers=args.workers, quiet=args.quiet,
+                    stop_after=args.stop_after, backend=backend)
     except Interrupted as stop:
         print(_interrupted(str(stop), target))
         return EXIT_INTERRUPTED

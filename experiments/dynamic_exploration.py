@@ -14,7 +14,8 @@ from its start, which gives exactly the numbers of an uninterrupted run.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import json
+from dataclasses import dataclass, fields
 from typing import Any
 
 import numpy as np
@@ -25,7 +26,8 @@ from experiments.config import CommonConfig, ConfigError
 from experiments.learning import initial_gp, lipschitz_from, prepare_setup
 from experiments.progress import Progress
 from experiments.registry import Finished
-from experiments.results import RunDir, load_npz
+from experiments.results import RunDir
+from experiments.unit_io import UnitIO
 from experiments.units import load_units, stack_units, unit_key
 
 __all__ = ["DESCRIPTION", "Config", "QUICK", "ITERATIONS_FIELD", "PLOTS", "SETTINGS",
@@ -122,12 +124,12 @@ def mpc_config(config: Config, plant: Any, setting: str, horizon: int,
                                       solver=config.solver_options())
 
 
-def run_unit(config: Config, unit: dict[str, Any], run: RunDir, progress: Progress) -> None:
+def run_unit(config: Config, unit: dict[str, Any], io: UnitIO, progress: Progress) -> None:
     """Run one (setting, horizon, seed) unit and write its metrics and record."""
     T, seed, setting, key = unit["horizon"], unit["seed"], unit["setting"], unit["key"]
     plant = sm.InvertedPendulum()
     prior, backup = plant.prior(), sm.LQRBackup.for_plant(plant)
-    setup = load_npz(run.setup_path(seed))
+    setup = io.setup(seed)
     gp = initial_gp(setup, config)
     controller = sm.SafeMPC(mpc_config(config, plant, setting, T, lipschitz_from(setup)),
                             prior, gp, backup)
@@ -145,14 +147,21 @@ def run_unit(config: Config, unit: dict[str, Any], run: RunDir, progress: Progre
     record = sm.simulate(plant, controller, np.array(config.x0), config.iterations,
                          learn=True, rng=rng, callback=after_step,
                          metadata={"setting": setting, "horizon": T, "seed": seed})
-    record.save(run.file("records", f"{key}.npz"))
+    io.save_file(f"records/{key}.npz", record_arrays(record))
     counts = record.source_counts()
-    run.save_unit(key, {
+    io.save_unit(key, {
         "information_gain": np.array(gains), "states": record.states,
         "inputs": record.inputs, "feasible": record.feasible,
         **{f"n_{name}": counts.get(name, 0) for name in ("plan", "shifted", "backup")},
         "violations": record.n_violations, "solve_times": record.solve_times,
         "safe_set_H": plant.safe_set[0], "safe_set_h": plant.safe_set[1]})
+
+
+def record_arrays(record: sm.SimulationRecord) -> dict[str, np.ndarray]:
+    """The arrays of ``record.save`` (what ``sm.SimulationRecord.load`` reads), for the
+    coordinator to write."""
+    arrays = {f.name: getattr(record, f.name) for f in fields(record) if f.name != "metadata"}
+    return {"metadata": np.array(json.dumps(record.metadata)), **arrays}
 
 
 def collect(config: Config, run: RunDir) -> tuple[dict[str, np.ndarray], dict[str, Any]]:

@@ -22,6 +22,7 @@ import numpy as np
 from experiments.config import CommonConfig, resolve
 from experiments.progress import Progress
 from experiments.results import RunDir
+from experiments.unit_io import UnitIO
 
 __all__ = ["Experiment", "EXPERIMENTS", "Unit", "Finished", "Drawer", "experiment",
            "load_config"]
@@ -78,8 +79,11 @@ class Experiment(Protocol):
         """The learning setup of one seed (read through plain attribute access only, see
         :mod:`experiments.setup_cache`)."""
 
-    def run_unit(self, config: Any, unit: Unit, run: RunDir, progress: Progress) -> None:
-        """Run (or continue from its checkpoint) one unit and write its metrics."""
+    def run_unit(self, config: Any, unit: Unit, io: UnitIO, progress: Progress) -> None:
+        """Run (or continue from its checkpoint) one unit and hand its metrics to ``io``
+        (:class:`~experiments.unit_io.UnitIO`: the unit reads its setup and checkpoint
+        from it and saves through it, never the run directory, since it may run on a
+        machine that does not see it)."""
 
     def collect(self, config: Any, run: RunDir
                 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:

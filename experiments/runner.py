@@ -1,34 +1,41 @@
-"""Running the units of one or several runs, in process or in worker processes.
+"""Running the units of one or several runs, in process, in worker processes or on Dask.
 
 A run is split into independent *units* (one horizon, seed and setting each). A unit
 checkpoints after every completed iteration (or writes its result at once, when it is
 cheap), so a killed run resumes exactly: finished units are skipped, checkpointed units
-continue from their checkpoint, and the others start. Worker processes are started with
-the "spawn" method and use one torch thread each.
+continue from their checkpoint, and the others start. Units run on any executor
+(:mod:`experiments.executors`): they get what they read with the task and send back
+their checkpoints and results, which only this process (the coordinator) writes, each
+file atomically. Worker processes use one torch thread each.
 """
 
 from __future__ import annotations
 
-import multiprocessing
-import signal
 import subprocess
 import sys
 import time
+from concurrent.futures import FIRST_COMPLETED, wait
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
 from tqdm import tqdm
 
 import safempc as sm
-from experiments.config import to_dict, to_toml
+from experiments.config import ConfigError, to_dict, to_toml
 from experiments import plots
+from experiments.executors import Backend, open_backend
 from experiments.progress import Progress
 from experiments.registry import Unit, experiment, load_config
-from experiments.results import RunDir, atomic_save_npz, atomic_write_text, timestamp
+from experiments.results import (RunDir, atomic_save_npz, atomic_write_text, load_npz,
+                                 timestamp)
 from experiments.setup_cache import SetupCache
+from experiments.unit_io import Checkpoint, UnitResult, UnitTask, run_task
 
 __all__ = ["start_run", "prepare_setups", "source_revision", "execute", "finalize",
            "record_invocation", "wall_seconds"]
+
+#: Seconds between reads of the checkpoint channel while the units run.
+_POLL_SECONDS = 0.2
 
 
 def start_run(name: str, config: Any, out: str, argv: Sequence[str] = (),
@@ -84,90 +91,132 @@ def _pending(run: RunDir) -> list[tuple[RunDir, Unit]]:
     return [(run, unit) for unit in module.units(config) if not run.unit_done(unit["key"])]
 
 
-def _run_one(run_path: str, unit: Unit, progress: Progress | None = None) -> str:
-    """Run one unit (in this process or a worker)."""
-    run = RunDir(run_path)
-    module, config = load_config(run)
-    progress = progress or Progress(quiet=True)
-    try:
-        module.run_unit(config, unit, run, progress)
-    finally:
-        progress.close()
-    return unit["key"]
+def _task(run: RunDir, unit: Unit) -> UnitTask:
+    """What the unit reads, from the run directory (the coordinator's side)."""
+    _, config = load_config(run)
+    checkpoint = run.checkpoint_path(unit["key"])
+    return UnitTask(str(run.path), run.meta["experiment"], config, dict(unit),
+                    load_npz(run.setup_path(unit["seed"])),
+                    load_npz(checkpoint) if checkpoint.exists() else None)
 
 
-def _run_job(job: tuple[str, Unit]) -> str:
-    return _run_one(*job)
+class _Coordinator:
+    """The one writer of the units' files: checkpoints as they arrive, then results.
 
+    A checkpoint is written only while its unit is unfinished and only if it is newer
+    than the one on disk, so a late one (a queue gives no order against the result)
+    never overwrites a finished unit's state.
+    """
 
-def _init_worker() -> None:
-    import torch
+    def __init__(self, runs: Sequence[RunDir]) -> None:
+        self.runs = {str(run.path): run for run in runs}
+        self.finished: dict[str, list[str]] = {run_id: [] for run_id in self.runs}
+        self._written: dict[tuple[str, str], int] = {}
 
-    # Ctrl-C reaches the whole process group; only the parent acts on it (it terminates
-    # the workers, whose checkpoints are atomic), so no worker dies half-way on its own.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    torch.set_num_threads(1)
+    def put(self, message: Checkpoint) -> None:
+        """Write a checkpoint (the channel of a unit run in this process)."""
+        run, where = self.runs[message.run_id], (message.run_id, message.key)
+        if (message.key in self.finished[message.run_id] or run.unit_done(message.key)
+                or message.completed <= self._written.get(where, 0)):
+            return
+        atomic_save_npz(run.checkpoint_path(message.key), message.arrays)
+        self._written[where] = message.completed
+
+    def finish(self, result: UnitResult) -> None:
+        """Write a finished unit: its further files, then its metrics (which mark it
+        finished), then drop its checkpoint."""
+        run = self.runs[result.run_id]
+        for relative, arrays in result.files.items():
+            atomic_save_npz(run.file(relative), arrays)
+        run.save_unit(result.key, result.arrays)
+        self.finished[result.run_id].append(result.key)
 
 
 def execute(runs: Iterable[RunDir], workers: int = 1, quiet: bool = False,
-            stop_after: int | None = None) -> None:
+            stop_after: int | None = None, backend: Backend | None = None) -> None:
     """Prepare the missing setups of ``runs``, run every unfinished unit, then
     :func:`finalize` each run. Each call, finished or stopped, is recorded in every run's
     ``meta.json`` (:func:`record_invocation`).
+
+    The units run in this process, in local worker processes or on ``backend``; wherever
+    they run, only this process writes their files (:mod:`experiments.unit_io`).
 
     Parameters
     ----------
     runs : iterable of RunDir
     workers : int, default 1
-        1 runs in this process (with per-unit progress bars); more uses a pool of
-        spawned worker processes over all units of all runs. Ctrl-C, SIGTERM (see
-        :func:`experiments.cli.main`) or a failing unit terminates the workers;
-        ``--resume`` continues from the checkpoints.
+        Without ``backend``: 1 runs in this process (with per-unit progress bars); more
+        opens a ``local`` backend of that many spawned worker processes over all units
+        of all runs.
     quiet : bool, default False
     stop_after : int, optional
-        See :class:`Progress` (in-process only).
+        See :class:`Progress` (in process only).
+    backend : Backend, optional
+        An open executor (:func:`experiments.executors.open_backend`); Ctrl-C, SIGTERM
+        (see :func:`experiments.cli.main`) or a failing unit aborts it; ``--resume``
+        continues from the checkpoints.
     """
     runs = list(runs)
     started, clock, outcome = timestamp(), time.perf_counter(), "stopped"
+    coordinator = _Coordinator(runs)
     for run in runs:
         run.update_meta(status="running", running_since=started)
     try:
-        _run_units(runs, workers, quiet, stop_after)
+        _run_units(runs, coordinator, workers, quiet, stop_after, backend)
         outcome = "complete"
     finally:  # also when stopped: a run resumed across sessions adds up its wall time
         seconds = time.perf_counter() - clock
         for run in runs:
-            record_invocation(run, started, seconds, outcome)
+            record_invocation(run, started, seconds, outcome,
+                              coordinator.finished[str(run.path)])
     for run in runs:
         finalize(run)
 
 
-def _run_units(runs: list[RunDir], workers: int, quiet: bool, stop_after: int | None
-               ) -> None:
+def _run_units(runs: list[RunDir], coordinator: _Coordinator, workers: int, quiet: bool,
+               stop_after: int | None, backend: Backend | None) -> None:
     setups = SetupCache()  # a sweep over, e.g., beta prepares each seed's setup once
     for run in runs:
         prepare_setups(run, setups)
     jobs = [job for run in runs for job in _pending(run)]
-    if workers <= 1 or len(jobs) <= 1:
+    if backend is None and (workers <= 1 or len(jobs) <= 1):
         progress = Progress(quiet=quiet, stop_after=stop_after)
         for run, unit in jobs:
-            _run_one(str(run.path), unit, progress=progress)
+            coordinator.finish(run_task(_task(run, unit), coordinator, progress))
         return
     if stop_after is not None:
-        raise ValueError("stop_after needs workers=1")
-    context = multiprocessing.get_context("spawn")
-    # A multiprocessing pool, not concurrent.futures: leaving the ``with`` block on an
-    # exception (Ctrl-C, a failed unit) terminates the workers at once, where an executor
-    # waits for every queued unit (measured: a sweep hung on Ctrl-C).
-    with context.Pool(workers, initializer=_init_worker) as pool, \
-            tqdm(total=len(jobs), desc="units", disable=quiet) as bar:
-        for key in pool.imap_unordered(_run_job, [(str(run.path), unit)
-                                                  for run, unit in jobs]):
-            bar.set_postfix_str(key, refresh=False)
-            bar.update(1)
+        raise ConfigError("--stop-after needs --workers 1 and the local executor")
+    if backend is None:
+        with open_backend("local", workers) as local:
+            _run_on(local, jobs, coordinator, quiet)
+    else:
+        _run_on(backend, jobs, coordinator, quiet)
 
 
-def record_invocation(run: RunDir, started: str, seconds: float, outcome: str) -> None:
+def _run_on(backend: Backend, jobs: list[tuple[RunDir, Unit]], coordinator: _Coordinator,
+            quiet: bool) -> None:
+    """Submit every unit to ``backend`` and write checkpoints and results as they come;
+    the bar counts the units finished anywhere in the pool or cluster."""
+    futures = {backend.submit(_task(run, unit)): unit["key"] for run, unit in jobs}
+    pending = set(futures)
+    try:
+        with tqdm(total=len(jobs), desc=f"units ({backend.name})", disable=quiet) as bar:
+            while pending:
+                done, pending = wait(pending, timeout=_POLL_SECONDS,
+                                     return_when=FIRST_COMPLETED)
+                for message in backend.drain():
+                    coordinator.put(message)
+                for future in done:
+                    coordinator.finish(future.result())  # a unit's error is raised here
+                    bar.set_postfix_str(futures[future], refresh=False)
+                    bar.update(1)
+    except BaseException:  # Ctrl-C, SIGTERM or a failed unit: stop the others at once
+        backend.abort()
+        raise
+
+
+def record_invocation(run: RunDir, started: str, seconds: float, outcome: str,
+                      units: Sequence[str] = ()) -> None:
     """Append one invocation (a start or a ``--resume``) to ``meta.json["invocations"]``
     (and clear ``running_since``, the start that :func:`execute` records while it runs).
 
@@ -180,10 +229,13 @@ def record_invocation(run: RunDir, started: str, seconds: float, outcome: str) -
         Its wall time until its units were done or it was stopped (the units of a sweep's
         children run in one pool, so each child records the sweep's wall time).
     outcome : {"complete", "stopped"}
+    units : sequence of str, optional
+        The keys of the units this invocation finished (and wrote), in the order they
+        finished.
     """
     invocations = run.meta.get("invocations", [])
     invocations.append({"started": started, "wall_seconds": round(seconds, 1),
-                        "outcome": outcome})
+                        "outcome": outcome, "units": list(units)})
     status = {"stopped": {"status": "stopped"}}.get(outcome, {})  # finalize sets complete
     run.update_meta(invocations=invocations, running_since=None, **status)
 

@@ -28,7 +28,8 @@ from experiments.config import CommonConfig, ConfigError
 from experiments.learning import initial_gp, lipschitz_from, prepare_setup, replay
 from experiments.progress import Progress
 from experiments.registry import Finished
-from experiments.results import RunDir, load_npz
+from experiments.results import RunDir
+from experiments.unit_io import UnitIO
 from experiments.units import load_units, stack_units, unit_key
 
 __all__ = ["DESCRIPTION", "Config", "QUICK", "ITERATIONS_FIELD", "PLOTS", "units",
@@ -96,16 +97,16 @@ def prepare_seed(config: Config, seed: int) -> dict[str, np.ndarray]:
                          np.array(config.initial_spread))
 
 
-def run_unit(config: Config, unit: dict[str, Any], run: RunDir, progress: Progress) -> None:
+def run_unit(config: Config, unit: dict[str, Any], io: UnitIO, progress: Progress) -> None:
     """Run (or continue) one (horizon, seed) unit and write its metrics."""
     T, seed, key = unit["horizon"], unit["seed"], unit["key"]
     plant = sm.InvertedPendulum()
     prior, backup = plant.prior(), sm.LQRBackup.for_plant(plant)
-    setup = load_npz(run.setup_path(seed))
+    setup = io.setup(seed)
     gp = initial_gp(setup, config)
     n, n_x, n_u = config.iterations, plant.n_x, plant.n_u
     m = _empty_metrics(n, n_x, n_u)
-    start, rng, m = run.resume_unit(key, m, [seed, T, _STREAM])
+    start, rng, m = io.resume_unit(key, m, [seed, T, _STREAM])
     if start == 0:
         m["information_gain"][0] = gp.information_gain(setup["Z0"])
     else:
@@ -139,9 +140,9 @@ def run_unit(config: Config, unit: dict[str, Any], run: RunDir, progress: Progre
             m["x0"][i], m["u0"][i], m["x_next"][i], m["residual"][i] = x0, u0, x_next, residual
             m["objective"][i] = best_objective
         m["information_gain"][i + 1] = gp.information_gain(_collected(setup["Z0"], m, i + 1))
-        run.save_checkpoint(key, m, i + 1, rng)
+        io.save_checkpoint(key, m, i + 1, rng)
         progress.tick(gain=m["information_gain"][i + 1])
-    run.save_unit(key, {**m, "safe_set_H": plant.safe_set[0], "safe_set_h": plant.safe_set[1]})
+    io.save_unit(key, {**m, "safe_set_H": plant.safe_set[0], "safe_set_h": plant.safe_set[1]})
 
 
 def _empty_metrics(n: int, n_x: int, n_u: int) -> dict[str, np.ndarray]:

@@ -1,8 +1,9 @@
-"""Sweeps: a grid of settings x horizons x seeds in parallel worker processes.
+"""Sweeps: a grid of settings x horizons x seeds on parallel workers.
 
 Each combination of the ``--grid`` settings becomes one child run (a normal run
 directory) inside the sweep directory; the units of all children are scheduled on one
-pool of worker processes. When all are done, the per-unit summary rows of every child, with
+executor: a pool of local worker processes or a Dask cluster
+(:mod:`experiments.executors`). When all are done, the per-unit summary rows of every child, with
 the grid values as extra columns, form one table (``table.csv``, ``table.json``).
 """
 
@@ -17,6 +18,7 @@ from typing import Any, Sequence
 
 import safempc as sm
 from experiments.config import field_kind, parse_value
+from experiments.executors import Backend
 from experiments.registry import experiment
 from experiments.results import RunDir, atomic_write_text, timestamp
 from experiments.runner import execute, start_run
@@ -56,12 +58,17 @@ def start_sweep(name: str, config: Any, grid: Sequence[tuple[str, str]], out: st
     return sweep, children
 
 
-def run_sweep(sweep: RunDir, workers: int = 2, quiet: bool = False) -> list[dict[str, Any]]:
-    """Run (or resume) every child, then write and return the table."""
+def run_sweep(sweep: RunDir, workers: int = 2, quiet: bool = False,
+              backend: Backend | None = None) -> list[dict[str, Any]]:
+    """Run (or resume) every child, then write and return the table.
+
+    The units run in ``workers`` local processes, or on ``backend`` (any executor of
+    :func:`experiments.executors.open_backend`, a Dask cluster say); only this process
+    writes files."""
     children = [RunDir(sweep.file(name)) for name in sweep.meta["children"]]
     sweep.update_meta(status="running")
     try:
-        execute(children, workers=workers, quiet=quiet)
+        execute(children, workers=workers, quiet=quiet, backend=backend)
     except BaseException:  # Ctrl-C, SIGTERM or a failed unit: resumable
         sweep.update_meta(status="stopped")
         raise
