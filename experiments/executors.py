@@ -26,6 +26,8 @@ from __future__ import annotations
 import multiprocessing
 import queue as _queue
 import signal
+import threading
+import warnings
 from concurrent.futures import Executor, Future, ProcessPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -170,12 +172,19 @@ def _local(name: str, workers: int, address: str | None, timeout: float
                                    initargs=(checkpoints,))
     channel = _LocalChannel(checkpoints)
 
+    aborted = threading.Event()
+
     def abort() -> None:
         # Leaving a ProcessPoolExecutor waits for the units its workers run (measured: a
-        # sweep hung on Ctrl-C); terminate them (the pool has no public way before 3.14).
-        executor.shutdown(wait=False, cancel_futures=True)
-        for process in list(getattr(executor, "_processes", {}).values()):
+        # sweep hung on Ctrl-C); terminate them (the pool has no public way before 3.14;
+        # its process table is gone after shutdown, so read it first).
+        aborted.set()
+        processes = list((getattr(executor, "_processes", None) or {}).values())
+        for process in processes:
             process.terminate()
+        executor.shutdown(wait=False, cancel_futures=True)
+        for process in processes:
+            process.join(5)
 
     try:
         yield Backend(name, executor, channel, workers, channel.drain, abort)
@@ -183,7 +192,17 @@ def _local(name: str, workers: int, address: str | None, timeout: float
         abort()
         raise
     finally:
-        executor.shutdown(wait=True, cancel_futures=True)
+        if not aborted.is_set():
+            # A worker leaves only once its queue's pipe took its last (late, unused)
+            # checkpoints, so keep reading while the pool shuts down. Not after an
+            # abort: a worker terminated while writing left half a message, and reading
+            # it would wait for the rest forever.
+            closing = threading.Thread(target=executor.shutdown, daemon=True,
+                                       kwargs={"wait": True, "cancel_futures": True})
+            closing.start()
+            while closing.is_alive():
+                channel.drain()
+                closing.join(0.05)
         checkpoints.close()
         checkpoints.cancel_join_thread()
 
@@ -203,22 +222,36 @@ def _dask(name: str, workers: int, address: str | None, timeout: float
                                                processes=True, dashboard_address=None)
             address = cluster.scheduler_address
         client = distributed.Client(address, timeout=timeout, set_as_default=False)
-    except OSError as error:  # includes the connect timeout
+    except (OSError, ValueError) as error:  # OSError includes the connect timeout
         if cluster is not None:
             cluster.close()
+        if isinstance(error, ValueError):
+            raise ExecutorError(f"--address {address!r} is no Dask scheduler address "
+                                f"(HOST:PORT or tcp://HOST:PORT): {error}") from error
         raise ExecutorError(f"cannot reach the Dask scheduler at {address} within "
                             f"{timeout:g} s ({error})") from error
+    checkpoints = None
     try:
         checkpoints = distributed.Queue(client=client)
         executor = client.get_executor(pure=False)
-        threads = sum(client.nthreads().values()) or workers
+        threads = client.nthreads()
+        if any(n > 1 for n in threads.values()):
+            warnings.warn(f"Dask workers at {address} run {max(threads.values())} threads "
+                          "each: units in one process share Ipopt's linear solver MUMPS, "
+                          "which is not thread-safe; start them with --nthreads 1",
+                          RuntimeWarning, stacklevel=3)
 
         def abort() -> None:
             executor.shutdown(wait=False)
 
-        yield Backend(name, executor, checkpoints, threads,
+        yield Backend(name, executor, checkpoints, sum(threads.values()) or workers,
                       lambda: list(checkpoints.get(batch=True)), abort)
     finally:
+        if checkpoints is not None:
+            try:
+                checkpoints.close()   # late checkpoints must not stay on the scheduler
+            except Exception:  # pragma: no cover - a scheduler gone already
+                pass
         client.close()
         if cluster is not None:
             cluster.close()

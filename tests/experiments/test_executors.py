@@ -24,10 +24,13 @@ from experiments.runner import _Coordinator
 from experiments.unit_io import Checkpoint, UnitResult
 
 ROOT = Path(__file__).resolve().parents[2]
-#: A small static sweep: 2 grid points x 2 seeds = 4 units of 3 iterations.
-SWEEP = ["sweep", "static", "--quick", "--horizons", "1", "--seeds", "0,1",
-         "--iterations", "3", "--set", "n_hyper=20", "--set", "hyper_iterations=5",
-         "--set", "lipschitz_samples=20", "--grid", "restarts=1,2"]
+#: A small static sweep: 3 grid points, one horizon and seed: 3 units of 3 iterations
+#: (three, so that two workers leave one for later; three iterations, so that a unit's
+#: checkpoint is on disk for two iterations before its result replaces it).
+SWEEP = ["sweep", "static", "--quick", "--horizons", "1", "--seed", "0", "--iterations",
+         "3", "--set", "restarts=1", "--set", "n_hyper=20", "--set", "hyper_iterations=5",
+         "--set", "lipschitz_samples=20", "--grid", "beta=1.5,2,2.5"]
+N_UNITS = 3
 #: Metrics that measure wall time.
 TIMING = ("solve_time",)
 
@@ -45,7 +48,7 @@ def _same_sweeps(a: Path, b: Path, same_metrics) -> None:
     for child_a, child_b in zip(_children(a), _children(b), strict=True):
         same_metrics(child_a, child_b)
     units_a, units_b = _unit_files(a), _unit_files(b)
-    assert units_a.keys() == units_b.keys() and len(units_a) == 4
+    assert units_a.keys() == units_b.keys() and len(units_a) == N_UNITS
     for key in units_a:
         ua, ub = load_npz(units_a[key]), load_npz(units_b[key])
         assert ua.keys() == ub.keys()
@@ -85,7 +88,7 @@ def test_a_dask_cluster_gives_the_numbers_of_local_processes(local_sweep, cli, s
 def test_a_sweep_killed_half_way_resumes_without_losing_or_repeating_a_unit(
         local_sweep, same_metrics, tmp_path) -> None:
     """The sweep runs in a subprocess on two local workers and is killed (SIGKILL to its
-    process group, workers included) once two units are written and another has a
+    process group, workers included) once a unit is written and another has a
     checkpoint; the resumed sweep runs only the other units, leaves the finished unit
     files untouched and ends with the uninterrupted sweep's numbers."""
     out = tmp_path / "out"
@@ -96,7 +99,7 @@ def test_a_sweep_killed_half_way_resumes_without_losing_or_repeating_a_unit(
     deadline = time.monotonic() + 300
     try:
         while time.monotonic() < deadline and process.poll() is None:
-            if (len(list(out.glob("*/*/units/*.npz"))) >= 2
+            if (next(out.glob("*/*/units/*.npz"), None) is not None
                     and next(out.glob("*/*/checkpoints/*.npz"), None) is not None):
                 break
             time.sleep(0.02)
@@ -108,13 +111,13 @@ def test_a_sweep_killed_half_way_resumes_without_losing_or_repeating_a_unit(
     before = {key: (p.stat().st_ino, p.stat().st_mtime_ns)
               for key, p in _unit_files(sweep).items()}
     checkpointed = list(sweep.glob("*/checkpoints/*.npz"))
-    assert 2 <= len(before) < 4 and checkpointed
+    assert 1 <= len(before) < N_UNITS and checkpointed
     assert int(load_npz(checkpointed[0])["completed"]) >= 1
 
     assert main(["sweep", "static", "--resume", str(sweep), "--workers", "2",
                  "--quiet"]) == 0
     after = _unit_files(sweep)
-    assert len(after) == 4
+    assert len(after) == N_UNITS
     assert {key: (after[key].stat().st_ino, after[key].stat().st_mtime_ns)
             for key in before} == before           # no finished unit written again
     # The killed invocation recorded nothing (SIGKILL); the resumed one ran the rest.
@@ -164,6 +167,9 @@ def test_unknown_executors_and_misplaced_options_list_what_is_valid(tmp_path, ca
             pass
     assert main([*SWEEP, "--address", "127.0.0.1:1", "--out", str(tmp_path)]) == 2
     assert "--address belongs to --executor dask" in capsys.readouterr().err
+    assert main([*SWEEP, "--executor", "dask", "--address", "nonsense", "--out",
+                 str(tmp_path)]) == 2
+    assert "'nonsense' is no Dask scheduler address" in capsys.readouterr().err
     assert not list(tmp_path.iterdir())
 
 
