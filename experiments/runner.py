@@ -16,7 +16,7 @@ import sys
 import time
 from concurrent.futures import FIRST_COMPLETED, wait
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any, Iterable, Mapping, Sequence
 
 from tqdm import tqdm
 
@@ -87,8 +87,16 @@ def source_revision() -> dict[str, Any]:
 
 
 def _pending(run: RunDir) -> list[tuple[RunDir, Unit]]:
+    """The unfinished units of ``run`` (and away with the checkpoint of a finished one,
+    which a kill between writing its result and dropping its checkpoint leaves)."""
     module, config = load_config(run)
-    return [(run, unit) for unit in module.units(config) if not run.unit_done(unit["key"])]
+    pending = []
+    for unit in module.units(config):
+        if run.unit_done(unit["key"]):
+            run.checkpoint_path(unit["key"]).unlink(missing_ok=True)
+        else:
+            pending.append((run, unit))
+    return pending
 
 
 def _task(run: RunDir, unit: Unit) -> UnitTask:
@@ -111,6 +119,8 @@ class _Coordinator:
     def __init__(self, runs: Sequence[RunDir]) -> None:
         self.runs = {str(run.path): run for run in runs}
         self.finished: dict[str, list[str]] = {run_id: [] for run_id in self.runs}
+        #: Per run, the finished units that continued from a checkpoint, and from where.
+        self.resumed: dict[str, dict[str, int]] = {run_id: {} for run_id in self.runs}
         self._written: dict[tuple[str, str], int] = {}
 
     def put(self, message: Checkpoint) -> None:
@@ -130,6 +140,8 @@ class _Coordinator:
             atomic_save_npz(run.file(relative), arrays)
         run.save_unit(result.key, result.arrays)
         self.finished[result.run_id].append(result.key)
+        if result.started:
+            self.resumed[result.run_id][result.key] = result.started
 
 
 def execute(runs: Iterable[RunDir], workers: int = 1, quiet: bool = False,
@@ -168,7 +180,8 @@ def execute(runs: Iterable[RunDir], workers: int = 1, quiet: bool = False,
         seconds = time.perf_counter() - clock
         for run in runs:
             record_invocation(run, started, seconds, outcome,
-                              coordinator.finished[str(run.path)])
+                              coordinator.finished[str(run.path)],
+                              coordinator.resumed[str(run.path)])
     for run in runs:
         finalize(run)
 
@@ -216,7 +229,8 @@ def _run_on(backend: Backend, jobs: list[tuple[RunDir, Unit]], coordinator: _Coo
 
 
 def record_invocation(run: RunDir, started: str, seconds: float, outcome: str,
-                      units: Sequence[str] = ()) -> None:
+                      units: Sequence[str] = (), resumed: Mapping[str, int] | None = None
+                      ) -> None:
     """Append one invocation (a start or a ``--resume``) to ``meta.json["invocations"]``
     (and clear ``running_since``, the start that :func:`execute` records while it runs).
 
@@ -232,10 +246,13 @@ def record_invocation(run: RunDir, started: str, seconds: float, outcome: str,
     units : sequence of str, optional
         The keys of the units this invocation finished (and wrote), in the order they
         finished.
+    resumed : mapping of str to int, optional
+        Those of them that continued from a checkpoint: the iterations it held.
     """
     invocations = run.meta.get("invocations", [])
     invocations.append({"started": started, "wall_seconds": round(seconds, 1),
-                        "outcome": outcome, "units": list(units)})
+                        "outcome": outcome, "units": list(units),
+                        "resumed": dict(resumed or {})})
     status = {"stopped": {"status": "stopped"}}.get(outcome, {})  # finalize sets complete
     run.update_meta(invocations=invocations, running_since=None, **status)
 

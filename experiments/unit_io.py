@@ -80,12 +80,15 @@ class UnitResult:
     files : dict of str to dict of ndarray
         Further ``.npz`` files of the unit, by path relative to the run directory
         (written before the unit file, which marks the unit finished).
+    started : int
+        The completed iterations it continued from (0: it started afresh).
     """
 
     run_id: str
     key: str
     arrays: dict[str, np.ndarray]
     files: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
+    started: int = 0
 
 
 class UnitIO:
@@ -102,6 +105,7 @@ class UnitIO:
         self.task, self.channel = task, channel
         self.result: UnitResult | None = None
         self._files: dict[str, dict[str, np.ndarray]] = {}
+        self._started = 0
 
     def setup(self, seed: int) -> dict[str, np.ndarray]:
         """The learning setup of ``seed`` (the unit's own seed)."""
@@ -119,7 +123,8 @@ class UnitIO:
         checkpoint = self.task.checkpoint
         if checkpoint is None:
             return 0, np.random.default_rng(list(seed)), metrics
-        return (int(checkpoint["completed"]), restore_rng(checkpoint["rng"]),
+        self._started = int(checkpoint["completed"])
+        return (self._started, restore_rng(checkpoint["rng"]),
                 {name: checkpoint[name].copy() for name in metrics})
 
     def save_checkpoint(self, key: str, metrics: Mapping[str, Any], completed: int,
@@ -142,7 +147,7 @@ class UnitIO:
         self._check(key)
         self.result = UnitResult(self.task.run_id, key,
                                  {name: np.asarray(value) for name, value in arrays.items()},
-                                 dict(self._files))
+                                 dict(self._files), self._started)
 
     def _check(self, key: str) -> None:
         if key != self.task.unit["key"]:

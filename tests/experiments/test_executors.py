@@ -64,6 +64,21 @@ def _invoked_units(sweep: Path) -> list[list[str]]:
              for key in inv[i]["units"]] for i in range(len(invocations[0]))]
 
 
+def _resumed_from(sweep: Path) -> dict[str, int]:
+    """The units that continued from a checkpoint, over all invocations and children."""
+    return {f"{child.name[:9]}/{key}": completed for child in _children(sweep)
+            for invocation in json.loads((child / "meta.json").read_text())["invocations"]
+            for key, completed in invocation["resumed"].items()}
+
+
+@pytest.fixture(scope="module")
+def cluster() -> distributed.LocalCluster:
+    """A Dask LocalCluster started by the test: two single-threaded worker processes."""
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster:
+        yield cluster
+
+
 @pytest.fixture(scope="module")
 def local_sweep(tmp_path_factory: pytest.TempPathFactory, cli) -> Path:
     """The sweep on two local worker processes (the default executor)."""
@@ -82,15 +97,17 @@ def test_a_dask_cluster_gives_the_numbers_of_local_processes(local_sweep, cli, s
     _same_sweeps(local_sweep, sweep, same_metrics)
     for runs in (_invoked_units(local_sweep), _invoked_units(sweep)):
         assert len(runs) == 1 and sorted(runs[0]) == sorted(_unit_files(sweep))
+    assert _resumed_from(sweep) == {}
     assert json.loads((sweep / "meta.json").read_text())["status"] == "complete"
 
 
 def test_a_sweep_killed_half_way_resumes_without_losing_or_repeating_a_unit(
-        local_sweep, same_metrics, tmp_path) -> None:
+        local_sweep, cluster, same_metrics, tmp_path) -> None:
     """The sweep runs in a subprocess on two local workers and is killed (SIGKILL to its
     process group, workers included) once a unit is written and another has a
-    checkpoint; the resumed sweep runs only the other units, leaves the finished unit
-    files untouched and ends with the uninterrupted sweep's numbers."""
+    checkpoint; resumed on the Dask cluster (an executor's choice is not part of a run),
+    it runs only the other units, the checkpointed one from its checkpoint, leaves the
+    finished unit files untouched and ends with the uninterrupted sweep's numbers."""
     out = tmp_path / "out"
     command = [sys.executable, "-m", "experiments", *SWEEP, "--workers", "2",
                "--out", str(out), "--quiet"]
@@ -110,12 +127,15 @@ def test_a_sweep_killed_half_way_resumes_without_losing_or_repeating_a_unit(
     (sweep,) = out.iterdir()
     before = {key: (p.stat().st_ino, p.stat().st_mtime_ns)
               for key, p in _unit_files(sweep).items()}
-    checkpointed = list(sweep.glob("*/checkpoints/*.npz"))
+    checkpointed = {f"{p.parent.parent.name[:9]}/{p.stem}": int(load_npz(p)["completed"])
+                    for p in sweep.glob("*/checkpoints/*.npz")}
+    for key in before:   # a kill between a result and dropping its checkpoint
+        checkpointed.pop(key, None)
     assert 1 <= len(before) < N_UNITS and checkpointed
-    assert int(load_npz(checkpointed[0])["completed"]) >= 1
+    assert min(checkpointed.values()) >= 1
 
-    assert main(["sweep", "static", "--resume", str(sweep), "--workers", "2",
-                 "--quiet"]) == 0
+    assert main(["sweep", "static", "--resume", str(sweep), "--executor", "dask",
+                 "--address", cluster.scheduler_address, "--quiet"]) == 0
     after = _unit_files(sweep)
     assert len(after) == N_UNITS
     assert {key: (after[key].stat().st_ino, after[key].stat().st_mtime_ns)
@@ -123,6 +143,7 @@ def test_a_sweep_killed_half_way_resumes_without_losing_or_repeating_a_unit(
     # The killed invocation recorded nothing (SIGKILL); the resumed one ran the rest.
     (resumed,) = _invoked_units(sweep)
     assert sorted(resumed) == sorted(after.keys() - before.keys())
+    assert _resumed_from(sweep) == checkpointed   # not from their start
     assert not list(sweep.glob("*/checkpoints/*.npz"))
     _same_sweeps(local_sweep, sweep, same_metrics)
 
