@@ -11,17 +11,20 @@ import socket
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import distributed
 import numpy as np
 import pytest
 
+from experiments import static_exploration
 from experiments.cli import main
+from experiments.config import resolve
 from experiments.executors import EXECUTORS, ExecutorError, open_backend
 from experiments.results import RunDir, load_npz
 from experiments.runner import _Coordinator
-from experiments.unit_io import Checkpoint, UnitResult
+from experiments.unit_io import Checkpoint, UnitResult, UnitTask, run_task
 
 ROOT = Path(__file__).resolve().parents[2]
 #: A small static sweep: 3 grid points, one horizon and seed: 3 units of 3 iterations
@@ -232,3 +235,35 @@ def test_the_coordinator_writes_no_late_or_stale_checkpoint(tmp_path) -> None:
     assert not run.checkpoint_path("u").exists()
     assert load_npz(run.file("records", "u.npz"))["y"].shape == (2,)
     assert coordinator.finished == {str(run.path): ["u"]}
+
+
+class _Collect(list):
+    """A channel that keeps what it is sent."""
+
+    def put(self, message: Checkpoint) -> None:
+        self.append(message)
+
+
+def test_a_unit_task_writes_no_file_and_sends_each_checkpoint(tmp_path, monkeypatch
+                                                              ) -> None:
+    """A unit run as a task (as on a worker) touches no file: its checkpoints go to the
+    channel, one per iteration, and its metrics come back as the result; from a sent
+    checkpoint it continues to the same metrics."""
+    config = resolve(static_exploration.Config, static_exploration.QUICK, None,
+                     [("horizons", "1"), ("seeds", "0"), ("iterations", "3"),
+                      ("restarts", "1"), ("n_hyper", "20"), ("hyper_iterations", "5"),
+                      ("lipschitz_samples", "20")])
+    unit = static_exploration.units(config)[0]
+    task = UnitTask(str(tmp_path / "elsewhere"), "static", config, unit,
+                    static_exploration.prepare_seed(config, 0))
+    monkeypatch.chdir(tmp_path)
+    channel = _Collect()
+    result = run_task(task, channel)
+    assert not list(tmp_path.iterdir())
+    assert [m.completed for m in channel] == [1, 2, 3]
+    assert result.key == unit["key"] and result.started == 0 and not result.files
+    resumed = run_task(replace(task, checkpoint=channel[0].arrays), _Collect())
+    assert resumed.started == 1
+    for name in result.arrays.keys() - {"solve_time"}:
+        np.testing.assert_array_equal(resumed.arrays[name], result.arrays[name],
+                                      err_msg=name)
