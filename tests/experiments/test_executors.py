@@ -105,12 +105,13 @@ def test_a_dask_cluster_gives_the_numbers_of_local_processes(local_sweep, cli, s
 
 
 def test_a_sweep_killed_half_way_resumes_without_losing_or_repeating_a_unit(
-        local_sweep, cluster, same_metrics, tmp_path) -> None:
+        local_sweep, same_metrics, tmp_path) -> None:
     """The sweep runs in a subprocess on two local workers and is killed (SIGKILL to its
     process group, workers included) once a unit is written and another has a
-    checkpoint; resumed on the Dask cluster (an executor's choice is not part of a run),
-    it runs only the other units, the checkpointed one from its checkpoint, leaves the
-    finished unit files untouched and ends with the uninterrupted sweep's numbers."""
+    checkpoint. Resumed on a Dask LocalCluster that the command starts (``--executor
+    dask-local``: the executor is no part of a run), it runs only the other units, the
+    checkpointed one from its checkpoint, leaves the finished unit files untouched and
+    ends with the uninterrupted sweep's numbers."""
     out = tmp_path / "out"
     command = [sys.executable, "-m", "experiments", *SWEEP, "--workers", "2",
                "--out", str(out), "--quiet"]
@@ -137,8 +138,8 @@ def test_a_sweep_killed_half_way_resumes_without_losing_or_repeating_a_unit(
     assert 1 <= len(before) < N_UNITS and checkpointed
     assert min(checkpointed.values()) >= 1
 
-    assert main(["sweep", "static", "--resume", str(sweep), "--executor", "dask",
-                 "--address", cluster.scheduler_address, "--quiet"]) == 0
+    assert main(["sweep", "static", "--resume", str(sweep), "--executor", "dask-local",
+                 "--workers", "1", "--quiet"]) == 0
     after = _unit_files(sweep)
     assert len(after) == N_UNITS
     assert {key: (after[key].stat().st_ino, after[key].stat().st_mtime_ns)
