@@ -28,7 +28,8 @@ from experiments.config import CommonConfig, ConfigError
 from experiments.learning import initial_gp, prepare_setup, replay, tube_model
 from experiments.progress import Progress
 from experiments.registry import Finished
-from experiments.results import RunDir, load_npz
+from experiments.results import RunDir
+from experiments.unit_io import UnitIO
 from experiments.units import unit_key
 
 __all__ = ["DESCRIPTION", "Config", "QUICK", "ITERATIONS_FIELD", "PLOTS", "units",
@@ -203,12 +204,12 @@ def redesign_gains(config: Config, controller: sm.TubeMPC) -> float:
     return design.usage
 
 
-def run_unit(config: Config, unit: dict[str, Any], run: RunDir, progress: Progress) -> None:
+def run_unit(config: Config, unit: dict[str, Any], io: UnitIO, progress: Progress) -> None:
     """Run (or continue) the episodes of one unit and write its metrics."""
     key, seed = unit["key"], unit["seed"]
     plant = sm.CartPole()
     prior = plant.prior()
-    setup = load_npz(run.setup_path(seed))
+    setup = io.setup(seed)
     gp = initial_gp(setup, config, input_map=INPUT_MAP)
     E, L = config.episodes, config.episode_length
     m = {"cost": np.full(E, np.nan), "failure": np.zeros(E, bool),
@@ -217,7 +218,7 @@ def run_unit(config: Config, unit: dict[str, Any], run: RunDir, progress: Progre
          "feasible": np.zeros((E, L), bool), "n_plan": np.zeros(E, np.int64),
          "n_shifted": np.zeros(E, np.int64), "n_backup": np.zeros(E, np.int64),
          "gain_usage": np.full(E, np.nan), "gains": np.full((E, unit["horizon"], 1, 4), np.nan)}
-    start, rng, m = run.resume_unit(key, m, [seed, unit["horizon"], unit["perf_horizon"],
+    start, rng, m = io.resume_unit(key, m, [seed, unit["horizon"], unit["perf_horizon"],
                                              int(unit["controller"] == "cautious"), _STREAM])
     replay(gp, [_batch(m["states"][e], m["inputs"][e], prior) for e in range(start)])
     controller = make_controller(config, unit, plant, gp, setup)
@@ -239,9 +240,9 @@ def run_unit(config: Config, unit: dict[str, Any], run: RunDir, progress: Progre
         for name in ("plan", "shifted", "backup"):
             m[f"n_{name}"][e] = counts.get(name, 0)
         gp.add(*_batch(record.states, record.inputs, prior))
-        run.save_checkpoint(key, m, e + 1, rng)
+        io.save_checkpoint(key, m, e + 1, rng)
         progress.tick(cost=m["cost"][e], failures=float(m["failure"][:e + 1].sum()))
-    run.save_unit(key, m)
+    io.save_unit(key, m)
 
 
 def _batch(states: np.ndarray, inputs: np.ndarray, prior: Any
