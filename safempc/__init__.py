@@ -46,6 +46,7 @@ from safempc.plotting import plot_polytope, plot_tube, zonotope_outline
 from safempc.polytope import Polytope
 from safempc.predictor import EllipsoidalPredictor
 from safempc.recipe import LearnedSetup, SetupRecipe
+from safempc.safety_filter import FilterInfo, FilterSource, SafetyFilter
 from safempc.safe_set import SafeSetReport, largest_verified_scale, verify_safe_set
 from safempc.simulation import SimulationRecord, simulate
 from safempc.tightening import TubeConstraints
@@ -76,6 +77,7 @@ __all__ = [
     "TubeMPC", "SafeMPC", "CautiousMPC", "CautiousPredictor", "LQRBackup", "default_gain",
     "IpoptOptions", "TrajectorySymbols",
     "Plan", "StepInfo", "InputSource",
+    "SafetyFilter", "FilterInfo", "FilterSource",
     # simulation and safe sets
     "simulate", "SimulationRecord", "verify_safe_set", "SafeSetReport",
     "certify_safe_set", "SafeSetCertificate", "largest_level_inside",

@@ -31,7 +31,7 @@ __all__ = ["PerformanceTrajectory", "TrackingCost", "MPCConfig", "SafeMPCConfig"
 Objective = Union[str, Callable[..., object]]
 
 #: The objectives known by name.
-OBJECTIVES = ("exploration", "initial_std", "exploration_performance", "tracking")
+OBJECTIVES = ("exploration", "initial_std", "exploration_performance", "tracking", "filter")
 
 #: The tubes SafeMPC can plan with: "ellipsoid" (:class:`safempc.EllipsoidalPredictor`,
 #: the method's source) and "zonotope" (:class:`safempc.ZonotopePredictor`).
@@ -149,7 +149,9 @@ class MPCConfig(ABC):
         "exploration" maximises the summed std along the tube's centres;
         "initial_std" maximises ``||sigma(x0, u0)||`` (5.14), for static exploration;
         "exploration_performance" the summed std along the performance trajectory minus
-        its deviation penalty; "tracking" minimises :attr:`tracking`. A callable receives
+        its deviation penalty; "tracking" minimises :attr:`tracking`; "filter" minimises
+        ``||k_0 - u_rl||^2_W``, the distance of the first input from a proposal (the
+        objective of :class:`safempc.SafetyFilter`). A callable receives
         :class:`safempc.objectives.TrajectorySymbols` and returns a CasADi scalar to
         minimise.
     tracking : TrackingCost, optional

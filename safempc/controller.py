@@ -118,6 +118,8 @@ class TubeMPC:
         self._input_low, self._input_high = low, high
         self._target = (config.tracking.target.copy() if config.tracking is not None
                         else np.zeros(config.n_x))
+        self._proposal = np.zeros(config.n_u)
+        self._proposal_weight = np.eye(config.n_u)
         self.reset()
 
     # ---- public API ----------------------------------------------------------------
@@ -134,6 +136,28 @@ class TubeMPC:
     def set_target(self, target: ArrayLike) -> None:
         """Change the tracking target, shape (n_x,) (a parameter: no rebuild)."""
         self._target = as_vector(target, "target", self.config.n_x)
+
+    def set_proposal(self, proposal: ArrayLike, weight: ArrayLike | None = None) -> None:
+        """Set the input proposal ``u_rl`` (n_u,) and, if given, its weight W (n_u, n_u)
+        that the "filter" objective ``||k_0 - u_rl||^2_W`` reads (parameters: no
+        rebuild). :class:`safempc.SafetyFilter` calls it every step.
+
+        Raises
+        ------
+        DimensionError, NonFiniteError
+            Naming ``proposal`` or ``weight``.
+        ParameterError
+            ``weight`` is not symmetric positive definite.
+        """
+        n_u = self.config.n_u
+        u = as_vector(proposal, "proposal", n_u)
+        if weight is not None:
+            W = as_array(weight, "weight", shape=(n_u, n_u))
+            if not np.allclose(W, W.T, rtol=1e-12, atol=1e-12) or \
+                    np.linalg.eigvalsh(0.5 * (W + W.T)).min() <= 0:
+                raise ParameterError("weight must be symmetric positive definite")
+            self._proposal_weight = 0.5 * (W + W.T)
+        self._proposal = u.copy()
 
     def update_model(self, x: ArrayLike, u: ArrayLike, x_next: ArrayLike) -> None:
         """Add the transition ``(x, u) -> x_next`` to the residual model.
@@ -267,7 +291,9 @@ class TubeMPC:
                start: tuple[NDArray[np.float64], NDArray[np.float64] | None,
                             NDArray[np.float64] | None] | None) -> SolveResult:
         problem = self.problem
-        params = problem.parameters(state, theta, self.gains, self._target)
+        params = problem.parameters(state, theta, self.gains, self._target,
+                                    proposal=self._proposal,
+                                    proposal_weight=self._proposal_weight)
         x0, lam_x, lam_g = start if start is not None else (self._initial_guess(state),
                                                             None, None)
         begin = time.perf_counter()

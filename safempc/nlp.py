@@ -16,8 +16,11 @@ Its layout is owned by three :class:`safempc.layout.BlockLayout` objects:
   ``"initial_state"``;
 - parameters ``p`` (:attr:`SafeMPCProblem.parameter_layout`): ``"x0"`` (empty when it is
   optimised), the residual model's parameter vector ``"theta"``, the feedback gains
-  ``"K"``, the tracking ``"target"`` and the predictor's remainder ``"constants"``. New
-  data, a new state or new gains change these numbers only; the graph is never rebuilt.
+  ``"K"``, the tracking ``"target"``, the predictor's remainder ``"constants"``, and an
+  input ``"proposal"`` u_rl (n_u) with its weight ``"proposal_weight"`` W (n_u x n_u,
+  column-major), which the "filter" objective ``||k_0 - u_rl||^2_W`` reads
+  (:class:`safempc.SafetyFilter`). New data, a new state, new gains or a new proposal
+  change these numbers only; the graph is never rebuilt.
 
 The tube's kind follows the predictor (:func:`tube_kind`): an ellipsoid tube
 (:class:`safempc.EllipsoidalPredictor`, :class:`safempc.CautiousPredictor`) has shape
@@ -199,6 +202,8 @@ class SafeMPCProblem:
         p_layout.add("K", n_u * n_x, steps=T)
         p_layout.add("target", n_x)
         p_layout.add("constants", n_x * len(self.constant_names))
+        p_layout.add("proposal", n_u)
+        p_layout.add("proposal_weight", n_u * n_u)
         self.parameter_layout = p_layout
 
         # ---- symbols
@@ -210,6 +215,8 @@ class SafeMPCProblem:
         K_stack = ca.MX.sym("K", n_u, n_x * T)
         target = ca.MX.sym("target", n_x)
         constants = ca.MX.sym("constants", n_x * len(self.constant_names))
+        proposal = ca.MX.sym("proposal", n_u)
+        proposal_weight = ca.MX.sym("proposal_weight", n_u, n_u)
         gains = [K_stack[:, t * n_x:(t + 1) * n_x] for t in range(T)]
 
         # ---- safety trajectory (shapes: generator matrices for a zonotope tube)
@@ -274,7 +281,8 @@ class SafeMPCProblem:
         self.symbols = TrajectorySymbols(
             x0=x0, centres=centres, shapes=shapes, k=k, gains=gains, std=std,
             perf_states=perf_states, perf_inputs=perf_inputs, perf_std=perf_std,
-            target=target, tracking=config.tracking, deviation_weight=deviation)
+            target=target, tracking=config.tracking, deviation_weight=deviation,
+            proposal=proposal, proposal_weight=proposal_weight)
         f = build_objective(config, self.symbols)
 
         free_x0 = [x0] if self.free_initial_state else []
@@ -284,7 +292,9 @@ class SafeMPCProblem:
         w = w_layout.vertcat(w_parts)
         p = p_layout.vertcat({"x0": [] if self.free_initial_state else [x0],
                               "theta": theta, "K": ca.vec(K_stack), "target": target,
-                              "constants": [constants] if self.constant_names else []})
+                              "constants": [constants] if self.constant_names else [],
+                              "proposal": proposal,
+                              "proposal_weight": ca.vec(proposal_weight)})
         self.nlp = NLPProblem(x=w, p=p, f=f, g=g)
         if self.kind == "ellipsoid":
             self._rollout = predictor.rollout_function(T)
@@ -327,16 +337,24 @@ class SafeMPCProblem:
     # ---- numbers in and out ----------------------------------------------------------
     def parameters(self, x0: NDArray[np.float64], theta: NDArray[np.float64],
                    gains: NDArray[np.float64], target: NDArray[np.float64],
-                   constants: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+                   constants: NDArray[np.float64] | None = None,
+                   proposal: NDArray[np.float64] | None = None,
+                   proposal_weight: NDArray[np.float64] | None = None
+                   ) -> NDArray[np.float64]:
         """The parameter vector for state ``x0`` (n_x,), model parameters ``theta``
-        (n_theta,), gains (T, n_u, n_x), tracking target (n_x,) and remainder constants
-        (default :meth:`constant_values`). With a free initial state, ``x0`` is not a
-        parameter and is ignored."""
+        (n_theta,), gains (T, n_u, n_x), tracking target (n_x,), remainder constants
+        (default :meth:`constant_values`), the input proposal (n_u,) (default zeros) and
+        its weight (n_u, n_u) (default the identity). With a free initial state, ``x0``
+        is not a parameter and is ignored."""
         K_steps = [np.asarray(G, dtype=float).ravel(order="F") for G in gains]
+        n_u = self.n_u
         return self.parameter_layout.join({
             "x0": np.zeros(0) if self.free_initial_state else x0, "theta": theta,
             "K": np.concatenate(K_steps), "target": target,
-            "constants": self.constant_values() if constants is None else constants})
+            "constants": self.constant_values() if constants is None else constants,
+            "proposal": np.zeros(n_u) if proposal is None else proposal,
+            "proposal_weight": (np.eye(n_u) if proposal_weight is None
+                                else np.asarray(proposal_weight, float).ravel(order="F"))})
 
     def rollout(self, x0: NDArray[np.float64], k: NDArray[np.float64],
                 gains: NDArray[np.float64], theta: NDArray[np.float64],

@@ -16,7 +16,7 @@ from safempc.models.exceptions import ParameterError
 from safempc.config import MPCConfig, TrackingCost
 
 __all__ = ["TrajectorySymbols", "build_objective", "exploration", "initial_std",
-           "exploration_performance", "tracking"]
+           "exploration_performance", "tracking", "proposal_distance"]
 
 
 @dataclass(frozen=True)
@@ -50,6 +50,11 @@ class TrajectorySymbols:
         The configured tracking weights.
     deviation_weight : MX or DM, shape (n_x, n_x), or None
         The performance trajectory's deviation weight Q_perf.
+    proposal : MX, shape (n_u, 1), or None
+        An input proposed from outside (a policy's action, for :class:`safempc.SafetyFilter`;
+        a parameter, set with :meth:`safempc.TubeMPC.set_proposal`).
+    proposal_weight : MX, shape (n_u, n_u), or None
+        The weight W of the distance to the proposal (a parameter).
     """
 
     x0: ca.MX
@@ -64,6 +69,8 @@ class TrajectorySymbols:
     target: ca.MX
     tracking: TrackingCost | None
     deviation_weight: ca.DM | None
+    proposal: ca.MX | None = None
+    proposal_weight: ca.MX | None = None
 
 
 def exploration(s: TrajectorySymbols) -> ca.MX:
@@ -113,11 +120,22 @@ def tracking(s: TrajectorySymbols) -> ca.MX:
     return value + ca.bilin(P, terminal, terminal)
 
 
+def proposal_distance(s: TrajectorySymbols) -> ca.MX:
+    """``(k_0 - u_rl)^T W (k_0 - u_rl)``: the distance of the input applied now from the
+    proposal ``u_rl`` (the safety filter's objective; at the measured state the affine law
+    gives ``u_0 = K_0 (x0 - p_0) + k_0 = k_0``)."""
+    if s.proposal is None or s.proposal_weight is None:
+        raise ParameterError("the filter objective needs the proposal parameters")
+    deviation = s.k[:, 0] - s.proposal
+    return ca.bilin(s.proposal_weight, deviation, deviation)
+
+
 _BY_NAME: dict[str, Callable[[TrajectorySymbols], ca.MX]] = {
     "exploration": exploration,
     "initial_std": initial_std,
     "exploration_performance": exploration_performance,
     "tracking": tracking,
+    "filter": proposal_distance,
 }
 
 
