@@ -153,9 +153,9 @@ def test_a_projection_is_a_fixed_point_and_never_overshoots() -> None:
     rng = np.random.default_rng(3)
     safe = SafetyFilter(_controller(horizon=2, std=1e-3))
     projected = 0
-    for _ in range(4):
-        x = SAFE.scaled(0.9).sample(1, rng)[0]
-        u, info = safe.filter(x, [rng.choice([-1.0, 1.0]) * U_MAX])
+    for _ in range(8):
+        x = SAFE.scaled(1.6).sample(1, rng)[0]   # in X = [-1, 1]^2, partly outside SAFE
+        u, info = safe.filter(x, [np.sign(x[1]) * U_MAX])   # towards the nearer face
         if info.source is not FilterSource.PROJECTED:
             continue
         projected += 1
