@@ -50,11 +50,15 @@ def test_a_users_models_and_solvers_folders_do_not_shadow_ours(tmp_path: Path) -
 
 
 def test_a_checkout_imports_its_working_tree(tmp_path: Path) -> None:
-    result = _run("import safempc.models.gp as g, safempc.solvers.ipopt as i;"
-                  "print(g.__file__); print(i.__file__)", cwd=ROOT, pythonpath=str(ROOT))
+    # ... and `import safempc` needs none of the optional extras (gymnasium: safempc.envs)
+    result = _run("import safempc.models.gp as g, safempc.solvers.ipopt as i, sys;"
+                  "print(g.__file__); print(i.__file__); print('gymnasium' in sys.modules)",
+                  cwd=ROOT, pythonpath=str(ROOT))
     assert result.returncode == 0, result.stderr
-    assert [Path(p) for p in result.stdout.split()] == [ROOT / "models" / "gp.py",
-                                                       ROOT / "solvers" / "ipopt.py"]
+    lines = result.stdout.split()
+    assert [Path(p) for p in lines[:2]] == [ROOT / "models" / "gp.py",
+                                            ROOT / "solvers" / "ipopt.py"]
+    assert lines[2] == "False"
 
 
 def test_the_checkout_finder_stays_out_of_an_installed_copy(tmp_path: Path) -> None:

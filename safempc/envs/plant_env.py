@@ -124,6 +124,7 @@ class PlantEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
             raise ParameterError(f"initial_scale must be in (0, 1], got {scale}")
         self.initial_scale = scale
         self._initial_set = self.safe_set.scaled(scale, center=self.safe_set.interior_point)
+        self._initial_box = self._initial_set.bounding_box()   # LPs: once, not per reset
         self.noise = bool(noise)
         Q, R = plant.default_lqr_weights if reward_weights is None else reward_weights
         self._Q = as_matrix(Q, "reward_weights[0]", n_x, n_x)
@@ -146,7 +147,7 @@ class PlantEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
         if options.get("state") is not None:
             self.state = as_vector(options["state"], 'options["state"]', self.plant.n_x)
         else:
-            self.state = self._initial_set.sample(1, self.np_random)[0]
+            self.state = self._sample_initial()
         return self.state.copy(), self._info(self.state, None, False)
 
     def step(self, action: ArrayLike
@@ -179,6 +180,15 @@ class PlantEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
         settings.setdefault("safe_set", self.safe_set)
         settings.setdefault("state_constraints", self.state_constraints)
         return SafeMPCConfig.for_plant(self.plant, horizon, lipschitz, **settings)
+
+    def _sample_initial(self) -> Array:
+        """A uniform state of the scaled safe set: rejection from its bounding box."""
+        low, high = self._initial_box
+        while True:
+            batch = self.np_random.uniform(low, high, size=(16, low.shape[0]))
+            inside = np.flatnonzero(self._initial_set.contains(batch))
+            if inside.size:
+                return batch[inside[0]].copy()
 
     def _info(self, x: Array, applied: Array | None, clipped: bool) -> dict[str, Any]:
         if self.state_constraints is None:
