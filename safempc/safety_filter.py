@@ -10,6 +10,19 @@ return tube exists is its own optimum and passes unchanged (to the solver's tole
 one for which none exists is moved to the nearest input that has one. The proposal and
 its weight are NLP parameters: the graph is built once, as for every controller.
 
+An interior-point solver returns a point strictly inside the feasible set, so a proposal
+on the boundary of the safe inputs (where an exploring planner's inputs lie) would come
+back moved by the barrier's offset. After every solve the filter therefore also checks
+the plan with its first input replaced by the proposal itself, with the same exact
+numeric re-check as every plan (:meth:`safempc.TubeMPC.step`); if every margin holds, the
+proposal is applied bit for bit and that plan becomes the controller's plan (the one its
+fallback shifts). This catches every proposal strictly inside the safe inputs; one on
+their boundary comes back inside by about ``sqrt(tol / 2)`` for Ipopt's ``tol`` (the
+objective's gradient vanishes at the optimum, so the barrier's complementarity ``tol``
+is met at that distance): measured on the pendulum, 6e-4 to 9e-4 with the default
+``tol = 1e-6`` and 5e-6 to 7e-6 with ``IpoptOptions(tol=1e-10)``. Within
+``pass_tolerance`` such a step still counts as passed.
+
 When no verified plan is found, the controller's Algorithm 3 fallback answers, as for
 :meth:`safempc.TubeMPC.step`: the previous plan shifted by one step, then the backup. The
 proposal is then ignored: only a verified plan may move the input away from the fallback's.
@@ -17,6 +30,7 @@ proposal is then ignored: only a verified plan may move the input away from the 
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from enum import Enum
 from typing import Any
@@ -35,7 +49,7 @@ __all__ = ["SafetyFilter", "FilterInfo", "FilterSource"]
 class FilterSource(str, Enum):
     """Why the filter applied the input it applied."""
 
-    PASSED = "passed"                 #: a verified plan keeps the proposal (to tolerance)
+    PASSED = "passed"                 #: a verified plan keeps it (to pass_tolerance)
     PROJECTED = "projected"           #: a verified plan moved it to the nearest safe input
     PREVIOUS_PLAN = "previous plan"   #: no new plan: the last plan's next step
     BACKUP = "backup"                 #: no plan to fall back on: the backup controller
@@ -73,7 +87,7 @@ class FilterInfo:
 
     @property
     def modified(self) -> bool:
-        """The input differs from the proposal by more than the pass tolerance."""
+        """The applied input is not the proposal (beyond the pass tolerance)."""
         return self.source is not FilterSource.PASSED
 
 
@@ -93,8 +107,8 @@ class SafetyFilter:
         A diagonal W scales inputs of different units.
     pass_tolerance : float, default 1e-5
         A verified plan whose input lies within this Euclidean distance of the proposal
-        counts as ``"passed"``, a farther one as ``"projected"``. It only labels the
-        step: the input returned is always the verified plan's.
+        counts as ``"passed"`` (the input returned is the plan's); a proposal that passes
+        the exact re-check itself is returned bit for bit.
 
     Raises
     ------
@@ -180,25 +194,56 @@ class SafetyFilter:
             ``u_rl`` (or ``x``) of the wrong shape or not finite, before any solve.
         """
         proposal = _proposal(u_rl, self.n_u)
-        self.controller.set_proposal(proposal, self.weight)
-        u = np.asarray(self.controller.step(x), dtype=float).reshape(self.n_u)
-        step = self.controller.info
+        controller = self.controller
+        controller.set_proposal(proposal, self.weight)
+        u = np.asarray(controller.step(x), dtype=float).reshape(self.n_u)
+        step = controller.info
         assert step is not None  # step() always records its info
-        difference = u - proposal
-        change = float(np.linalg.norm(difference))
         if step.source is InputSource.PLAN:
-            source = (FilterSource.PASSED if change <= self.pass_tolerance
-                      else FilterSource.PROJECTED)
+            exact = np.array_equal(u, proposal) or self._adopt_proposal(proposal)
+            if exact:
+                u = proposal.copy()
+                step = controller.info
+            near = exact or float(np.linalg.norm(u - proposal)) <= self.pass_tolerance
+            source = FilterSource.PASSED if near else FilterSource.PROJECTED
         elif step.source is InputSource.SHIFTED:
             source = FilterSource.PREVIOUS_PLAN
         else:
             source = FilterSource.BACKUP
+        difference = u - proposal
+        change = float(np.linalg.norm(difference))
         weighted = float(np.sqrt(max(difference @ self.weight @ difference, 0.0)))
         self.info = FilterInfo(proposal=proposal, applied=u.copy(), change=change,
                                weighted_change=weighted, source=source, step=step)
         return u, self.info
 
     __call__ = filter
+
+    def _adopt_proposal(self, proposal: NDArray[np.float64]) -> bool:
+        """Whether the controller's new plan with its first input replaced by
+        ``proposal`` passes the exact re-check; if so it becomes the controller's plan."""
+        controller = self.controller
+        plan = controller.plan
+        assert plan is not None  # a PLAN step has just stored it
+        problem = controller.problem
+        k = plan.k.copy()
+        k[0] = proposal
+        theta = np.asarray(controller.model.parameter_vector(), dtype=float)
+        centres, sets = problem.rollout(plan.x0, k, plan.gains, theta)
+        smallest = float(problem.margins(centres, sets, k, plan.gains)["min"])
+        if not np.isfinite(smallest) or smallest < 0.0:
+            return False
+        perf = None if plan.perf_inputs is None else plan.perf_inputs.copy()
+        if perf is not None:
+            perf[0] = proposal          # the first input is always shared (5.12)
+        zonotope = plan.generators is not None
+        controller.plan = dataclasses.replace(
+            plan, centres=centres, k=k, min_margin=smallest, perf_inputs=perf,
+            shapes=None if zonotope else sets,
+            generators=tuple(sets) if zonotope else None)
+        if controller.info is not None:
+            controller.info = dataclasses.replace(controller.info, min_margin=smallest)
+        return True
 
     def update_model(self, x: ArrayLike, u: ArrayLike, x_next: ArrayLike) -> None:
         """Add the transition ``(x, u) -> x_next`` to the controller's model

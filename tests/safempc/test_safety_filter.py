@@ -97,7 +97,7 @@ STATES = [np.array([0.0, 0.0]), np.array([0.3, -0.2]), np.array([-0.45, 0.4]),
 
 @pytest.mark.parametrize("x", STATES, ids=range(len(STATES)))
 def test_the_answer_is_the_proposal_clipped_to_the_safe_interval(x: np.ndarray) -> None:
-    """Known answer: inside the interval the proposal passes (to 1e-7); outside it is
+    """Known answer: inside the interval the proposal passes bit for bit; outside it is
     moved to the nearer end (to 1e-6: the solver's tolerance)."""
     safe = SafetyFilter(_controller())
     lower, upper = _safe_interval(x)
@@ -108,7 +108,10 @@ def test_the_answer_is_the_proposal_clipped_to_the_safe_interval(x: np.ndarray) 
         u, info = safe.filter(x, [proposal])
         expected = float(np.clip(proposal, lower, upper))
         is_inside = lower < proposal < upper
-        assert abs(u[0] - expected) <= (1e-7 if is_inside else 1e-6), (proposal, u, expected)
+        if is_inside:
+            assert u[0] == proposal, (proposal, u)
+        else:
+            assert abs(u[0] - expected) <= 1e-6, (proposal, u, expected)
         assert info.source is (FilterSource.PASSED if is_inside else FilterSource.PROJECTED)
         assert info.step.source is InputSource.PLAN and info.step.min_margin >= 0
         np.testing.assert_array_equal(info.proposal, [proposal])
@@ -132,8 +135,9 @@ def test_the_weight_enters_the_objective_and_the_record() -> None:
 
 def test_a_feasible_plans_first_input_passes_unchanged() -> None:
     """A T = 3 tube with a real width (std 1e-3): the first input of a plan that another
-    objective found is safe by construction, so the filter must return it (to 1e-5), and
-    so must it a small input at the safe set's centre."""
+    objective found is safe by construction, so the filter must return it unchanged
+    (the brief's bound is 1e-5; the re-check makes it exact), and so must it a small
+    input at the safe set's centre."""
     planner = _controller(horizon=3, std=1e-3, objective="exploration")
     safe = SafetyFilter(_controller(horizon=3, std=1e-3))
     for x in (np.array([0.1, -0.1]), np.array([-0.3, 0.2]), np.array([0.25, 0.3])):
@@ -142,9 +146,10 @@ def test_a_feasible_plans_first_input_passes_unchanged() -> None:
         assert planner.info.source is InputSource.PLAN
         safe.reset()
         u, info = safe.filter(x, k0)
-        assert np.max(np.abs(u - k0)) <= 1e-5 and info.source is FilterSource.PASSED, info
+        assert np.array_equal(u, k0) and info.source is FilterSource.PASSED, info
+        assert info.change == 0.0 and not info.modified
     u, info = safe.filter(np.zeros(2), [0.05])
-    assert abs(u[0] - 0.05) <= 1e-5 and info.source is FilterSource.PASSED
+    assert u[0] == 0.05 and info.source is FilterSource.PASSED
 
 
 def test_a_projection_is_a_fixed_point_and_never_overshoots() -> None:
@@ -160,7 +165,7 @@ def test_a_projection_is_a_fixed_point_and_never_overshoots() -> None:
             continue
         projected += 1
         again, second = safe.filter(x, u)
-        assert second.source is FilterSource.PASSED and abs(again[0] - u[0]) <= 1e-5
+        assert second.source is FilterSource.PASSED and again[0] == u[0]
         beyond = u + 1e-2 * np.sign(info.proposal - u)
         back, third = safe.filter(x, beyond)
         assert third.source is FilterSource.PROJECTED
