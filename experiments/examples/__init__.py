@@ -1,0 +1,1 @@
+"""Examples that use optional extras (not part of the tests)."""
