@@ -70,3 +70,18 @@ def test_bring_your_own_system_runs(capsys) -> None:
     report = sm.verify_safe_set(plant, backup, certificate.polytope(), n_samples=300,
                                 rng=np.random.default_rng(1))
     assert report.passed, report
+
+
+def test_safety_filter_example_runs(capsys) -> None:
+    """The filter around a random agent: no violation in 100 noisy steps, one NLP build,
+    every transition learned (25 initial points, capacity 60)."""
+    namespace: dict = {}
+    exec(compile(_section_block("A safety filter for any agent"), "README.md:filter",
+                 "exec"), namespace)
+    controller = namespace["controller"]
+    assert namespace["violations"] == 0
+    assert controller.n_builds == 1
+    assert controller.model.Z_.shape[0] == 60
+    printed = capsys.readouterr().out.split()
+    assert printed[0] == "0" and printed[1] == "violations;"
+    assert printed[2] in ("passed", "projected", "previous", "backup")
