@@ -82,3 +82,18 @@ def test_gain_design_block_runs_after_the_quickstart(capsys) -> None:
     assert design.usage <= design.initial_usage
     np.testing.assert_array_equal(controller.gains, design.gains)
     assert controller.n_builds == 1
+
+
+def test_safety_filter_example_runs(capsys) -> None:
+    """The filter around a random agent: no violation in 100 noisy steps, one NLP build,
+    every transition learned (25 initial points, capacity 60)."""
+    namespace: dict = {}
+    exec(compile(_section_block("A safety filter for any agent"), "README.md:filter",
+                 "exec"), namespace)
+    controller = namespace["controller"]
+    assert namespace["violations"] == 0
+    assert controller.n_builds == 1
+    assert controller.model.Z_.shape[0] == 60
+    printed = capsys.readouterr().out.split()
+    assert printed[0] == "0" and printed[1] == "violations;"
+    assert printed[2] in ("passed", "projected", "previous", "backup")
