@@ -64,7 +64,7 @@ def test_plot_draws_the_finished_controllers_of_an_unfinished_cartpole_run(quick
     _, config = load_config(run)
     units = cartpole_episodes.units(config)
     finished = cartpole_plots.finished_controllers(run, units)
-    assert [c["label"] for c in finished] == ["SafeMPC T=1 H=0"]
+    assert [c["label"] for c in finished] == ["SafeMPC T=2 H=0"]
     assert main(["plot", str(run_path)]) == 0
     for name in ("cartpole_cost", "cartpole_failures"):
         assert (run_path / f"{name}.png").stat().st_size > 1000
@@ -72,7 +72,7 @@ def test_plot_draws_the_finished_controllers_of_an_unfinished_cartpole_run(quick
     assert cartpole_plots._partial_note(units, len(finished)) == " (1 of 2 controllers finished)"
     assert main(["status", "--markdown", str(run_path)]) == 0   # only complete controllers
     rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| ")]
-    assert [row.split(" | ")[0] for row in rows[1:]] == ["| SafeMPC T = 1, H = 0"]
+    assert [row.split(" | ")[0] for row in rows[1:]] == ["| SafeMPC T = 2, H = 0"]
     fig, _ = cartpole_plots.cost(run, config, units)
     safempc, cautious = [ax for ax in fig.axes if ax.get_visible()]
     assert [safempc.get_title(), cautious.get_title()] == ["SafeMPC, T = 1", "cautious MPC"]
@@ -226,7 +226,7 @@ def test_status_of_an_unfinished_and_of_a_finished_run(quick_run, cli, tmp_path,
     progress = run_progress(RunDir(run))
     assert not progress["finished"]
     assert [(u["key"], done) for u, done in progress["in_progress"]] == [
-        ("safempc-T1-H0-s0", 1)]
+        ("safempc-T2-H0-s0", 1)]
     capsys.readouterr()
     assert main(["status", str(run)]) == 0
     out = capsys.readouterr().out
