@@ -13,6 +13,13 @@ tracking cost is then on the safety centres) and ``sm.CautiousMPC`` for every ca
 horizon. Units are (controller, horizons, seed); each checkpoints after every episode
 (the batches added so far, the generator state, the metrics), and a resumed unit replays
 the batches to rebuild the GP exactly.
+
+The SafeMPC tubes bound the plant's process noise (``noise_shape``: the ellipsoid that
+holds all ``episode_length`` noise draws of an episode with probability
+``noise_probability``, :func:`noise_bound`). Every unit records, per step, how far the
+true (noise-free) residual lay from the GP's mean in units of its std, scored by the GP of
+that episode (``coverage_ratio``); the summary states the share within ``beta`` per
+output, i.e. whether the premise of the tube's guarantee held on the visited transitions.
 """
 
 from __future__ import annotations
@@ -25,15 +32,17 @@ import numpy as np
 import safempc as sm
 from experiments import cartpole_plots
 from experiments.config import CommonConfig, ConfigError
-from experiments.learning import initial_gp, lipschitz_from, prepare_setup, replay
+from experiments.learning import (coverage_summary, initial_gp, lipschitz_from,
+                                  noise_summary, prepare_setup, replay, true_residuals)
 from experiments.progress import Progress
 from experiments.registry import Finished
 from experiments.results import RunDir, load_npz
 from experiments.units import unit_key
 
 __all__ = ["DESCRIPTION", "Config", "QUICK", "ITERATIONS_FIELD", "PLOTS", "units",
-           "prepare_seed", "run_unit", "collect", "summary_row", "status_rows", "overlay",
-           "controller_rows", "markdown_table", "markdown_rows", "INPUT_MAP"]
+           "prepare_seed", "noise_bound", "run_unit", "collect", "summary_row",
+           "status_rows", "overlay", "controller_rows", "mpc_config", "markdown_table", "markdown_rows",
+           "INPUT_MAP"]
 
 DESCRIPTION = "episodic cart-pole: SafeMPC against cautious MPC"
 
@@ -138,6 +147,12 @@ def prepare_seed(config: Config, seed: int) -> dict[str, np.ndarray]:
                          np.array(config.initial_spread), input_map=INPUT_MAP)
 
 
+def noise_bound(config: Config, plant: Any) -> Any:
+    """The tube's noise bound: all ``episode_length`` draws of an episode lie in it with
+    probability ``noise_probability`` (None if that is 0)."""
+    return config.noise_bound(plant, config.episode_length)
+
+
 def stage_cost(config: Config, states: np.ndarray, inputs: np.ndarray) -> float:
     """``sum_t (x_t - x*)^T Q (x_t - x*) + u_t^T R u_t`` over the steps of an episode."""
     error = states[:-1] - np.array(config.target)
@@ -145,9 +160,10 @@ def stage_cost(config: Config, states: np.ndarray, inputs: np.ndarray) -> float:
                  + config.input_weight * np.sum(inputs ** 2))
 
 
-def make_controller(config: Config, unit: dict[str, Any], plant: sm.CartPole,
-                    gp: sm.GPResidualModel, lipschitz: sm.LipschitzConstants) -> sm.TubeMPC:
-    """The unit's SafeMPC or CautiousMPC."""
+def mpc_config(config: Config, unit: dict[str, Any], plant: sm.CartPole,
+               lipschitz: sm.LipschitzConstants) -> Any:
+    """The unit's ``SafeMPCConfig`` (with the noise bound of :func:`noise_bound`) or
+    ``CautiousMPCConfig``."""
     prior, backup = plant.prior(), sm.LQRBackup.for_plant(plant)
     T, H = unit["horizon"], unit["perf_horizon"]
     tracking = sm.TrackingCost(np.diag(config.state_weight), [[config.input_weight]],
@@ -161,10 +177,21 @@ def make_controller(config: Config, unit: dict[str, Any], plant: sm.CartPole,
                     performance=performance, feedback_gains=gains,
                     solver=config.solver_options())
     if unit["controller"] == "safempc":
-        return sm.SafeMPC(sm.SafeMPCConfig.for_plant(plant, horizon=T, lipschitz=lipschitz,
-                                                     **settings), prior, gp, backup)
-    return sm.CautiousMPC(sm.CautiousMPCConfig.for_plant(plant, horizon=T, **settings),
-                          prior, gp, backup)
+        bound = noise_bound(config, plant)
+        return sm.SafeMPCConfig.for_plant(plant, horizon=T, lipschitz=lipschitz,
+                                          noise_shape=None if bound is None else bound.shape,
+                                          **settings)
+    return sm.CautiousMPCConfig.for_plant(plant, horizon=T, **settings)
+
+
+def make_controller(config: Config, unit: dict[str, Any], plant: sm.CartPole,
+                    gp: sm.GPResidualModel, lipschitz: sm.LipschitzConstants) -> sm.TubeMPC:
+    """The unit's SafeMPC or CautiousMPC (configured by :func:`mpc_config`)."""
+    prior, backup = plant.prior(), sm.LQRBackup.for_plant(plant)
+    settings = mpc_config(config, unit, plant, lipschitz)
+    if unit["controller"] == "safempc":
+        return sm.SafeMPC(settings, prior, gp, backup)
+    return sm.CautiousMPC(settings, prior, gp, backup)
 
 
 def run_unit(config: Config, unit: dict[str, Any], run: RunDir, progress: Progress) -> None:
@@ -179,10 +206,14 @@ def run_unit(config: Config, unit: dict[str, Any], run: RunDir, progress: Progre
          "violating_steps": np.zeros(E, np.int64), "states": np.full((E, L + 1, 4), np.nan),
          "inputs": np.full((E, L, 1), np.nan), "solve_times": np.full((E, L), np.nan),
          "feasible": np.zeros((E, L), bool), "n_plan": np.zeros(E, np.int64),
-         "n_shifted": np.zeros(E, np.int64), "n_backup": np.zeros(E, np.int64)}
+         "n_shifted": np.zeros(E, np.int64), "n_backup": np.zeros(E, np.int64),
+         "coverage_ratio": np.full((E, L, 4), np.nan)}
     start, rng, m = run.resume_unit(key, m, [seed, unit["horizon"], unit["perf_horizon"],
                                              int(unit["controller"] == "cautious"), _STREAM])
-    replay(gp, [_batch(m["states"][e], m["inputs"][e], prior) for e in range(start)])
+    for e in range(start):  # rebuild the GP; score episodes of a checkpoint without ratios
+        if np.isnan(m["coverage_ratio"][e]).all():
+            m["coverage_ratio"][e] = _ratios(gp, plant, m["states"][e], m["inputs"][e])
+        replay(gp, [_batch(m["states"][e], m["inputs"][e], prior)])
     controller = make_controller(config, unit, plant, gp, lipschitz_from(setup))
     progress.start(E, start, f"cartpole {key}")
     for e in range(start, E):
@@ -197,10 +228,18 @@ def run_unit(config: Config, unit: dict[str, Any], run: RunDir, progress: Progre
         counts = record.source_counts()
         for name in ("plan", "shifted", "backup"):
             m[f"n_{name}"][e] = counts.get(name, 0)
+        m["coverage_ratio"][e] = _ratios(gp, plant, record.states, record.inputs)
         gp.add(*_batch(record.states, record.inputs, prior))
         run.save_checkpoint(key, m, e + 1, rng)
         progress.tick(cost=m["cost"][e], failures=float(m["failure"][:e + 1].sum()))
     run.save_unit(key, m)
+
+
+def _ratios(gp: sm.GPResidualModel, plant: Any, states: np.ndarray, inputs: np.ndarray
+            ) -> np.ndarray:
+    """``|g - mean| / std`` of an episode's transitions under the episode's GP."""
+    Z = np.hstack([states[:-1], inputs])
+    return gp.interval_ratios(Z, true_residuals(plant, states[:-1], inputs))
 
 
 def _batch(states: np.ndarray, inputs: np.ndarray, prior: Any
@@ -217,7 +256,8 @@ def collect(config: Config, run: RunDir) -> tuple[dict[str, np.ndarray], dict[st
         for name, value in u.items():
             metrics[f"{unit['key']}/{name}"] = value
     return metrics, {"rows": [summary_row(config, unit, u) for unit, u in finished],
-                     "controllers": controller_rows(config, finished)}
+                     "controllers": controller_rows(config, finished),
+                     **noise_summary(sm.CartPole(), noise_bound(config, sm.CartPole()))}
 
 
 def summary_row(config: Config, unit: dict[str, Any], u: dict[str, np.ndarray]
@@ -233,14 +273,16 @@ def summary_row(config: Config, unit: dict[str, Any], u: dict[str, np.ndarray]
             "n_plan": int(u["n_plan"].sum()), "n_shifted": int(u["n_shifted"].sum()),
             "n_backup": int(u["n_backup"].sum()),
             "solve_ms_median": float(np.median(times)),
-            "solve_ms_max": float(times.max())}
+            "solve_ms_max": float(times.max()),
+            **coverage_summary(u.get("coverage_ratio"), config.beta)}
 
 
 def controller_rows(config: Config, finished: Finished) -> list[dict[str, Any]]:
     """One row per controller over its finished seeds: failed episodes (summed), the cost
     of the first and the last episode (means over seeds), the shares of steps whose input
     came from a new plan, from the previous plan (shifted) and from the backup (the three
-    add up to 1), and the solve-time median and 90th percentile over all its solves.
+    add up to 1), the solve-time median and 90th percentile over all its solves, and the
+    interval coverage on all its steps (:func:`experiments.learning.coverage_summary`).
 
     Parameters
     ----------
@@ -266,8 +308,17 @@ def controller_rows(config: Config, finished: Finished) -> list[dict[str, Any]]:
                      "shifted_share": float(sum(u["n_shifted"].sum() for u in us) / steps),
                      "backup_share": float(sum(u["n_backup"].sum() for u in us) / steps),
                      "solve_ms_median": float(np.median(times)),
-                     "solve_ms_p90": float(np.percentile(times, 90))})
+                     "solve_ms_p90": float(np.percentile(times, 90)),
+                     **coverage_summary(_stacked_ratios(us), config.beta)})
     return rows
+
+
+def _stacked_ratios(us: list[dict[str, np.ndarray]]) -> np.ndarray | None:
+    """The coverage ratios of every unit of a group, None if one lacks them."""
+    if any("coverage_ratio" not in u for u in us):
+        return None
+    return np.concatenate([u["coverage_ratio"].reshape(-1, u["coverage_ratio"].shape[-1])
+                           for u in us])
 
 
 def status_rows(config: Config, finished: Finished) -> tuple[str, list[dict[str, Any]]]:

@@ -15,11 +15,19 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Mapping, TypeVar
 
+import numpy as np
+
 import safempc as sm
+from safempc.models.gp import LENGTHSCALE_FLOOR
+from safempc.models.noise import NoiseBound, gaussian_noise_bound
 
 __all__ = ["CommonConfig", "ConfigError", "resolve", "parse_assignment", "parse_value",
-           "field_kind", "to_dict",
-           "from_dict", "to_toml"]
+           "field_kind", "to_dict", "from_dict", "to_toml", "LEGACY_DEFAULTS"]
+
+#: Fields added after runs were first recorded, with the value that reproduces those
+#: runs: a run directory whose ``config.toml`` lacks one resumes with this value, not the
+#: new default (``experiments.registry.load_config``).
+LEGACY_DEFAULTS: dict[str, Any] = {"lengthscale_floor": 0.0, "noise_probability": 0.0}
 
 C = TypeVar("C", bound="CommonConfig")
 
@@ -71,6 +79,14 @@ class CommonConfig:
         the numbers depend on that load: the experiments default to none, so the same
         config and seed give the same numbers. The controller's own default is a 1 s cap,
         for real-time use.
+    lengthscale_floor : float, default ``safempc.models.gp.LENGTHSCALE_FLOOR``
+        The hyperparameter fit constrains each lengthscale to at least this multiple of
+        the fit data's spacing (``SetupRecipe.lengthscale_floor``; 0: unconstrained).
+    noise_probability : float, default 0.99
+        The SafeMPC tubes bound the plant's process noise by the ellipsoid that holds all
+        of a unit's noise draws (the experiment's :func:`noise_steps`) with this
+        probability (:func:`noise_bound`); 0: the tube ignores the noise (runs made
+        before this field existed).
     """
 
     horizons: tuple[int, ...] = (1, 2, 3, 4, 5)
@@ -87,6 +103,8 @@ class CommonConfig:
     kernel: str = "matern52"
     solver_max_iter: int = 100
     solver_max_cpu_time: float = math.inf
+    lengthscale_floor: float = LENGTHSCALE_FLOOR
+    noise_probability: float = 0.99
 
     def __post_init__(self) -> None:
         for name, value in to_dict(self).items():
@@ -105,9 +123,25 @@ class CommonConfig:
         if self.lipschitz_metric not in sm.LIPSCHITZ_METRICS:
             raise ConfigError(f"lipschitz_metric must be one of {sm.LIPSCHITZ_METRICS}, "
                               f"got {self.lipschitz_metric!r}")
+        if self.lengthscale_floor < 0:
+            raise ConfigError(f"lengthscale_floor must be >= 0, got {self.lengthscale_floor}")
+        if not 0.0 <= self.noise_probability < 1.0:
+            raise ConfigError("noise_probability must lie in [0, 1) (0: no noise in the "
+                              f"tube), got {self.noise_probability}")
         if not self.solver_max_cpu_time > 0:
             raise ConfigError("solver_max_cpu_time must be > 0 (inf for no cap), "
                               f"got {self.solver_max_cpu_time}")
+
+    def noise_bound(self, plant: Any, steps: int) -> NoiseBound | None:
+        """The tube's bound of ``plant``'s noise over ``steps`` draws, or None.
+
+        :func:`safempc.models.noise.gaussian_noise_bound` of ``plant.noise_std`` at
+        ``noise_probability``; None if that is 0 or the plant has no noise.
+        """
+        std = np.asarray(plant.noise_std, dtype=float)
+        if self.noise_probability == 0.0 or not np.any(std > 0):
+            return None
+        return gaussian_noise_bound(std, self.noise_probability, steps)
 
     def solver_options(self) -> sm.IpoptOptions:
         """The Ipopt options of every controller of the experiment."""

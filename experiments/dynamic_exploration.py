@@ -10,6 +10,12 @@ Units are (setting, horizon, seed). A unit is cheap (about a minute at T = 5), a
 controller's warm start and fallback state live inside it, so a unit is checkpointed as a
 whole: a killed run resumes by skipping finished units and rerunning the interrupted one
 from its start, which gives exactly the numbers of an uninterrupted run.
+
+The tubes bound the plant's process noise (``noise_shape``, :func:`noise_bound`: all
+``iterations`` draws of a unit with probability ``noise_probability``). Every step records
+``|g - mean| / std`` of the true (noise-free) residual under the GP of that step, before
+the step's transition was added (``coverage_ratio``); the summary states the share within
+``beta`` per output.
 """
 
 from __future__ import annotations
@@ -22,15 +28,16 @@ import numpy as np
 import safempc as sm
 from experiments import dynamic_plots
 from experiments.config import CommonConfig, ConfigError
-from experiments.learning import initial_gp, lipschitz_from, prepare_setup
+from experiments.learning import (coverage_summary, initial_gp, lipschitz_from,
+                                  noise_summary, prepare_setup, true_residuals)
 from experiments.progress import Progress
 from experiments.registry import Finished
 from experiments.results import RunDir, load_npz
 from experiments.units import load_units, stack_units, unit_key
 
 __all__ = ["DESCRIPTION", "Config", "QUICK", "ITERATIONS_FIELD", "PLOTS", "SETTINGS",
-           "units", "prepare_seed", "run_unit", "collect", "summary_row", "status_rows",
-           "overlay", "markdown_table"]
+           "units", "prepare_seed", "noise_bound", "run_unit", "collect", "summary_row",
+           "status_rows", "overlay", "markdown_table"]
 
 DESCRIPTION = "dynamic exploration of the pendulum (one closed loop, no resets)"
 
@@ -105,20 +112,29 @@ def prepare_seed(config: Config, seed: int) -> dict[str, np.ndarray]:
                          np.array(config.initial_spread))
 
 
+def noise_bound(config: Config, plant: Any) -> Any:
+    """The tube's noise bound: all ``iterations`` draws of a unit lie in it with
+    probability ``noise_probability`` (None if that is 0)."""
+    return config.noise_bound(plant, config.iterations)
+
+
 def mpc_config(config: Config, plant: Any, setting: str, horizon: int,
                lipschitz: sm.LipschitzConstants) -> sm.SafeMPCConfig:
-    """The SafeMPC configuration of one setting."""
+    """The SafeMPC configuration of one setting (with the noise bound of
+    :func:`noise_bound`)."""
+    bound = noise_bound(config, plant)
+    noise = None if bound is None else bound.shape
     if setting == "exploration":
         return sm.SafeMPCConfig.for_plant(plant, horizon=horizon, lipschitz=lipschitz,
                                           beta=config.beta, objective="exploration",
-                                          solver=config.solver_options())
+                                          noise_shape=noise, solver=config.solver_options())
     H = config.perf_horizon or horizon
     performance = sm.PerformanceTrajectory(
         H, shared_inputs=min(config.shared_inputs, H, horizon),
         deviation_weight=config.deviation_weight * np.eye(plant.n_x))
     return sm.SafeMPCConfig.for_plant(plant, horizon=horizon, lipschitz=lipschitz,
                                       beta=config.beta, objective="exploration_performance",
-                                      performance=performance,
+                                      performance=performance, noise_shape=noise,
                                       solver=config.solver_options())
 
 
@@ -146,13 +162,31 @@ def run_unit(config: Config, unit: dict[str, Any], run: RunDir, progress: Progre
                          learn=True, rng=rng, callback=after_step,
                          metadata={"setting": setting, "horizon": T, "seed": seed})
     record.save(run.file("records", f"{key}.npz"))
+    ratios = _ratios(initial_gp(setup, config), plant, record.states, record.inputs)
     counts = record.source_counts()
     run.save_unit(key, {
         "information_gain": np.array(gains), "states": record.states,
         "inputs": record.inputs, "feasible": record.feasible,
         **{f"n_{name}": counts.get(name, 0) for name in ("plan", "shifted", "backup")},
         "violations": record.n_violations, "solve_times": record.solve_times,
-        "safe_set_H": plant.safe_set[0], "safe_set_h": plant.safe_set[1]})
+        "safe_set_H": plant.safe_set[0], "safe_set_h": plant.safe_set[1],
+        "coverage_ratio": ratios})
+
+
+def _ratios(gp: sm.GPResidualModel, plant: Any, states: np.ndarray, inputs: np.ndarray
+            ) -> np.ndarray:
+    """``|g - mean| / std`` of every step under the GP of that step: ``gp`` starts as the
+    initial GP and gets each transition after it is scored, exactly as the controller's
+    ``update_model`` added it. Shape (iterations, n_x)."""
+    prior = plant.prior()
+    G = true_residuals(plant, states[:-1], inputs)
+    ratios = np.empty_like(G)
+    for t in range(inputs.shape[0]):
+        z = np.hstack([states[t], inputs[t]])[None]
+        ratios[t] = gp.interval_ratios(z, G[t][None])[0]
+        gp.add(z, (states[t + 1] - np.asarray(prior(states[t], inputs[t]), float)
+                   .reshape(-1))[None])
+    return ratios
 
 
 def collect(config: Config, run: RunDir) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
@@ -161,11 +195,14 @@ def collect(config: Config, run: RunDir) -> tuple[dict[str, np.ndarray], dict[st
     names = ("information_gain", "states", "inputs", "feasible", "n_plan", "n_shifted",
              "n_backup", "violations", "solve_times")
     loaded = load_units(run, units(config))
+    if all("coverage_ratio" in u for u in loaded):  # not in units run before it existed
+        names = (*names, "coverage_ratio")
     metrics = stack_units(loaded, names, grid)
     metrics.update(horizons=np.array(config.horizons), seeds=np.array(config.seeds),
                    settings=np.array(config.settings))
     rows = [summary_row(config, unit, u) for unit, u in zip(units(config), loaded)]
-    return metrics, {"rows": rows}
+    return metrics, {"rows": rows,
+                     **noise_summary(sm.InvertedPendulum(), noise_bound(config, sm.InvertedPendulum()))}
 
 
 def summary_row(config: Config, unit: dict[str, Any], u: dict[str, np.ndarray]
@@ -181,7 +218,8 @@ def summary_row(config: Config, unit: dict[str, Any], u: dict[str, np.ndarray]
             "n_backup": int(u["n_backup"]),
             "solve_ms_median": float(np.median(times)),
             "solve_ms_p90": float(np.percentile(times, 90)),
-            "solve_ms_max": float(times.max())}
+            "solve_ms_max": float(times.max()),
+            **coverage_summary(u.get("coverage_ratio"), config.beta)}
 
 
 def status_rows(config: Config, finished: Finished) -> tuple[str, list[dict[str, Any]]]:

@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 import safempc as sm
 
 __all__ = ["recipe_from", "prepare_setup", "hyperparameters_from", "lipschitz_from", "initial_gp",
-           "replay"]
+           "replay", "true_residuals", "coverage_summary", "noise_summary"]
 
 _HYPER_FIELDS = ("lengthscales", "signal_variance", "noise_variance", "linear_variance",
                  "target_mean", "target_scale")
@@ -34,7 +34,8 @@ def recipe_from(config: Any, region: NDArray[np.float64], initial_spread: NDArra
     config : CommonConfig
         Reads ``n_hyper``, ``hyper_iterations``, ``n_initial``, ``initial_excitation``,
         ``kernel``, ``lipschitz_samples``, ``lipschitz_safety_factor``,
-        ``lipschitz_metric``. No lengthscale floor (``min_lengthscale = 0``).
+        ``lipschitz_metric``, ``lengthscale_floor`` (the constraint in the fit). No floor
+        after the fit (``min_lengthscale = 0``).
     region : ndarray, shape (n_x + n_u,)
         Half-widths of the box of ``z = (x, u)`` for the fit data and the Lipschitz
         estimate.
@@ -49,7 +50,7 @@ def recipe_from(config: Any, region: NDArray[np.float64], initial_spread: NDArra
                           lipschitz_samples=config.lipschitz_samples,
                           lipschitz_safety_factor=config.lipschitz_safety_factor,
                           lipschitz_metric=config.lipschitz_metric, kernel=config.kernel,
-                          input_map=input_map)
+                          input_map=input_map, lengthscale_floor=config.lengthscale_floor)
 
 
 def prepare_setup(plant: Any, seed: int, config: Any, region: NDArray[np.float64],
@@ -122,3 +123,75 @@ def replay(gp: sm.GPResidualModel, batches: list[tuple[np.ndarray, np.ndarray]]
         if len(Z):
             gp.add(Z, Y)
     return gp
+
+
+def true_residuals(plant: Any, states: np.ndarray, inputs: np.ndarray) -> np.ndarray:
+    """The noise-free residual ``g(x, u) = f(x, u) - h(x, u)`` of the true plant, shape
+    (N, n_x): what the tube's premise ``|g - mean| <= beta std`` is about (known in
+    simulation)."""
+    X = np.asarray(states, float).reshape(-1, plant.n_x)
+    U = np.asarray(inputs, float).reshape(-1, plant.n_u)
+    return np.asarray(plant.step(X, U), float) - np.asarray(plant.prior()(X, U), float)
+
+
+def coverage_summary(ratios: np.ndarray | None, beta: float) -> dict[str, Any]:
+    """Whether the premise of the guarantee held on a unit's transitions.
+
+    Parameters
+    ----------
+    ratios : ndarray, shape (..., n_x), or None
+        ``|g - mean| / std`` of every transition the unit saw, scored by the GP it had
+        when the transition happened (``GPResidualModel.interval_ratios``, NaN rows for
+        steps that did not happen); None for a unit recorded before this metric.
+    beta : float
+
+    Returns
+    -------
+    dict
+        ``coverage_share`` (per output, the share of transitions with ratio ``<= beta``),
+        ``coverage_worst_ratio`` (per output), ``coverage_points`` and ``coverage_held``
+        (every ratio ``<= beta``); all None without ratios.
+    """
+    if ratios is None:
+        return {"coverage_share": None, "coverage_worst_ratio": None,
+                "coverage_points": None, "coverage_held": None}
+    r = np.asarray(ratios, float)
+    r = r.reshape(-1, r.shape[-1])
+    r = r[~np.isnan(r).any(axis=1)]
+    if r.shape[0] == 0:
+        return {"coverage_share": None, "coverage_worst_ratio": None,
+                "coverage_points": 0, "coverage_held": None}
+    return {"coverage_share": np.mean(r <= beta, axis=0).tolist(),
+            "coverage_worst_ratio": r.max(axis=0).tolist(),
+            "coverage_points": int(r.shape[0]), "coverage_held": bool(np.all(r <= beta))}
+
+
+#: Initial states of the safe set's check under noise in a run's summary.
+NOISE_CHECK_SAMPLES = 400
+
+
+def noise_summary(plant: Any, bound: Any) -> dict[str, Any]:
+    """The tube's noise bound and the safe set's check under that noise, as summary fields.
+
+    ``safempc.verify_safe_set`` of the plant's safe set and backup with ``noise_shape`` for
+    ``bound.steps`` steps (a random corner of the noise box at every step,
+    :data:`NOISE_CHECK_SAMPLES` initial states, ``default_rng(0)``): ``safe_set_noise``
+    holds whether it passed (no state left ``X``, every final state back in the safe
+    set), how many left ``X`` and how many ended outside the safe set. All None without a
+    bound (``noise_box`` None: the tube ignores the noise).
+    """
+    if bound is None:
+        return {"noise_probability": None, "noise_steps": None, "noise_box": None,
+                "safe_set_noise": None}
+    state = plant.state_constraints
+    report = sm.verify_safe_set(plant, sm.LQRBackup.for_plant(plant),
+                                sm.Polytope(*plant.safe_set),
+                                None if state is None else sm.Polytope(*state, bounded=False),
+                                n_samples=NOISE_CHECK_SAMPLES, horizon=bound.steps,
+                                rng=np.random.default_rng(0), noise_shape=bound.shape)
+    return {"noise_probability": bound.probability, "noise_steps": bound.steps,
+            "noise_box": bound.box.tolist(),
+            "safe_set_noise": {"passed": report.passed, "n_checked": report.n_checked,
+                               "left_constraints": report.n_left_constraints,
+                               "ended_outside": report.n_not_converged,
+                               "min_constraint_margin": report.min_constraint_margin}}

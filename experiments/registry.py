@@ -13,13 +13,14 @@ and a seed finds it there (:func:`experiments.units.find_unit`,
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 import inspect
 from typing import Any, Callable, Mapping, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
-from experiments.config import CommonConfig, resolve
+from experiments.config import LEGACY_DEFAULTS, CommonConfig, resolve
 from experiments.progress import Progress
 from experiments.results import RunDir
 
@@ -123,10 +124,14 @@ def load_config(run: RunDir) -> tuple[Experiment, Any]:
     """The experiment and the resolved configuration of an existing run.
 
     Read from ``config.toml``, not ``config.json``: JSON has no infinity
-    (``solver_max_cpu_time = inf``).
+    (``solver_max_cpu_time = inf``). Fields the file lacks (a run older than the field)
+    take their :data:`experiments.config.LEGACY_DEFAULTS` value, so an old run resumes
+    with the settings it started with.
     """
     module = experiment(run.meta["experiment"])
-    return module, resolve(module.Config, None, run.file("config.toml"))
+    names = {f.name for f in dataclasses.fields(module.Config)}
+    legacy = {k: v for k, v in LEGACY_DEFAULTS.items() if k in names}
+    return module, resolve(module.Config, legacy, run.file("config.toml"))
 
 
 #: The members of :class:`Experiment`, for the error message of a module that lacks some.

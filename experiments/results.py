@@ -219,13 +219,17 @@ class RunDir:
             The unit's empty metrics; their names select what is read back.
         seed : sequence of int
             Seed words of the unit's generator when it starts afresh.
+
+        A metric that the checkpoint lacks (written before the metric existed) keeps its
+        given empty value.
         """
         path = self.checkpoint_path(key)
         if not path.exists():
             return 0, np.random.default_rng(list(seed)), metrics
         checkpoint = load_npz(path)
         return (int(checkpoint["completed"]), restore_rng(checkpoint["rng"]),
-                {name: checkpoint[name].copy() for name in metrics})
+                {name: checkpoint[name].copy() if name in checkpoint else value
+                 for name, value in metrics.items()})
 
 
 def expand_sweeps(paths: Iterable[str | Path]) -> list[RunDir]:

@@ -13,6 +13,11 @@ sample, also those the GP's maximum-variance selection dropped beyond ``max_poin
 with the fixed hyperparameters, after every iteration. Units are
 (horizon, seed); each checkpoints after every iteration (the transitions added so far and
 the generator state), and a resumed unit replays the additions to rebuild the GP exactly.
+
+The tubes bound the plant's process noise (``noise_shape``, :func:`noise_bound`: all
+``iterations`` draws of a unit with probability ``noise_probability``). Every sample
+records ``|g - mean| / std`` of the true (noise-free) residual under the GP before it was
+added (``coverage_ratio``); the summary states the share within ``beta`` per output.
 """
 
 from __future__ import annotations
@@ -25,7 +30,8 @@ import numpy as np
 import safempc as sm
 from experiments import static_plots
 from experiments.config import CommonConfig, ConfigError
-from experiments.learning import initial_gp, lipschitz_from, prepare_setup, replay
+from experiments.learning import (coverage_summary, initial_gp, lipschitz_from,
+                                  noise_summary, prepare_setup, replay, true_residuals)
 from experiments.progress import Progress
 from experiments.registry import Finished
 from experiments.results import RunDir, load_npz
@@ -33,7 +39,7 @@ from experiments.units import load_units, stack_units, unit_key
 
 __all__ = ["DESCRIPTION", "Config", "QUICK", "ITERATIONS_FIELD", "PLOTS", "units",
            "prepare_seed", "run_unit", "collect", "summary_row", "status_rows", "overlay",
-           "markdown_table"]
+           "markdown_table", "noise_bound", "mpc_config"]
 
 DESCRIPTION = "static exploration of the pendulum (resets to any state)"
 
@@ -96,6 +102,24 @@ def prepare_seed(config: Config, seed: int) -> dict[str, np.ndarray]:
                          np.array(config.initial_spread))
 
 
+def noise_bound(config: Config, plant: Any) -> Any:
+    """The tube's noise bound: all ``iterations`` draws of a unit (one real step per
+    iteration) lie in it with probability ``noise_probability`` (None if that is 0)."""
+    return config.noise_bound(plant, config.iterations)
+
+
+def mpc_config(config: Config, plant: Any, horizon: int,
+               lipschitz: sm.LipschitzConstants) -> sm.SafeMPCConfig:
+    """The SafeMPC configuration of a unit: objective "initial_std", ``x_0`` free in the
+    state box, the noise bound of :func:`noise_bound`."""
+    box = np.array(config.state_box)
+    bound = noise_bound(config, plant)
+    return sm.SafeMPCConfig.for_plant(
+        plant, horizon=horizon, lipschitz=lipschitz, beta=config.beta,
+        objective="initial_std", initial_state_set=sm.Polytope.from_box(-box, box),
+        noise_shape=None if bound is None else bound.shape, solver=config.solver_options())
+
+
 def run_unit(config: Config, unit: dict[str, Any], run: RunDir, progress: Progress) -> None:
     """Run (or continue) one (horizon, seed) unit and write its metrics."""
     T, seed, key = unit["horizon"], unit["seed"], unit["key"]
@@ -109,15 +133,14 @@ def run_unit(config: Config, unit: dict[str, Any], run: RunDir, progress: Progre
     if start == 0:
         m["information_gain"][0] = gp.information_gain(setup["Z0"])
     else:
-        done = np.flatnonzero(m["sampled"][:start])
-        replay(gp, [(np.hstack([m["x0"][i], m["u0"][i]])[None], m["residual"][i][None])
-                    for i in done])
+        for i in np.flatnonzero(m["sampled"][:start]):
+            z = np.hstack([m["x0"][i], m["u0"][i]])[None]
+            if np.isnan(m["coverage_ratio"][i]).all():  # a checkpoint without ratios
+                m["coverage_ratio"][i] = _ratio(gp, plant, m["x0"][i], m["u0"][i])
+            replay(gp, [(z, m["residual"][i][None])])
     box = np.array(config.state_box)
-    mpc_config = sm.SafeMPCConfig.for_plant(
-        plant, horizon=T, lipschitz=lipschitz_from(setup), beta=config.beta,
-        objective="initial_std", initial_state_set=sm.Polytope.from_box(-box, box),
-        solver=config.solver_options())
-    controller = sm.SafeMPC(mpc_config, prior, gp, backup)
+    controller = sm.SafeMPC(mpc_config(config, plant, T, lipschitz_from(setup)), prior, gp,
+                            backup)
     progress.start(n, start, f"static {key}")
     for i in range(start, n):
         best, best_objective = None, np.inf
@@ -134,6 +157,7 @@ def run_unit(config: Config, unit: dict[str, Any], run: RunDir, progress: Progre
             x0, u0 = best.x0, best.k[0]
             x_next = np.asarray(plant.step(x0, u0, rng), float).reshape(n_x)
             residual = x_next - np.asarray(prior(x0, u0), float).reshape(n_x)
+            m["coverage_ratio"][i] = _ratio(gp, plant, x0, u0)
             gp.add(np.hstack([x0, u0])[None], residual[None])
             m["sampled"][i] = True
             m["x0"][i], m["u0"][i], m["x_next"][i], m["residual"][i] = x0, u0, x_next, residual
@@ -144,12 +168,19 @@ def run_unit(config: Config, unit: dict[str, Any], run: RunDir, progress: Progre
     run.save_unit(key, {**m, "safe_set_H": plant.safe_set[0], "safe_set_h": plant.safe_set[1]})
 
 
+def _ratio(gp: sm.GPResidualModel, plant: Any, x0: np.ndarray, u0: np.ndarray
+           ) -> np.ndarray:
+    """``|g - mean| / std`` of one sample under the GP before it is added, shape (n_x,)."""
+    z = np.hstack([x0, u0])[None]
+    return gp.interval_ratios(z, true_residuals(plant, x0[None], u0[None]))[0]
+
+
 def _empty_metrics(n: int, n_x: int, n_u: int) -> dict[str, np.ndarray]:
     return {"information_gain": np.full(n + 1, np.nan), "sampled": np.zeros(n, bool),
             "n_feasible": np.zeros(n, np.int64), "objective": np.full(n, np.nan),
             "x0": np.full((n, n_x), np.nan), "u0": np.full((n, n_u), np.nan),
             "x_next": np.full((n, n_x), np.nan), "residual": np.full((n, n_x), np.nan),
-            "solve_time": np.zeros(n)}
+            "solve_time": np.zeros(n), "coverage_ratio": np.full((n, n_x), np.nan)}
 
 
 def collect(config: Config, run: RunDir) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
@@ -158,11 +189,14 @@ def collect(config: Config, run: RunDir) -> tuple[dict[str, np.ndarray], dict[st
     names = ("information_gain", "sampled", "n_feasible", "objective", "x0", "u0", "x_next",
              "solve_time")
     loaded = load_units(run, units(config))
+    if all("coverage_ratio" in u for u in loaded):  # not in units run before it existed
+        names = (*names, "coverage_ratio")
     metrics = stack_units(loaded, names, (len(config.horizons), len(config.seeds)))
     metrics.update(horizons=np.array(config.horizons), seeds=np.array(config.seeds))
     rows = [summary_row(config, unit, u) for unit, u in zip(units(config), loaded)]
     return metrics, {"rows": rows, "infeasible_policy": "an iteration without a feasible "
-                     "restart samples nothing and is counted in infeasible_iterations"}
+                     "restart samples nothing and is counted in infeasible_iterations",
+                     **noise_summary(sm.InvertedPendulum(), noise_bound(config, sm.InvertedPendulum()))}
 
 
 def summary_row(config: Config, unit: dict[str, Any], u: dict[str, np.ndarray]
@@ -175,7 +209,8 @@ def summary_row(config: Config, unit: dict[str, Any], u: dict[str, np.ndarray]
             "samples": int(u["sampled"].sum()),
             "infeasible_iterations": int((~u["sampled"]).sum()),
             "feasible_restart_share": float(u["n_feasible"].mean() / config.restarts),
-            "mean_iteration_time_s": float(u["solve_time"].mean())}
+            "mean_iteration_time_s": float(u["solve_time"].mean()),
+            **coverage_summary(u.get("coverage_ratio"), config.beta)}
 
 
 def status_rows(config: Config, finished: Finished) -> tuple[str, list[dict[str, Any]]]:

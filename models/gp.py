@@ -15,7 +15,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ._validation import as_array, as_matrix, check_positive
+from ._validation import as_array, as_matrix, check_nonnegative, check_positive
 from .exceptions import DimensionError, NotFittedError, ParameterError
 from .gp_export import (VARIANCE_FLOOR, ThetaLayout, build_functions, extend_factors,
                               lipschitz_maxima, pack_theta, posterior_factors)
@@ -27,10 +27,40 @@ from .kernels import (KERNELS, GPHyperparameters, kernel_columns,
 from .residual import LipschitzConstants
 from .selection import greedy_max_variance
 
-__all__ = ["GPResidualModel", "GPHyperparameters", "residual_data", "LIPSCHITZ_METRICS"]
+__all__ = ["GPResidualModel", "GPHyperparameters", "residual_data", "LIPSCHITZ_METRICS",
+           "LENGTHSCALE_FLOOR", "data_spacing"]
 
 MIN_POINTS = 2
 """Fewest training points ``fit`` accepts (the target standardisation needs two)."""
+
+LENGTHSCALE_FLOOR = 0.5
+"""Default of :attr:`GPResidualModel.lengthscale_floor`: every fitted lengthscale is at
+least half the data's spacing along its input (:func:`data_spacing`). Chosen by held-out
+log likelihood over the pendulum and cart-pole setups and six seeds, against no bound,
+the full spacing and a Gamma prior (``experiments/diagnostics/gp_calibration.py``)."""
+
+
+def data_spacing(inputs: ArrayLike) -> NDArray[np.float64]:
+    """The data's spacing along each input: ``(max_d - min_d) / N^(1/d)``.
+
+    The side of the cell per point if the ``N`` points filled their bounding box as a
+    regular grid in ``d`` dimensions; a lengthscale far below it lets the GP explain
+    noise by wiggles between neighbouring points.
+
+    Parameters
+    ----------
+    inputs : array_like, shape (N, d)
+        The (mapped) kernel inputs, ``N >= 1``.
+
+    Returns
+    -------
+    ndarray, shape (d,)
+        Zero along inputs that do not vary.
+    """
+    X = as_array(inputs, "inputs", ndim=2)
+    if X.shape[0] < 1:
+        raise DimensionError("inputs must hold at least one point")
+    return (X.max(axis=0) - X.min(axis=0)) / X.shape[0] ** (1.0 / X.shape[1])
 
 def residual_data(states: ArrayLike, inputs: ArrayLike, next_states: ArrayLike,
                   prior: Callable[[NDArray[np.float64], NDArray[np.float64]], ArrayLike]
@@ -88,6 +118,15 @@ class GPResidualModel(GuaranteedBounds):
     n_iterations : int, default 100
         Optimiser iterations (a fixed number: fitting is deterministic).
     learning_rate : float, default 0.05
+    lengthscale_floor : float, default :data:`LENGTHSCALE_FLOOR` (0.5)
+        When fitting, every lengthscale is constrained (a GPyTorch ``GreaterThan``) to at
+        least this multiple of the fit data's spacing along its input
+        (:func:`data_spacing` of the mapped inputs); 0: unconstrained. The marginal
+        likelihood of an output that is mostly noise can have an optimum with
+        lengthscales far below the spacing (the mean then interpolates the noise); the
+        default is the rule with the best held-out log likelihood in
+        ``experiments/diagnostics/gp_calibration.py``. Unused with fixed
+        ``hyperparameters``.
 
     Attributes
     ----------
@@ -103,7 +142,8 @@ class GPResidualModel(GuaranteedBounds):
                  noise_lower_bound: float = 1e-6,
                  hyperparameters: Optional[GPHyperparameters] = None,
                  input_map: Optional[ArrayLike] = None, optimizer: str = "adam",
-                 n_iterations: int = 100, learning_rate: float = 0.05):
+                 n_iterations: int = 100, learning_rate: float = 0.05,
+                 lengthscale_floor: float = LENGTHSCALE_FLOOR):
         self.kernel = kernel
         self.linear = linear
         self.max_points = max_points
@@ -113,6 +153,7 @@ class GPResidualModel(GuaranteedBounds):
         self.optimizer = optimizer
         self.n_iterations = n_iterations
         self.learning_rate = learning_rate
+        self.lengthscale_floor = lengthscale_floor
         self._functions: Optional[tuple[tuple, ca.Function, ca.Function]] = None
 
     def fit(self, Z: ArrayLike, Y: ArrayLike) -> "GPResidualModel":
@@ -387,6 +428,7 @@ class GPResidualModel(GuaranteedBounds):
                 raise ParameterError(f"{name} must be a positive integer, got {value!r}")
         check_positive(self.noise_lower_bound, "noise_lower_bound")
         check_positive(self.learning_rate, "learning_rate")
+        check_nonnegative(self.lengthscale_floor, "lengthscale_floor")
         if self.hyperparameters is not None and not isinstance(self.hyperparameters,
                                                                GPHyperparameters):
             raise ParameterError("hyperparameters must be a GPHyperparameters or None")
@@ -419,9 +461,14 @@ class GPResidualModel(GuaranteedBounds):
         if fixed is not None:
             return dataclasses.replace(fixed, target_mean=mean, target_scale=scale)
         standardised = (Y - mean) / scale
+        lower = None
+        if self.lengthscale_floor > 0:
+            spacing = data_spacing(mapped)
+            # an input that does not vary in the data gets no bound (its lengthscale is free)
+            lower = np.where(spacing > 0, self.lengthscale_floor * spacing, 1e-12)
         values = [learn_hyperparameters(mapped, standardised[:, j], self.kernel, self.linear,
                                         self.noise_lower_bound, self.optimizer,
-                                        self.n_iterations, self.learning_rate)
+                                        self.n_iterations, self.learning_rate, lower)
                   for j in range(Y.shape[1])]
         return GPHyperparameters(np.array([v[0] for v in values]), [v[1] for v in values],
                                  [v[3] for v in values], [v[2] for v in values], mean, scale)

@@ -141,22 +141,53 @@ class GuaranteedBounds:
         """
         return self.guaranteed_constants().linear_gradient
 
-    def coverage(self, Z: ArrayLike, residuals: ArrayLike, beta: float) -> IntervalCoverage:
-        """Per output, the share of transitions with ``|g - mean| <= beta std`` (the premise
-        of the tube's guarantee) and the worst ``|g - mean| / std``.
+    def interval_ratios(self, Z: ArrayLike, residuals: ArrayLike) -> NDArray[np.float64]:
+        """Per transition and output, ``|g - mean| / std``: the interval ``mean +- beta
+        std`` holds the residual iff the ratio is ``<= beta``.
 
-        ``std`` is the exported one, ``c_j sqrt(clamped + STD_EPS)`` (what the tube uses).
+        ``std`` is the exported one, ``c_j sqrt(clamped + STD_EPS)`` (what the tube uses);
+        the mean and std are those of the model as it is now (call before adding the
+        transitions to score them as unseen).
 
         Parameters
         ----------
         Z : array_like, shape (N, n_inputs)
         residuals : array_like, shape (N, n_outputs)
-            Observed ``g(z_i)``, e.g. the ``Y`` of :func:`residual_data` (held-out or seen).
+            ``g(z_i)``: for the tube's premise the noise-free residual ``f(z) - h(z)``
+            (known in simulation), or the observed ``Y`` of :func:`residual_data`.
+
+        Returns
+        -------
+        ndarray, shape (N, n_outputs)
+        """
+        mean, variance = self.predict(Z)
+        scale = self.hyperparameters_.target_scale
+        g = as_array(residuals, "residuals", shape=mean.shape)
+        return np.abs(g - mean) / np.sqrt(variance + scale**2 * STD_EPS)
+
+    def coverage(self, Z: ArrayLike, residuals: ArrayLike, beta: float) -> IntervalCoverage:
+        """Per output, the share of transitions with ``|g - mean| <= beta std`` (the premise
+        of the tube's guarantee: Theorem 7 needs it for the true, noise-free ``g``) and the
+        worst ``|g - mean| / std``.
+
+        A point exactly on the interval's edge counts as covered. ``std`` and the mean as in
+        :meth:`interval_ratios`.
+
+        Parameters
+        ----------
+        Z : array_like, shape (N, n_inputs)
+            ``N >= 1``.
+        residuals : array_like, shape (N, n_outputs)
+            ``g(z_i)``, e.g. the noise-free residual of the plant, or the ``Y`` of
+            :func:`residual_data` (held-out or seen).
         beta : float
+            Positive.
 
         Returns
         -------
         IntervalCoverage
+            ``share`` and ``worst_ratio`` of shape (n_outputs,); ``held`` iff every point
+            of every output is covered.
         """
         mean, variance = self.predict(Z)
         scale = self.hyperparameters_.target_scale

@@ -254,7 +254,10 @@ _DTYPE = torch.float64
 
 def gpytorch_model(inputs: NDArray[np.float64], targets: NDArray[np.float64], kernel: str,
                    linear: bool, noise_lower_bound: float,
-                   values: Optional[tuple[NDArray[np.float64], float, float, float]] = None
+                   values: Optional[tuple[NDArray[np.float64], float, float, float]] = None,
+                   lengthscale_lower: Optional[NDArray[np.float64]] = None,
+                   lengthscale_prior: Optional[tuple[NDArray[np.float64],
+                                                     NDArray[np.float64]]] = None
                    ) -> tuple[gpytorch.models.ExactGP, gpytorch.likelihoods.GaussianLikelihood]:
     """A float64 GPyTorch exact GP of one output with this module's kernel structure.
 
@@ -270,6 +273,12 @@ def gpytorch_model(inputs: NDArray[np.float64], targets: NDArray[np.float64], ke
     values : tuple, optional
         ``(lengthscales, signal_variance, linear_variance, noise_variance)`` to set; default
         a data-based initialisation for fitting.
+    lengthscale_lower : ndarray, shape (d,), optional
+        A GPyTorch ``GreaterThan`` constraint on the lengthscales (every fitted lengthscale
+        stays above it); initial lengthscales are raised to at least twice the bound.
+    lengthscale_prior : (ndarray, ndarray), optional
+        ``(concentration, rate)``, shape (d,) each: a Gamma prior on each lengthscale, added
+        to the marginal likelihood (a MAP fit).
 
     Returns
     -------
@@ -279,8 +288,17 @@ def gpytorch_model(inputs: NDArray[np.float64], targets: NDArray[np.float64], ke
     x = torch.as_tensor(inputs, dtype=_DTYPE)
     y = torch.as_tensor(targets, dtype=_DTYPE)
     d = inputs.shape[1]
-    base = (gpytorch.kernels.RBFKernel(ard_num_dims=d) if kernel == "rbf"
-            else gpytorch.kernels.MaternKernel(nu=2.5, ard_num_dims=d))
+    options: dict = {}
+    if lengthscale_lower is not None:
+        lower = torch.as_tensor(np.asarray(lengthscale_lower, float).reshape(1, d),
+                                dtype=_DTYPE)
+        options["lengthscale_constraint"] = gpytorch.constraints.GreaterThan(lower)
+    if lengthscale_prior is not None:
+        concentration, rate = (torch.as_tensor(np.asarray(v, float).reshape(1, d),
+                                               dtype=_DTYPE) for v in lengthscale_prior)
+        options["lengthscale_prior"] = gpytorch.priors.GammaPrior(concentration, rate)
+    base = (gpytorch.kernels.RBFKernel(ard_num_dims=d, **options) if kernel == "rbf"
+            else gpytorch.kernels.MaternKernel(nu=2.5, ard_num_dims=d, **options))
     scaled = gpytorch.kernels.ScaleKernel(base)
     covar = scaled + gpytorch.kernels.LinearKernel() if linear else scaled
     if values is None:
@@ -289,6 +307,8 @@ def gpytorch_model(inputs: NDArray[np.float64], targets: NDArray[np.float64], ke
                   0.1 / max(float(np.mean(np.sum(inputs**2, axis=1))), 1e-12),
                   max(1e-2, 10.0 * noise_lower_bound))
     lengthscales, signal, lin, noise = values
+    if lengthscale_lower is not None:
+        lengthscales = np.maximum(lengthscales, 2.0 * np.asarray(lengthscale_lower, float))
     bound = min(noise_lower_bound, 0.5 * noise)
     likelihood = gpytorch.likelihoods.GaussianLikelihood(
         noise_constraint=gpytorch.constraints.GreaterThan(bound)).to(_DTYPE)
@@ -331,7 +351,11 @@ class _ExactGP(gpytorch.models.ExactGP):
 
 def learn_hyperparameters(inputs: NDArray[np.float64], targets: NDArray[np.float64], kernel: str,
                   linear: bool, noise_lower_bound: float, optimizer: str, n_iterations: int,
-                  learning_rate: float) -> tuple[NDArray[np.float64], float, float, float]:
+                  learning_rate: float,
+                  lengthscale_lower: Optional[NDArray[np.float64]] = None,
+                  lengthscale_prior: Optional[tuple[NDArray[np.float64],
+                                                    NDArray[np.float64]]] = None
+                  ) -> tuple[NDArray[np.float64], float, float, float]:
     """Maximise GPyTorch's exact marginal likelihood of one output (deterministic).
 
     Parameters
@@ -345,6 +369,8 @@ def learn_hyperparameters(inputs: NDArray[np.float64], targets: NDArray[np.float
     n_iterations : int
         Adam steps, or L-BFGS ``max_iter`` (strong Wolfe line search).
     learning_rate : float
+    lengthscale_lower, lengthscale_prior : optional
+        As in :func:`gpytorch_model` (a constraint, a MAP prior).
 
     Returns
     -------
@@ -362,7 +388,8 @@ def learn_hyperparameters(inputs: NDArray[np.float64], targets: NDArray[np.float
     for noise in NOISE_INITIALISATIONS:
         values = (lengthscales, 1.0, linear_init, max(noise, 10.0 * noise_lower_bound))
         model, likelihood = gpytorch_model(inputs, targets, kernel, linear,
-                                           noise_lower_bound, values)
+                                           noise_lower_bound, values, lengthscale_lower,
+                                           lengthscale_prior)
         try:
             final_loss = _maximise(model, likelihood, optimizer, n_iterations, learning_rate,
                                    inputs.shape[0])

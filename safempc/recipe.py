@@ -31,7 +31,8 @@ from numpy.typing import ArrayLike, NDArray
 from safempc.models._validation import as_matrix, as_vector, check_nonnegative
 from safempc.models.cartpole import CartPole
 from safempc.models.exceptions import DimensionError, ParameterError
-from safempc.models.gp import LIPSCHITZ_METRICS, GPHyperparameters, GPResidualModel
+from safempc.models.gp import (LENGTHSCALE_FLOOR, LIPSCHITZ_METRICS, GPHyperparameters,
+                               GPResidualModel)
 from safempc.models.kernels import KERNELS
 from safempc.models.pendulum import InvertedPendulum
 from safempc.models.residual import LipschitzConstants
@@ -116,6 +117,12 @@ class SetupRecipe:
         transitions returns lengthscales of a few hundredths of a radian on theta for
         outputs that are mostly noise, and without the floor its T >= 2 tubes blow up
         within three steps.
+    lengthscale_floor : float, default ``safempc.models.gp.LENGTHSCALE_FLOOR``
+        The hyperparameter fit's ``GPResidualModel.lengthscale_floor``: each lengthscale
+        is constrained DURING the fit to at least this multiple of the fit data's spacing
+        along its input (0: unconstrained). Unlike ``min_lengthscale`` (applied after the
+        fit) it was chosen by held-out log likelihood, not by how the tube behaves
+        (``experiments/diagnostics/gp_calibration.py``).
 
     Raises
     ------
@@ -136,6 +143,7 @@ class SetupRecipe:
     kernel: str = "matern52"
     input_map: Optional[tuple[tuple[float, ...], ...]] = None
     min_lengthscale: float = 0.0
+    lengthscale_floor: float = LENGTHSCALE_FLOOR
 
     def __post_init__(self) -> None:
         region = as_vector(self.region, "region")
@@ -170,6 +178,8 @@ class SetupRecipe:
                                                         for row in matrix))
         object.__setattr__(self, "min_lengthscale", check_nonnegative(self.min_lengthscale,
                                                                       "min_lengthscale"))
+        object.__setattr__(self, "lengthscale_floor",
+                           check_nonnegative(self.lengthscale_floor, "lengthscale_floor"))
 
     @classmethod
     def for_plant(cls, plant: Any, **overrides: Any) -> "SetupRecipe":
@@ -219,7 +229,8 @@ class SetupRecipe:
 
     def fit_hyperparameters(self, plant: Any, rng: np.random.Generator) -> GPHyperparameters:
         """Step 1: the hyperparameters fitted on ``n_hyper`` random transitions of the
-        region, lengthscales floored at ``min_lengthscale``.
+        region (lengthscales constrained by ``lengthscale_floor`` in the fit), then
+        lengthscales floored at ``min_lengthscale``.
 
         Parameters
         ----------
@@ -236,7 +247,8 @@ class SetupRecipe:
         _check_rng(rng)
         model = GPResidualModel(kernel=self.kernel, max_points=self.n_hyper,
                                 input_map=self._input_map(),
-                                n_iterations=self.hyper_iterations)
+                                n_iterations=self.hyper_iterations,
+                                lengthscale_floor=self.lengthscale_floor)
         fitted = model.fit(*random_transitions(plant, np.array(self.region), self.n_hyper,
                                                rng)).hyperparameters_
         if self.min_lengthscale > 0:

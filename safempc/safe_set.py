@@ -6,6 +6,12 @@ noise-free plant: from a dense sample of ``X_safe`` (its vertices, points on its
 and uniform points inside) the closed loop under the saturated backup is simulated for a
 long horizon; it must stay in ``X`` at every step and end near the origin. This is
 evidence, not a proof: a failure is conclusive, a pass holds for the states checked.
+
+With ``noise_shape`` (the tube's noise ellipsoid ``E(0, W)``) every simulated step adds a
+corner of its bounding box ``+-sqrt(W_ii)`` with independent random signs (the extreme
+points of the box, so excursions are larger than for draws inside it), one sequence per
+initial state; the loop must then stay in ``X`` and END IN ``X_safe`` (noise keeps it
+from converging to the origin). A pass is evidence for those sequences only.
 """
 
 from __future__ import annotations
@@ -13,8 +19,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
+from safempc.models._validation import as_matrix, check_symmetric_psd
 from safempc.models.exceptions import DimensionError, ParameterError
 from safempc.models.plant import Plant
 from safempc.backup import LQRBackup
@@ -58,7 +65,8 @@ class SafeSetReport:
     n_left_constraints : int
         Initial states whose trajectory left ``X`` at some step (step 0 included).
     n_not_converged : int
-        Initial states with ``||x_T|| > convergence_tol`` (including those that left).
+        Initial states with ``||x_T|| > convergence_tol`` (with noise: ``x_T`` outside the
+        safe set), including those that left.
     failed_states : ndarray, shape (n_failed, n_x)
         The initial states that failed either way.
     worst_state : ndarray, shape (n_x,)
@@ -73,6 +81,8 @@ class SafeSetReport:
         Number of closed-loop steps simulated.
     convergence_tol : float
         The tolerance on ``||x_T||``.
+    noise_box : ndarray, shape (n_x,) or None
+        The half-widths of the noise corners added at every step, or None (no noise).
     """
 
     passed: bool
@@ -85,12 +95,14 @@ class SafeSetReport:
     min_constraint_margin: float | None
     horizon: int
     convergence_tol: float
+    noise_box: Array | None = None
 
 
 def verify_safe_set(plant: Plant, backup: LQRBackup, safe_set: Polytope,
                     state_constraints: Polytope | None = None, n_samples: int = 4000,
                     horizon: int = 300, rng: np.random.Generator | None = None,
-                    convergence_tol: float = 1e-3) -> SafeSetReport:
+                    convergence_tol: float = 1e-3,
+                    noise_shape: ArrayLike | None = None) -> SafeSetReport:
     """Check (5.10) for ``safe_set`` and the saturated ``backup`` on the true plant.
 
     Parameters
@@ -111,7 +123,11 @@ def verify_safe_set(plant: Plant, backup: LQRBackup, safe_set: Polytope,
     rng : numpy.random.Generator, optional
         Source of the samples; default ``numpy.random.default_rng(0)``.
     convergence_tol : float, default 1e-3
-        Bound on the Euclidean norm of the final state.
+        Bound on the Euclidean norm of the final state (without noise).
+    noise_shape : array_like, shape (n_x, n_x), optional
+        The noise ellipsoid ``E(0, W)`` (symmetric PSD); each step adds a random corner of
+        its bounding box, and "converged" means: the final state lies in ``safe_set``
+        (module docstring). The corners are drawn from ``rng`` after the samples.
 
     Returns
     -------
@@ -135,6 +151,11 @@ def verify_safe_set(plant: Plant, backup: LQRBackup, safe_set: Polytope,
     if not convergence_tol > 0:
         raise ParameterError(f"convergence_tol must be positive, got {convergence_tol}")
     rng = np.random.default_rng(0) if rng is None else rng
+    box = None
+    if noise_shape is not None:
+        W = check_symmetric_psd(as_matrix(noise_shape, "noise_shape", n_x, n_x),
+                                "noise_shape")
+        box = np.sqrt(np.clip(np.diag(W), 0.0, None))
 
     starts = _sample_states(safe_set, int(n_samples), rng)
     x = starts.copy()
@@ -153,9 +174,18 @@ def verify_safe_set(plant: Plant, backup: LQRBackup, safe_set: Polytope,
             active = ~left & np.all(np.isfinite(x), axis=1)
             if np.any(active):
                 x[active] = plant.step(x[active], backup(x[active]))
+                if box is not None:
+                    signs = rng.choice((-1.0, 1.0), size=(int(active.sum()), n_x))
+                    x[active] = x[active] + signs * box
         final_norm = np.linalg.norm(x, axis=1)
     final_norm[~np.isfinite(final_norm)] = np.inf
-    not_converged = left | (final_norm > convergence_tol)
+    if box is None:
+        not_converged = left | (final_norm > convergence_tol)
+    else:
+        finite = np.all(np.isfinite(x), axis=1)
+        inside = np.zeros(x.shape[0], dtype=bool)
+        inside[finite] = safe_set.contains(x[finite])
+        not_converged = left | ~inside
     final_for_worst = np.where(left, np.inf, final_norm)
     return SafeSetReport(
         passed=not bool(np.any(not_converged)),
@@ -168,6 +198,7 @@ def verify_safe_set(plant: Plant, backup: LQRBackup, safe_set: Polytope,
         min_constraint_margin=None if state_constraints is None else min_margin,
         horizon=int(horizon),
         convergence_tol=float(convergence_tol),
+        noise_box=box,
     )
 
 
