@@ -33,11 +33,14 @@ __all__ = ["GPResidualModel", "GPHyperparameters", "residual_data", "LIPSCHITZ_M
 MIN_POINTS = 2
 """Fewest training points ``fit`` accepts (the target standardisation needs two)."""
 
-LENGTHSCALE_FLOOR = 0.5
-"""Default of :attr:`GPResidualModel.lengthscale_floor`: every fitted lengthscale is at
-least half the data's spacing along its input (:func:`data_spacing`). Chosen by held-out
-log likelihood over the pendulum and cart-pole setups and six seeds, against no bound,
-the full spacing and a Gamma prior (``experiments/diagnostics/gp_calibration.py``)."""
+LENGTHSCALE_FLOOR = 2.0
+"""Default of :attr:`safempc.SetupRecipe.lengthscale_floor` (the experiments' and the
+demo's hyperparameter fit): every fitted lengthscale is at least twice the data's spacing along its input (:func:`data_spacing`). Chosen by held-out
+log likelihood (``experiments/diagnostics/gp_calibration.py``: the experiments' pendulum
+and cart-pole setups, their held-out transitions near the initial data and over the safe
+set) among no bound and floors of 1 and 2 spacings; a floor of 4 had a higher noisy
+held-out likelihood on the pendulum but zero coverage of its latent intervals (the
+noisy likelihood does not see an over-confident latent std), so it was not taken."""
 
 
 def data_spacing(inputs: ArrayLike) -> NDArray[np.float64]:
@@ -118,15 +121,17 @@ class GPResidualModel(GuaranteedBounds):
     n_iterations : int, default 100
         Optimiser iterations (a fixed number: fitting is deterministic).
     learning_rate : float, default 0.05
-    lengthscale_floor : float, default :data:`LENGTHSCALE_FLOOR` (0.5)
+    lengthscale_floor : float, default 0.0
         When fitting, every lengthscale is constrained (a GPyTorch ``GreaterThan``) to at
         least this multiple of the fit data's spacing along its input
-        (:func:`data_spacing` of the mapped inputs); 0: unconstrained. The marginal
-        likelihood of an output that is mostly noise can have an optimum with
-        lengthscales far below the spacing (the mean then interpolates the noise); the
-        default is the rule with the best held-out log likelihood in
-        ``experiments/diagnostics/gp_calibration.py``. Unused with fixed
-        ``hyperparameters``.
+        (:func:`data_spacing` of the mapped inputs); 0: unconstrained (a plain
+        marginal-likelihood fit). The marginal likelihood of an output that is mostly
+        noise can have an optimum with lengthscales far below the spacing (the mean then
+        interpolates the noise). :data:`LENGTHSCALE_FLOOR` is the value chosen by
+        held-out log likelihood for the learning setups (the default of
+        :class:`safempc.SetupRecipe` and the experiments); it is a strong smoothness
+        prior, so a model fitted on its own keeps the plain fit unless asked. Unused with
+        fixed ``hyperparameters``.
 
     Attributes
     ----------
@@ -143,7 +148,7 @@ class GPResidualModel(GuaranteedBounds):
                  hyperparameters: Optional[GPHyperparameters] = None,
                  input_map: Optional[ArrayLike] = None, optimizer: str = "adam",
                  n_iterations: int = 100, learning_rate: float = 0.05,
-                 lengthscale_floor: float = LENGTHSCALE_FLOOR):
+                 lengthscale_floor: float = 0.0):
         self.kernel = kernel
         self.linear = linear
         self.max_points = max_points

@@ -7,7 +7,7 @@ region, drawn from ``default_rng([seed, 0])``, then the initial backup data from
 generator) under each candidate lengthscale rule:
 
 - ``none``: no bound (the fit before this rule existed);
-- ``floor 0.25`` / ``floor 0.5`` / ``floor 1`` / ``floor 2``: every lengthscale constrained to at least that
+- ``floor 0.25`` / ``floor 0.5`` / ``floor 1`` / ``floor 2`` / ``floor 4``: every lengthscale constrained to at least that
   multiple of the fit data's spacing (:func:`safempc.models.gp.data_spacing`), the GP's
   ``lengthscale_floor``;
 - ``gamma``: a Gamma(3, 6 / range_d) prior on each lengthscale (BoTorch's classic prior
@@ -23,9 +23,12 @@ is scored on held-out transitions of the true plant (another generator,
 - ``safe``: states uniform in the plant's safe set, inputs uniform in the input box;
 
 by the mean held-out log predictive density of the noisy observations
-(``log N(y; mean, std^2 + noise)``, summed over outputs) and by the coverage of the
+(``log N(y; mean, std^2 + noise)``, summed over outputs), by the coverage of the
 ``beta``-std intervals of the noise-free residual ``g`` per output (the premise of the
-tube). ``region``: the same log density of the GP on the ``n_hyper`` fit data themselves
+tube), and (``latent_ll_*``, in runs after it was added) the log density of ``g`` under
+the latent posterior ``N(mean, std^2)``. The noisy log density does not see a latent std
+that is over-confident below the noise level: on the pendulum a floor of 4 spacings had
+the best noisy log density of the floors tried and a coverage of 0 (seeds 0 and 1). ``region``: the same log density of the GP on the ``n_hyper`` fit data themselves
 on fresh transitions of the region (the textbook held-out score of the fit).
 
 The rule with the best mean of ``near + safe`` log density over both plants and all seeds
@@ -63,7 +66,7 @@ Array = np.ndarray
 RULES: dict[str, tuple[float, bool, float]] = {
     "none": (0.0, False, 0.0), "floor 0.25": (0.25, False, 0.0),
     "floor 0.5": (0.5, False, 0.0), "floor 1": (1.0, False, 0.0),
-    "floor 2": (2.0, False, 0.0),
+    "floor 2": (2.0, False, 0.0), "floor 4": (4.0, False, 0.0),
     "gamma": (0.0, True, 0.0), "clamp 1": (0.0, False, 1.0)}
 
 
@@ -135,6 +138,16 @@ def log_density(gp: sm.GPResidualModel, Z: Array, Y: Array) -> float:
                                 axis=1)))
 
 
+def latent_log_density(gp: sm.GPResidualModel, Z: Array, G: Array) -> float:
+    """Mean over the points of ``sum_j log N(g_j; mean_j, std_j^2)``: the noise-free
+    residual under the latent posterior (the distribution the tube's intervals come
+    from). Unlike :func:`log_density` it sees an over-confident latent std below the
+    noise level."""
+    mean, variance = gp.predict(Z)
+    return float(np.mean(np.sum(-0.5 * (np.log(2 * np.pi * variance)
+                                        + (G - mean) ** 2 / variance), axis=1)))
+
+
 def evaluate(seeds: list[int], n_test: int, beta: float, rules: list[str] | None = None,
              which: list[str] | None = None,
              report: Callable[[str], None] = print) -> list[dict[str, Any]]:
@@ -167,6 +180,7 @@ def evaluate(seeds: list[int], n_test: int, beta: float, rules: list[str] | None
                 for kind in ("near", "safe"):
                     Z, Y, G = tests[kind]
                     row[f"ll_{kind}"] = log_density(gp, Z, Y)
+                    row[f"latent_ll_{kind}"] = latent_log_density(gp, Z, G)
                     row[f"coverage_{kind}"] = gp.coverage(Z, G, beta).share.tolist()
                 Z, Y, _ = tests["region"]
                 row["ll_region"] = log_density(fit_gp, Z, Y)

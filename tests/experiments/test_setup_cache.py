@@ -135,7 +135,7 @@ def test_a_setup_reads_the_recipes_fields_and_nothing_else(name: str) -> None:
     assert set(recorder.read) == {
         "n_hyper", "hyper_iterations", "n_initial", "initial_excitation", "kernel",
         "lipschitz_samples", "lipschitz_safety_factor", "lipschitz_metric", "max_points",
-        "region", "initial_spread"}
+        "region", "initial_spread", "lengthscale_floor"}
 
 
 def test_the_experiments_setup_is_the_recipes() -> None:

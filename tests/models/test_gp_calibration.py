@@ -40,7 +40,7 @@ def test_lengthscale_floor_holds_in_the_fit_and_binds() -> None:
     assert floored.hyperparameters_.lengthscales[0, 0] >= 3.0 * spacing * (1 - 1e-9)
     # without the floor this noise is explained by a lengthscale below it: the floor binds
     assert free.hyperparameters_.lengthscales[0, 0] < 3.0 * spacing
-    assert GPResidualModel().lengthscale_floor == LENGTHSCALE_FLOOR
+    assert GPResidualModel().lengthscale_floor == 0.0 and LENGTHSCALE_FLOOR == 2.0
     with pytest.raises(ParameterError, match="lengthscale_floor"):
         GPResidualModel(lengthscale_floor=-1.0).fit(Z, y)
 

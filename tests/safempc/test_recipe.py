@@ -9,6 +9,7 @@ import pytest
 
 import safempc as sm
 from safempc.models.exceptions import DimensionError, NonFiniteError, ParameterError
+from safempc.models.gp import LENGTHSCALE_FLOOR
 
 _HYPER_FIELDS = ("lengthscales", "signal_variance", "noise_variance", "linear_variance",
                  "target_mean", "target_scale")
@@ -33,12 +34,14 @@ def _assert_same_lipschitz(a: sm.LipschitzConstants, b: sm.LipschitzConstants) -
 def demo_steps() -> dict[str, object]:
     """The demo's setup as it was written out before the recipe (small sizes): one
     generator, in order the fit on random transitions, the dithered backup data, the
-    Lipschitz estimate; and the generator's next draw."""
+    Lipschitz estimate; and the generator's next draw. The fit constrains the lengthscales
+    as the recipe's default ``lengthscale_floor`` says."""
     plant = sm.InvertedPendulum()
     backup = sm.LQRBackup.for_plant(plant)
     rng = np.random.default_rng(7)
     region = np.array([0.6, 2.5, 1.0])
-    hyper = sm.GPResidualModel(max_points=30, n_iterations=5).fit(
+    hyper = sm.GPResidualModel(max_points=30, n_iterations=5,
+                               lengthscale_floor=LENGTHSCALE_FLOOR).fit(
         *sm.random_transitions(plant, region, 30, rng)).hyperparameters_
     states = rng.uniform([-0.1, -0.3], [0.1, 0.3], size=(8, 2))
     Z, Y = sm.policy_transitions(plant, backup, states, rng, excitation=0.3)
@@ -67,14 +70,15 @@ def test_prepare_is_the_demos_steps_bit_for_bit(demo_steps: dict) -> None:
 
 def test_prepare_is_the_cartpole_experiments_steps_bit_for_bit() -> None:
     # The cart-pole experiment's setup written out: its region and spread, the input map
-    # without the cart position, the kernel metric, a GP of capacity 60, no floor.
+    # without the cart position, the kernel metric, a GP of capacity 60, no floor after
+    # the fit (the recipe's lengthscale_floor constrains the fit itself).
     plant = sm.CartPole()
     backup = sm.LQRBackup.for_plant(plant)
     region, spread = np.array([3.0, 1.7, 0.5, 1.5, 4.0]), np.array([0.1, 0.1, 0.05, 0.1])
     input_map = np.hstack([np.zeros((4, 1)), np.eye(4)])
     rng = np.random.default_rng([3, 0])
     hyper = sm.GPResidualModel(kernel="rbf", max_points=30, input_map=input_map,
-                               n_iterations=5).fit(
+                               n_iterations=5, lengthscale_floor=LENGTHSCALE_FLOOR).fit(
         *sm.random_transitions(plant, region, 30, rng)).hyperparameters_
     states = rng.uniform(-spread, spread, size=(8, 4))
     Z, Y = sm.policy_transitions(plant, backup, states, rng, excitation=0.2)
@@ -97,7 +101,7 @@ def test_prepare_is_the_cartpole_experiments_steps_bit_for_bit() -> None:
 def test_the_lengthscale_floor_raises_only_the_short_lengthscales(demo_steps: dict
                                                                   ) -> None:
     plant = sm.InvertedPendulum()
-    fitted = demo_steps["hyper"]                       # the same fit without a floor
+    fitted = demo_steps["hyper"]                # the same fit without min_lengthscale
     floor = float(np.median(fitted.lengthscales))     # some lie below, some above
     recipe = sm.SetupRecipe.for_plant(plant, min_lengthscale=floor, **_SMALL)
     floored = recipe.fit_hyperparameters(plant, np.random.default_rng(7))
@@ -130,6 +134,7 @@ def test_for_plant_defaults_and_overrides() -> None:
     assert pendulum.region == (0.6, 2.5, 1.0) and pendulum.initial_spread == (0.1, 0.3)
     assert (pendulum.n_hyper, pendulum.n_initial, pendulum.excitation) == (200, 25, 0.3)
     assert pendulum.input_map is None and pendulum.min_lengthscale == 0.0
+    assert pendulum.lengthscale_floor == LENGTHSCALE_FLOOR
     cartpole = sm.SetupRecipe.for_plant(sm.CartPole(), n_initial=10)
     assert cartpole.region == (3.0, 2.0, 0.5, 2.5, 4.0) and cartpole.n_initial == 10
     assert cartpole.min_lengthscale == 1.0
@@ -163,6 +168,7 @@ def test_a_recipe_is_frozen_and_equal_by_value() -> None:
     ("kernel", "periodic", ParameterError),
     ("input_map", np.eye(2), DimensionError),
     ("min_lengthscale", -1.0, ParameterError),
+    ("lengthscale_floor", -1.0, ParameterError),
 ])
 def test_bad_fields_raise_typed_errors_naming_them(field: str, value: object,
                                                    error: type) -> None:
