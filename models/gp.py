@@ -38,9 +38,10 @@ LENGTHSCALE_FLOOR = 2.0
 demo's hyperparameter fit): every fitted lengthscale is at least twice the data's spacing along its input (:func:`data_spacing`). Chosen by held-out
 log likelihood (``experiments/diagnostics/gp_calibration.py``: the experiments' pendulum
 and cart-pole setups, their held-out transitions near the initial data and over the safe
-set) among no bound and floors of 1 and 2 spacings; a floor of 4 had a higher noisy
-held-out likelihood on the pendulum but zero coverage of its latent intervals (the
-noisy likelihood does not see an over-confident latent std), so it was not taken."""
+set), the best of no bound and floors of 1, 2 and 4 spacings over both plants; a floor
+of 4 had a higher noisy held-out likelihood on the pendulum alone but zero coverage of its
+latent intervals on both (the noisy likelihood does not see an over-confident latent
+std)."""
 
 
 def data_spacing(inputs: ArrayLike) -> NDArray[np.float64]:

@@ -27,8 +27,8 @@ by the mean held-out log predictive density of the noisy observations
 ``beta``-std intervals of the noise-free residual ``g`` per output (the premise of the
 tube), and (``latent_ll_*``, in runs after it was added) the log density of ``g`` under
 the latent posterior ``N(mean, std^2)``. The noisy log density does not see a latent std
-that is over-confident below the noise level: on the pendulum a floor of 4 spacings had
-the best noisy log density of the floors tried and a coverage of 0 (seeds 0 and 1). ``region``: the same log density of the GP on the ``n_hyper`` fit data themselves
+that is over-confident below the noise level: a floor of 4 spacings had the best noisy
+log density on the pendulum and a coverage of 0 on both plants (seeds 0-2). ``region``: the same log density of the GP on the ``n_hyper`` fit data themselves
 on fresh transitions of the region (the textbook held-out score of the fit).
 
 The rule with the best mean of ``near + safe`` log density over both plants and all seeds

@@ -28,8 +28,11 @@ def test_tube_growth_matches_an_independent_evaluation(quick_run) -> None:
     setup = load_npz(run.setup_path(0))
     plant = sm.CartPole()
     gp = initial_gp(setup, config, input_map=cartpole_episodes.INPUT_MAP)
+    # the run's tube bounds the plant's noise (the config's noise bound)
+    bound = cartpole_episodes.noise_bound(config, plant)
     predictor = sm.EllipsoidalPredictor(plant.prior(), gp, lipschitz_from(setup),
-                                        config.beta)
+                                        config.beta,
+                                        noise_shape=None if bound is None else bound.shape)
     gain = sm.default_gain(plant.prior(), sm.LQRBackup.for_plant(plant))
     H, h = plant.safe_set
     norms = np.linalg.norm(H, axis=1)
