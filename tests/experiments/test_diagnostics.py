@@ -70,3 +70,25 @@ def test_tube_growth_rejects_what_is_not_a_cartpole_run(quick_run, tmp_path,
     with pytest.raises(SystemExit):
         diagnostic.main([str(quick_run("cartpole")), "--state", "0,0"])
     assert "--state needs 4 values" in capsys.readouterr().err
+
+
+def test_calibration_picks_the_rule_with_the_best_mean_held_out_likelihood() -> None:
+    """best_rule averages near + safe over seeds per plant, then over the plants, and
+    only among rules run on every plant; the table has a row per plant and rule."""
+    from experiments.diagnostics import gp_calibration as calibration
+
+    def row(plant: str, rule: str, seed: int, near: float, safe: float) -> dict:
+        return {"plant": plant, "rule": rule, "seed": seed, "ll_near": near,
+                "ll_safe": safe, "ll_region": 0.0, "coverage_near": [1.0, 0.5],
+                "coverage_safe": [1.0, 1.0], "min_ls_over_spacing": 1.0}
+
+    rows = [row("a", "none", 0, 1.0, 1.0), row("a", "none", 1, 1.0, 1.0),
+            row("a", "floor 1", 0, 3.0, 0.0), row("a", "floor 1", 1, 0.0, 0.0),
+            row("b", "none", 0, 0.0, 0.0), row("b", "floor 1", 0, 1.0, 0.0),
+            row("a", "clamp 1", 0, 9.0, 9.0)]   # not run on plant b: not a candidate
+    # none: (2 + 0) / 2 = 1.0; floor 1: (1.5 + 1) / 2 = 1.25
+    assert calibration.best_rule(rows) == "floor 1"
+    table = calibration.table(rows)
+    assert len(table.splitlines()) == 2 + 5
+    assert "| a | none | 1.000 | 1.000 | 2.000 |" in table
+    assert "0.500 / 0.500" in table
