@@ -15,11 +15,21 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Mapping, TypeVar
 
-import safempc as sm
+import numpy as np
 
-__all__ = ["CONSTANTS", "CommonConfig", "ConfigError", "resolve", "parse_assignment", "parse_value",
-           "field_kind", "to_dict",
-           "from_dict", "to_toml"]
+import safempc as sm
+from safempc.models.gp import LENGTHSCALE_FLOOR
+from safempc.models.noise import NoiseBound, gaussian_noise_bound
+
+__all__ = ["CONSTANTS", "CommonConfig", "ConfigError", "resolve", "parse_assignment",
+           "parse_value", "field_kind", "to_dict", "from_dict", "to_toml", "LEGACY_DEFAULTS"]
+
+#: Fields added after runs were first recorded, with the value that reproduces those
+#: runs: a run directory whose ``config.toml`` lacks one resumes with this value, not the
+#: new default (``experiments.registry.load_config``).
+LEGACY_DEFAULTS: dict[str, Any] = {"lengthscale_floor": 0.0, "noise_probability": 0.0,
+                                   "tube": "ellipsoid", "constants": "sampled",
+                                   "gain_design": False}
 
 C = TypeVar("C", bound="CommonConfig")
 
@@ -81,6 +91,17 @@ class CommonConfig:
         (``lipschitz_*`` above; an estimate, not a bound), or the GP's guaranteed,
         data-dependent constants (``safempc.GuaranteedResidual``), recomputed from the
         data at every solve.
+    lengthscale_floor : float, default ``safempc.models.gp.LENGTHSCALE_FLOOR``
+        The hyperparameter fit constrains each lengthscale to at least this multiple of
+        the fit data's spacing (``SetupRecipe.lengthscale_floor``; 0: unconstrained).
+    noise_probability : float, default 0.0
+        With p > 0 the SafeMPC tubes bound the plant's process noise by the ellipsoid that
+        holds all of a unit's noise draws (the experiment's :func:`noise_steps`) with
+        probability p (:func:`noise_bound`; 0.99 is the stated choice); 0: the tube
+        ignores the noise. Off by default for now: with p = 0.99 the pendulum (seed 0)
+        finds no plan from the origin at T = 3 or 5, and the cart-pole's safe set is not
+        invariant under the backup with that noise box (sampled states leave X), so the
+        noise-robust premise does not hold there yet.
     """
 
     horizons: tuple[int, ...] = (1, 2, 3, 4, 5)
@@ -99,6 +120,8 @@ class CommonConfig:
     solver_max_cpu_time: float = math.inf
     tube: str = "ellipsoid"
     constants: str = "sampled"
+    lengthscale_floor: float = LENGTHSCALE_FLOOR
+    noise_probability: float = 0.0
 
     def __post_init__(self) -> None:
         for name, value in to_dict(self).items():
@@ -121,9 +144,25 @@ class CommonConfig:
             raise ConfigError(f"tube must be one of {sm.TUBES}, got {self.tube!r}")
         if self.constants not in CONSTANTS:
             raise ConfigError(f"constants must be one of {CONSTANTS}, got {self.constants!r}")
+        if self.lengthscale_floor < 0:
+            raise ConfigError(f"lengthscale_floor must be >= 0, got {self.lengthscale_floor}")
+        if not 0.0 <= self.noise_probability < 1.0:
+            raise ConfigError("noise_probability must lie in [0, 1) (0: no noise in the "
+                              f"tube), got {self.noise_probability}")
         if not self.solver_max_cpu_time > 0:
             raise ConfigError("solver_max_cpu_time must be > 0 (inf for no cap), "
                               f"got {self.solver_max_cpu_time}")
+
+    def noise_bound(self, plant: Any, steps: int) -> NoiseBound | None:
+        """The tube's bound of ``plant``'s noise over ``steps`` draws, or None.
+
+        :func:`safempc.models.noise.gaussian_noise_bound` of ``plant.noise_std`` at
+        ``noise_probability``; None if that is 0 or the plant has no noise.
+        """
+        std = np.asarray(plant.noise_std, dtype=float)
+        if self.noise_probability == 0.0 or not np.any(std > 0):
+            return None
+        return gaussian_noise_bound(std, self.noise_probability, steps)
 
     def solver_options(self) -> sm.IpoptOptions:
         """The Ipopt options of every controller of the experiment."""

@@ -21,7 +21,7 @@ from typing import Any, Callable, Mapping, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 
-from experiments.config import CommonConfig, resolve
+from experiments.config import LEGACY_DEFAULTS, CommonConfig, resolve
 from experiments.progress import Progress
 from experiments.results import RunDir
 from experiments.unit_io import UnitIO
@@ -129,21 +129,14 @@ def load_config(run: RunDir) -> tuple[Experiment, Any]:
     """The experiment and the resolved configuration of an existing run.
 
     Read from ``config.toml``, not ``config.json``: JSON has no infinity
-    (``solver_max_cpu_time = inf``).
+    (``solver_max_cpu_time = inf``). Fields the file lacks (a run older than the field)
+    take their :data:`experiments.config.LEGACY_DEFAULTS` value, so an old run resumes
+    with the settings it started with.
     """
     module = experiment(run.meta["experiment"])
-    path = run.file("config.toml")
-    stored = tomllib.loads(path.read_text(encoding="utf-8"))
-    names = {field.name for field in dataclasses.fields(module.Config)}
-    legacy = [(key, value) for key, value in LEGACY_VALUES.items()
-              if key in names and key not in stored]
-    return module, resolve(module.Config, None, path, legacy)
-
-
-#: Keys added after runs were first recorded, with the value that such a run ran with:
-#: a run whose ``config.toml`` lacks one resumes (and redraws) as it ran, not with the
-#: new default.
-LEGACY_VALUES = {"tube": "ellipsoid", "constants": "sampled", "gain_design": "false"}
+    names = {f.name for f in dataclasses.fields(module.Config)}
+    legacy = {k: v for k, v in LEGACY_DEFAULTS.items() if k in names}
+    return module, resolve(module.Config, legacy, run.file("config.toml"))
 
 
 #: The members of :class:`Experiment`, for the error message of a module that lacks some.

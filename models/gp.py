@@ -15,7 +15,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ._validation import as_array, as_matrix, check_positive
+from ._validation import as_array, as_matrix, check_nonnegative, check_positive
 from .exceptions import DimensionError, NotFittedError, ParameterError
 from .gp_export import (VARIANCE_FLOOR, ThetaLayout, build_functions, lipschitz_maxima,
                         pack_theta)
@@ -28,10 +28,44 @@ from .kernels import (KERNELS, GPHyperparameters, kernel_diagonal, kernel_matrix
 from .residual import LipschitzConstants
 from .selection import greedy_max_variance
 
-__all__ = ["GPResidualModel", "GPHyperparameters", "residual_data", "LIPSCHITZ_METRICS"]
+__all__ = ["GPResidualModel", "GPHyperparameters", "residual_data", "LIPSCHITZ_METRICS",
+           "LENGTHSCALE_FLOOR", "data_spacing"]
 
 MIN_POINTS = 2
 """Fewest training points ``fit`` accepts (the target standardisation needs two)."""
+
+LENGTHSCALE_FLOOR = 2.0
+"""Default of :attr:`safempc.SetupRecipe.lengthscale_floor` (the experiments' and the
+demo's hyperparameter fit): every fitted lengthscale is at least twice the data's spacing along its input (:func:`data_spacing`). Chosen by held-out
+log likelihood (``experiments/diagnostics/gp_calibration.py``: the experiments' pendulum
+and cart-pole setups, their held-out transitions near the initial data and over the safe
+set), the best of no bound and floors of 1, 2 and 4 spacings over both plants; a floor
+of 4 had a higher noisy held-out likelihood on the pendulum alone but zero coverage of its
+latent intervals on both (the noisy likelihood does not see an over-confident latent
+std)."""
+
+
+def data_spacing(inputs: ArrayLike) -> NDArray[np.float64]:
+    """The data's spacing along each input: ``(max_d - min_d) / N^(1/d)``.
+
+    The side of the cell per point if the ``N`` points filled their bounding box as a
+    regular grid in ``d`` dimensions; a lengthscale far below it lets the GP explain
+    noise by wiggles between neighbouring points.
+
+    Parameters
+    ----------
+    inputs : array_like, shape (N, d)
+        The (mapped) kernel inputs, ``N >= 1``.
+
+    Returns
+    -------
+    ndarray, shape (d,)
+        Zero along inputs that do not vary.
+    """
+    X = as_array(inputs, "inputs", ndim=2)
+    if X.shape[0] < 1:
+        raise DimensionError("inputs must hold at least one point")
+    return (X.max(axis=0) - X.min(axis=0)) / X.shape[0] ** (1.0 / X.shape[1])
 
 def residual_data(states: ArrayLike, inputs: ArrayLike, next_states: ArrayLike,
                   prior: Callable[[NDArray[np.float64], NDArray[np.float64]], ArrayLike]
@@ -95,6 +129,17 @@ class GPResidualModel(PosteriorFactors, GuaranteedBounds):
         "incremental" computes the same choice in the same order from the stored Cholesky
         factors (:mod:`safempc.models.reselection`) and runs the full path itself when a
         decision is a near-tie. Batches and ``refit`` always take the full path.
+    lengthscale_floor : float, default 0.0
+        When fitting, every lengthscale is constrained (a GPyTorch ``GreaterThan``) to at
+        least this multiple of the fit data's spacing along its input
+        (:func:`data_spacing` of the mapped inputs); 0: unconstrained (a plain
+        marginal-likelihood fit). The marginal likelihood of an output that is mostly
+        noise can have an optimum with lengthscales far below the spacing (the mean then
+        interpolates the noise). :data:`LENGTHSCALE_FLOOR` is the value chosen by
+        held-out log likelihood for the learning setups (the default of
+        :class:`safempc.SetupRecipe` and the experiments); it is a strong smoothness
+        prior, so a model fitted on its own keeps the plain fit unless asked. Unused with
+        fixed ``hyperparameters``.
 
     Attributes
     ----------
@@ -111,7 +156,8 @@ class GPResidualModel(PosteriorFactors, GuaranteedBounds):
                  hyperparameters: Optional[GPHyperparameters] = None,
                  input_map: Optional[ArrayLike] = None, optimizer: str = "adam",
                  n_iterations: int = 100, learning_rate: float = 0.05,
-                 reselection: str = "incremental"):
+                 reselection: str = "incremental",
+                 lengthscale_floor: float = 0.0):
         self.kernel = kernel
         self.linear = linear
         self.max_points = max_points
@@ -122,6 +168,7 @@ class GPResidualModel(PosteriorFactors, GuaranteedBounds):
         self.n_iterations = n_iterations
         self.learning_rate = learning_rate
         self.reselection = reselection
+        self.lengthscale_floor = lengthscale_floor
         self._functions: Optional[tuple[tuple, ca.Function, ca.Function]] = None
 
     def fit(self, Z: ArrayLike, Y: ArrayLike) -> "GPResidualModel":
@@ -403,6 +450,7 @@ class GPResidualModel(PosteriorFactors, GuaranteedBounds):
                 raise ParameterError(f"{name} must be a positive integer, got {value!r}")
         check_positive(self.noise_lower_bound, "noise_lower_bound")
         check_positive(self.learning_rate, "learning_rate")
+        check_nonnegative(self.lengthscale_floor, "lengthscale_floor")
         if self.hyperparameters is not None and not isinstance(self.hyperparameters,
                                                                GPHyperparameters):
             raise ParameterError("hyperparameters must be a GPHyperparameters or None")
@@ -435,9 +483,14 @@ class GPResidualModel(PosteriorFactors, GuaranteedBounds):
         if fixed is not None:
             return dataclasses.replace(fixed, target_mean=mean, target_scale=scale)
         standardised = (Y - mean) / scale
+        lower = None
+        if self.lengthscale_floor > 0:
+            spacing = data_spacing(mapped)
+            # an input that does not vary in the data gets no bound (its lengthscale is free)
+            lower = np.where(spacing > 0, self.lengthscale_floor * spacing, 1e-12)
         values = [learn_hyperparameters(mapped, standardised[:, j], self.kernel, self.linear,
                                         self.noise_lower_bound, self.optimizer,
-                                        self.n_iterations, self.learning_rate)
+                                        self.n_iterations, self.learning_rate, lower)
                   for j in range(Y.shape[1])]
         return GPHyperparameters(np.array([v[0] for v in values]), [v[1] for v in values],
                                  [v[3] for v in values], [v[2] for v in values], mean, scale)
