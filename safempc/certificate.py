@@ -68,6 +68,7 @@ from safempc.models.dynamics import PriorModel
 from safempc.models.exceptions import DimensionError, ParameterError
 from safempc.backup import LQRBackup
 from safempc.ellipsoid import Ellipsoid
+from safempc.certificate_grid import Cells, box_corners, box_norms, search_level
 from safempc.polytope import Polytope
 
 __all__ = ["SafeSetCertificate", "certify_safe_set", "largest_level_inside",
@@ -112,6 +113,9 @@ class SafeSetCertificate:
         point), or None when ``level`` reached ``search_level``.
     seconds : float
         Wall time of the certification.
+    steps : int, default 1
+        ``k``: 1 for positive invariance (:func:`certify_safe_set`), ``k > 1`` for a
+        ``k``-step recurrent set (:func:`safempc.certificate_kstep.certify_recurrent_set`).
     """
 
     level: float
@@ -123,6 +127,7 @@ class SafeSetCertificate:
     smallest_radius: float
     blocking_point: Array | None
     seconds: float
+    steps: int = 1
 
     @property
     def ellipsoid(self) -> Ellipsoid:
@@ -313,113 +318,12 @@ def certify_safe_set(prior: PriorModel, model: PredictiveModel, backup: LQRBacku
 
     bound = _CellBound(prior, model, backup, beta, P, lip, lipschitz_metric, noise,
                        int(batch))
-    half_box = np.sqrt(search * np.diag(np.linalg.inv(P)))
-    step = 2.0 * half_box / int(count)
-    axes = [-half_box[i] + step[i] * (np.arange(int(count)) + 0.5) for i in range(n_x)]
-    cells = bound.cells(np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, n_x),
-                        np.tile(step / 2.0, (int(count) ** n_x, 1)))
-    state = {"cells": cells, "n_cells": len(cells.centres)}
-
-    def attempt(level: float) -> bool:
-        """Refine until every cell meeting V(level^2) maps into it; False when a centre
-        inside it maps outside, a cell is at the resolution limit, or the budget ends."""
-        while True:
-            current = state["cells"]
-            bad = (current.lows <= level) & (current.ups > level)
-            if not np.any(bad):
-                return True
-            if np.any(bad & (current.centre_norms <= level) & (current.ups_at_centre > level)):
-                return False
-            if np.any(bad & (current.radius <= min_radius)):
-                return False
-            split = np.flatnonzero(bad)
-            if state["n_cells"] + len(split) * 2 ** n_x > int(max_cells):
-                return False
-            children = bound.cells(*_split(current.centres[split], current.halves[split]))
-            state["cells"] = current.without(split).extended(children)
-            state["n_cells"] += len(children.centres)
-
-    # The certified levels form an interval: too low, the uncertainty at the origin does
-    # not fit; too high, the backup saturates. Step down from the top until a level is
-    # certified, then bisect between it and the failed level above it. Each success is a
-    # certificate by the cells of that moment (a later refinement changes the cells, not
-    # that proof).
-    high = float(np.sqrt(search))
-    certified = 0.0
-    if attempt(high):
-        certified = high
-    else:
-        trial = high
-        while trial > 1e-9 * np.sqrt(search):
-            trial *= 0.8
-            if attempt(trial):
-                certified = trial
-                break
-            high = trial
-        if certified > 0.0:
-            low = certified
-            while high - low > 1e-4 * high:
-                middle = 0.5 * (low + high)
-                if attempt(middle):
-                    low = certified = middle
-                else:
-                    high = middle
-    cells, n_cells = state["cells"], state["n_cells"]
-    s_star, blocker = _largest_invariant_radius(cells.ups, cells.lows, float(np.sqrt(search)))
-    s_star = max(s_star, certified)
-    if s_star >= float(np.sqrt(search)):
-        blocker = None
-    level = float(s_star ** 2)
-    # Cells meeting V(level) without the decrease (4.13) must lie inside V(c_0).
-    failing = (cells.lows <= s_star) & (cells.ups >= cells.lows)
-    reach = cells.centre_norms[failing] + cells.kappa_p[failing]
-    decrease = float(np.max(reach) ** 2) if np.any(failing) else 0.0
+    found = search_level(bound, P, float(search), int(count), int(max_cells), min_radius)
     return SafeSetCertificate(
-        level=level, c_max=c_max, search_level=float(search), lyapunov=P,
-        decrease_level=decrease, n_cells=int(n_cells),
-        smallest_radius=float(cells.radius.min()),
-        blocking_point=None if blocker is None else cells.centres[blocker].copy(),
+        level=found.level, c_max=c_max, search_level=float(search), lyapunov=P,
+        decrease_level=found.decrease_level, n_cells=found.n_cells,
+        smallest_radius=found.smallest_radius, blocking_point=found.blocking_point,
         seconds=time.perf_counter() - start)
-
-
-def _split(centres: Array, halves: Array) -> tuple[Array, Array]:
-    """The ``2^n`` children of box cells, shapes (N 2^n, n) each."""
-    n = centres.shape[1]
-    offsets = np.array(list(product((-0.5, 0.5), repeat=n)))
-    child_halves = np.repeat(halves / 2.0, 2 ** n, axis=0)
-    child_centres = (np.repeat(centres, 2 ** n, axis=0)
-                     + np.tile(offsets, (len(centres), 1)) * 2.0 * child_halves)
-    return child_centres, child_halves
-
-
-@dataclass(frozen=True)
-class _Cells:
-    """Box cells with their bounds; arrays of length N (centres, halves: (N, n))."""
-
-    centres: Array
-    halves: Array
-    radius: Array
-    kappa_p: Array
-    centre_norms: Array
-    ups_at_centre: Array
-    ups: Array
-
-    @property
-    def lows(self) -> Array:
-        return self.centre_norms - self.kappa_p
-
-    def without(self, index: Array) -> "_Cells":
-        keep = np.ones(len(self.centres), bool)
-        keep[index] = False
-        return _Cells(*(getattr(self, f)[keep] for f in _CELL_FIELDS))
-
-    def extended(self, other: "_Cells") -> "_Cells":
-        return _Cells(*(np.concatenate([getattr(self, f), getattr(other, f)])
-                        for f in _CELL_FIELDS))
-
-
-_CELL_FIELDS = ("centres", "halves", "radius", "kappa_p", "centre_norms", "ups_at_centre",
-                "ups")
 
 
 class _CellBound:
@@ -432,10 +336,7 @@ class _CellBound:
         self.batch = batch
         n = P.shape[0]
         self.root_lambda = float(np.sqrt(np.linalg.eigvalsh(P)[-1]))
-        # Corners of a box up to sign (||e||_P = ||-e||_P).
-        signs = list(product((-1.0, 1.0), repeat=n - 1))
-        self.corners = np.hstack([np.ones((len(signs), 1)),
-                                  np.array(signs, dtype=float).reshape(len(signs), n - 1)])
+        self.corners = box_corners(n)
         self.noise_term = self.root_lambda * noise
         gain_norm = float(np.linalg.norm(backup.gain, 2))
         self.metric = metric
@@ -444,12 +345,9 @@ class _CellBound:
 
     def box_norm(self, halves: Array) -> Array:
         """``max ||e||_P`` over boxes ``|e| <= halves`` (N, n), exact for n <= 12."""
-        if halves.shape[1] > 12:
-            return self.root_lambda * np.linalg.norm(halves, axis=1)
-        e = self.corners[None, :, :] * halves[:, None, :]
-        return np.sqrt(np.max(np.einsum("nci,ij,ncj->nc", e, self.P, e), axis=1))
+        return box_norms(self.P, self.corners, halves)
 
-    def cells(self, centres: Array, halves: Array) -> _Cells:
+    def cells(self, centres: Array, halves: Array) -> Cells:
         radius = np.linalg.norm(halves, axis=1)
         kappa_p = self.box_norm(halves)
         at_centre = np.empty(len(centres))
@@ -463,32 +361,4 @@ class _CellBound:
                                          + spread + self.noise_term)
         margin = self.rate * (radius if self.metric == "euclidean" else kappa_p)
         norms = np.sqrt(np.einsum("ij,jk,ik->i", centres, self.P, centres))
-        return _Cells(centres, halves, radius, kappa_p, norms, at_centre, at_centre + margin)
-
-
-def _largest_invariant_radius(ups: Array, lows: Array, s_cap: float
-                              ) -> tuple[float, int | None]:
-    """Largest ``s <= s_cap`` with ``ups <= s`` for every cell with ``lows <= s``.
-
-    Returns ``(s, blocker)``: the blocker is the index of the cell whose inclusion the
-    level could not pass (None when ``s == s_cap``). ``s = 0`` when even the cells around
-    the origin do not map into their own level.
-    """
-    order = np.argsort(lows, kind="stable")
-    sorted_lows, sorted_ups = lows[order], ups[order]
-    prefix = np.maximum.accumulate(sorted_ups)
-    # With cells 0..i included, s is feasible on [max(lows_i, prefix_i), next_low).
-    next_lows = np.append(sorted_lows[1:], np.inf)
-    upper = np.minimum(next_lows, s_cap)
-    lower = np.maximum(sorted_lows, prefix)
-    feasible = np.flatnonzero(lower <= upper)
-    # The cells that hold the origin have lows < 0: the level starts with them included.
-    if len(feasible) == 0:
-        return 0.0, int(order[np.argmax(sorted_ups > np.maximum(sorted_lows, 0.0))])
-    i = int(feasible[-1])
-    s = float(upper[i])
-    if s >= s_cap:
-        return float(s_cap), None
-    # s equals the next cell's r_low: that cell is where the level stops; the level just
-    # below it is certified (strictly inside, the cell is not met).
-    return float(np.nextafter(s, 0.0)), int(order[i + 1])
+        return Cells(centres, halves, radius, kappa_p, norms, at_centre, at_centre + margin)
