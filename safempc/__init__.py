@@ -27,6 +27,7 @@ from safempc.models.transitions import policy_transitions, random_transitions
 from safempc.backup import LQRBackup
 from safempc.cautious import CautiousMPC, CautiousPredictor
 from safempc.certificate import SafeSetCertificate, certify_safe_set, largest_level_inside
+from safempc.certificate_kstep import certify_recurrent_set
 from safempc.config import (TUBES, CautiousMPCConfig, MPCConfig, PerformanceTrajectory,
                             SafeMPCConfig, TrackingCost)
 from safempc.controller import SafeMPC, TubeMPC, default_gain
@@ -78,7 +79,7 @@ __all__ = [
     "Plan", "StepInfo", "InputSource",
     # simulation and safe sets
     "simulate", "SimulationRecord", "verify_safe_set", "SafeSetReport",
-    "certify_safe_set", "SafeSetCertificate", "largest_level_inside",
+    "certify_safe_set", "SafeSetCertificate", "largest_level_inside", "certify_recurrent_set",
     "largest_verified_scale",
     # geometry
     "Polytope", "Ellipsoid", "EllipsoidalPredictor", "TubeConstraints",
