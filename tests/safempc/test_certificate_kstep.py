@@ -140,3 +140,65 @@ def test_bad_input_is_named() -> None:
         certify_recurrent_set(pendulum.prior(), Band(2, 1, 0.1),
                               sm.LQRBackup([[1.2]], [[1.0]], [[1.0]], [[1.0]], [-1.0], [1.0]),
                               BETA, zeros, 2, max_level=1.0)
+
+
+class BandPlant:
+    """A true plant inside the band: ``x+ = A x + B u + w tanh(50 x) * sign_pattern``, a
+    residual that pushes outward with nearly the full band ``w`` (the worst case)."""
+
+    def __init__(self, A, B, w: float) -> None:
+        self.A, self.B, self.w = np.asarray(A, float), np.asarray(B, float), w
+
+    def step(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return x @ self.A.T + u @ self.B.T + self.w * np.tanh(50.0 * x)
+
+
+def monte_carlo(plant: BandPlant, backup: sm.LQRBackup, cert, X: sm.Polytope, k: int,
+                n_steps: int = 60, n_samples: int = 4000) -> tuple[float, float]:
+    """From seeded samples of V(level) (interior and boundary), the largest ``v / level``
+    at the steps ``k, 2k, ...`` and the largest excess over X at any step."""
+    rng = np.random.default_rng(3)
+    ellipsoid = cert.ellipsoid
+    x = np.vstack([ellipsoid.sample_interior(n_samples // 2, rng),
+                   ellipsoid.sample_boundary(n_samples // 2, rng)])
+    worst_v, worst_x = 0.0, -np.inf
+    P = cert.lyapunov
+    for t in range(1, n_steps + 1):
+        x = plant.step(x, backup(x))
+        worst_x = max(worst_x, float(np.max(x @ X.H.T - X.h)))
+        if t % k == 0:
+            worst_v = max(worst_v, float(np.max(np.einsum("ij,jk,ik->i", x, P, x))
+                                         / cert.level))
+    return worst_v, worst_x
+
+
+def test_trajectories_from_the_certified_set_stay_in_x_and_return_every_k_steps() -> None:
+    """Seeded Monte-Carlo on a true plant that meets the premises (its residual lies in
+    the band, the constants are exact): from V(c) it never leaves X and is back in V(c)
+    at every multiple of k; with the worst-case residual it comes close to both."""
+    prior, model, backup = nilpotent()
+    X = sm.Polytope(np.array([[1.0, 0.0], [-1.0, 0.0]]), np.array([1.0, 1.0]), bounded=False)
+    cert = certify_recurrent_set(prior, model, backup, BETA, sm.LipschitzConstants.zeros(2),
+                                 2, lyapunov=np.eye(2), state_constraints=X, max_cells=4000)
+    assert cert.level > 0.2
+    worst_v, worst_x = monte_carlo(BandPlant(N, np.zeros((2, 1)), W), backup, cert, X, 2)
+    assert worst_v <= 1.0 and worst_x <= 0.0
+    assert worst_x > -0.05          # the sampled worst case nearly reaches the constraint
+
+
+def test_a_saturated_scalar_backup_is_certified_soundly() -> None:
+    """x+ = 1.2 x + sat(K x) + e: the k-step set holds on the true plant (Monte-Carlo) and
+    never exceeds the largest invariant interval (B u_max - w) / (A - 1) by hand."""
+    A, B, u_max, w = 1.2, 1.0, 0.5, 0.05
+    prior = sm.LinearModel([[A]], [[B]])
+    backup = sm.LQRBackup([[A]], [[B]], [[1.0]], [[1.0]], [-u_max], [u_max])
+    p = float(backup.cost_to_go[0, 0])
+    X = sm.Polytope(np.array([[1.0], [-1.0]]), np.array([3.0, 3.0]))
+    plant = BandPlant([[A]], [[B]], w)
+    for k in (1, 2, 3):
+        cert = certify_recurrent_set(prior, Band(1, 1, w / BETA), backup, BETA,
+                                     sm.LipschitzConstants.zeros(1), k, state_constraints=X,
+                                     max_cells=3000)
+        assert 0 < np.sqrt(cert.level / p) <= (B * u_max - w) / (A - 1.0)
+        worst_v, worst_x = monte_carlo(plant, backup, cert, X, k, n_samples=400)
+        assert worst_v <= 1.0 and worst_x <= 0.0, (k, worst_v, worst_x)
