@@ -113,7 +113,7 @@ def ellipse(P: np.ndarray, level: float, n: int = 200) -> np.ndarray:
     """Boundary points of ``x^T P x = level``, shape (n, 2)."""
     angles = np.linspace(0, 2 * np.pi, n)
     circle = np.column_stack([np.cos(angles), np.sin(angles)])
-    return np.sqrt(level) * circle @ np.linalg.inv(np.linalg.cholesky(P)).T.T
+    return np.sqrt(level) * circle @ np.linalg.inv(np.linalg.cholesky(P))
 
 
 def plot(result: dict, path: Path) -> None:
