@@ -22,10 +22,11 @@ def _lipschitz(n_x: int) -> sm.LipschitzConstants:
     return sm.LipschitzConstants(np.ones(n_x), np.ones(n_x))
 
 
-def _safempc_configs() -> list[tuple[str, object, int, sm.SafeMPCConfig]]:
-    """(name, plant, noise steps, SafeMPC config) of every experiment, default settings."""
-    cart, dyn, sta = cartpole_episodes.Config(), dynamic_exploration.Config(), \
-        static_exploration.Config()
+def _safempc_configs(**settings) -> list[tuple[str, object, int, sm.SafeMPCConfig]]:
+    """(name, plant, noise steps, SafeMPC config) of every experiment, default settings
+    plus ``settings``."""
+    cart, dyn, sta = cartpole_episodes.Config(**settings), \
+        dynamic_exploration.Config(**settings), static_exploration.Config(**settings)
     cp, pend = sm.CartPole(), sm.InvertedPendulum()
     unit = cartpole_episodes.units(cart)[0]
     assert unit["controller"] == "safempc"
@@ -45,7 +46,7 @@ def test_experiment_tubes_bound_the_plants_noise(index) -> None:
     30,000 draws grouped into units, the share of units whose every draw is inside within
     4 standard errors of 0.99 or above; a bound that held per step only would cover
     0.99^steps <= 0.61)."""
-    name, plant, steps, config = _safempc_configs()[index]
+    name, plant, steps, config = _safempc_configs(noise_probability=0.99)[index]
     assert config.noise_shape is not None, name
     expected = gaussian_noise_bound(plant.noise_std, 0.99, steps)
     np.testing.assert_allclose(config.noise_shape, expected.shape, rtol=1e-12)
@@ -60,10 +61,13 @@ def test_experiment_tubes_bound_the_plants_noise(index) -> None:
 
 
 def test_noise_probability_zero_leaves_the_noise_out() -> None:
+    """0 is the default for now (``CommonConfig.noise_probability`` says why): no
+    experiment's tube carries a noise box unless asked."""
     config = cartpole_episodes.Config(noise_probability=0.0)
     unit = cartpole_episodes.units(config)[0]
     assert cartpole_episodes.mpc_config(config, unit, sm.CartPole(),
                                         _lipschitz(4)).noise_shape is None
+    assert all(c.noise_shape is None for *_, c in _safempc_configs())
 
 
 def test_an_old_run_resumes_with_its_old_settings(tmp_path: Path) -> None:
@@ -123,8 +127,8 @@ def test_cartpole_records_the_coverage_of_each_episode(quick_run) -> None:
         np.testing.assert_allclose(row["coverage_share"],
                                    np.mean(flat <= config.beta, axis=0))
         assert row["coverage_points"] == config.episodes * config.episode_length
-    assert summary["noise_box"] is not None and len(summary["noise_box"]) == 4
-    assert summary["safe_set_noise"]["n_checked"] > 0
+    assert summary["noise_box"] is None  # noise_probability = 0 by default
+    assert summary["safe_set_noise"] is None  # nothing to verify without a noise box
 
 
 @pytest.mark.parametrize("name", ["static", "dynamic"])
@@ -143,4 +147,17 @@ def test_pendulum_experiments_record_the_coverage(name, quick_run) -> None:
     else:
         assert np.all(np.isfinite(ratios))
         assert all(r["coverage_points"] == m["inputs"].shape[-2] for r in summary["rows"])
-    assert summary["noise_box"] is not None and len(summary["noise_box"]) == 2
+    assert summary["noise_box"] is None  # noise_probability = 0 by default
+
+
+def test_noise_summary_verifies_the_safe_set_under_the_stated_box() -> None:
+    """With a noise bound (here the pendulum's 99 % box over 20 steps), the summary holds
+    the box and the safe set's check under it; the box is the bound's."""
+    from experiments.learning import noise_summary
+    plant = sm.InvertedPendulum()
+    bound = gaussian_noise_bound(plant.noise_std, 0.99, 20)
+    fields = noise_summary(plant, bound)
+    np.testing.assert_allclose(fields["noise_box"], bound.box)
+    assert fields["noise_probability"] == 0.99 and fields["noise_steps"] == 20
+    check = fields["safe_set_noise"]
+    assert check["n_checked"] > 0 and isinstance(check["passed"], bool)

@@ -75,7 +75,7 @@ def test_plot_draws_the_finished_controllers_of_an_unfinished_cartpole_run(quick
     assert [row.split(" | ")[0] for row in rows[1:]] == ["| SafeMPC T = 2, H = 0"]
     fig, _ = cartpole_plots.cost(run, config, units)
     safempc, cautious = [ax for ax in fig.axes if ax.get_visible()]
-    assert [safempc.get_title(), cautious.get_title()] == ["SafeMPC, T = 1", "cautious MPC"]
+    assert [safempc.get_title(), cautious.get_title()] == ["SafeMPC, T = 2", "cautious MPC"]
     assert [line.get_label() for line in safempc.get_lines()] == ["H = 0"]
     assert not cautious.get_lines()
     assert [t.get_text() for t in cautious.texts] == ["not finished yet"]
