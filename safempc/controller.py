@@ -40,6 +40,7 @@ from safempc.predictor import EllipsoidalPredictor
 from safempc.zonotope_predictor import ZonotopePredictor
 from safempc.safe_set import check_safe_set_inside
 from safempc.solvers import NLPProblem, NLPSolver, SolveResult, make_solver
+from safempc.solvers.interrupts import signals_reraised
 
 __all__ = ["TubeMPC", "SafeMPC", "BackupController", "SolverFactory", "default_gain"]
 
@@ -220,7 +221,18 @@ class TubeMPC:
             A new plan's first input if one is found and verified; else the next step of
             the last feasible plan; once that is used up (or before any plan), the backup.
             :attr:`info` records which.
+
+        Raises
+        ------
+        KeyboardInterrupt
+            On Ctrl-C during the step, wherever it lands: CasADi can turn a signal into a
+            failed solve or another exception, which the fallback would answer;
+            :func:`safempc.solvers.interrupts.signals_reraised` raises it again instead.
         """
+        with signals_reraised():
+            return self._step(x)
+
+    def _step(self, x: ArrayLike) -> NDArray[np.float64]:
         if self.problem.free_initial_state:
             raise ParameterError("this configuration optimises the initial state "
                                  "(initial_state_set); use plan_once() instead of step()")

@@ -12,6 +12,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from safempc.models._validation import as_vector
 from safempc.models.exceptions import ParameterError
+from safempc.solvers.interrupts import signals_reraised
 
 __all__ = ["SimulationRecord", "simulate"]
 
@@ -160,24 +161,27 @@ def simulate(plant: _Plant, controller: Any, x0: ArrayLike, n_steps: int, *,
     margins = np.full(n, np.nan)
     states[0] = x
     for t in range(n):
-        u = np.asarray(controller.step(x), dtype=float).reshape(plant.n_u)
-        info = getattr(controller, "info", None)
-        if info is not None:
-            feasible[t] = info.feasible
-            sources[t] = getattr(info.source, "value", str(info.source))
-            plan_steps[t] = info.plan_step
-            solve_times[t] = info.solve_time
-            iterations[t] = info.iterations
-            statuses[t] = str(info.status)[:64]
-            margins[t] = info.min_margin
-        x_next = plant.step(x, u, rng)
-        if learn:
-            controller.update_model(x, u, x_next)
-        inputs[t] = u
-        states[t + 1] = x_next
-        if callback is not None:
-            callback(t, x, u)
-        x = x_next
+        # Ctrl-C anywhere in the step (controller, plant, model update) stops the loop:
+        # CasADi can turn it into a failed solve or another exception (TubeMPC.step).
+        with signals_reraised():
+            u = np.asarray(controller.step(x), dtype=float).reshape(plant.n_u)
+            info = getattr(controller, "info", None)
+            if info is not None:
+                feasible[t] = info.feasible
+                sources[t] = getattr(info.source, "value", str(info.source))
+                plan_steps[t] = info.plan_step
+                solve_times[t] = info.solve_time
+                iterations[t] = info.iterations
+                statuses[t] = str(info.status)[:64]
+                margins[t] = info.min_margin
+            x_next = plant.step(x, u, rng)
+            if learn:
+                controller.update_model(x, u, x_next)
+            inputs[t] = u
+            states[t + 1] = x_next
+            if callback is not None:
+                callback(t, x, u)
+            x = x_next
     input_violations = np.any((inputs < plant.input_lower - _VIOLATION_TOL)
                               | (inputs > plant.input_upper + _VIOLATION_TOL), axis=1)
     state_violations = np.zeros(n + 1, bool)

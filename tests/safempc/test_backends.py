@@ -384,3 +384,24 @@ def test_bad_backend_names_and_types_list_the_valid_ones(spec) -> None:
 def test_bad_options_raise_before_any_build(options, field: str) -> None:
     with pytest.raises(SolverInputError, match=field):
         _config(2, solver=options())
+
+
+@pytest.mark.parametrize("backend", ["ipopt", "sqp"])
+def test_ctrl_c_that_casadi_turns_into_another_exception_still_stops_the_step(
+        backend: str, monkeypatch) -> None:
+    """CasADi can turn a SIGINT into an exception of its own (a RuntimeError, or a
+    SystemError inside a conversion), which the controller answers as a failed solve;
+    ``step`` raises the KeyboardInterrupt again (before the fix, a cart-pole run went on
+    after Ctrl-C in 1 of 2 tries by hand)."""
+    import signal
+    controller = _controller(backend)
+
+    def swallowing_solve(*args, **kwargs):
+        try:
+            signal.raise_signal(signal.SIGINT)
+        except KeyboardInterrupt:
+            raise RuntimeError("KeyboardInterruptException") from None
+
+    monkeypatch.setattr(controller.solver, "solve", swallowing_solve)
+    with pytest.raises(KeyboardInterrupt):
+        controller.step(np.array([0.2, 0.1]))
