@@ -52,6 +52,7 @@ from safempc.models.exceptions import DimensionError, ParameterError
 from safempc.config import check_gains
 from safempc.nlp import tube_kind
 from safempc.polytope import Polytope
+from safempc.solvers.interrupts import signals_reraised
 
 __all__ = ["GainDesign", "design_tube_gains", "reference_state", "tube_usage"]
 
@@ -298,8 +299,9 @@ def design_tube_gains(predictor: Any, horizon: int, terminal_set: Polytope,
 
     x_init = stacked.ravel(order="F")[free]
     if x_init.size:
-        result = minimize(value_and_gradient, x_init, jac=True, method="L-BFGS-B",
-                          options={"maxiter": int(max_iter)})
+        with signals_reraised():  # Ctrl-C inside a CasADi evaluation is not lost
+            result = minimize(value_and_gradient, x_init, jac=True, method="L-BFGS-B",
+                              options={"maxiter": int(max_iter)})
         solution, iterations = result.x, int(result.nit)
         converged, message = bool(result.success), str(result.message)
     else:  # T = 1: no gain acts on the tube
