@@ -62,7 +62,7 @@ import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial import ConvexHull
 
-from safempc.models._validation import as_array, as_matrix, check_nonnegative, \
+from safempc.models._validation import as_matrix, check_nonnegative, \
     check_positive, check_symmetric_psd
 from safempc.models.dynamics import PriorModel
 from safempc.models.exceptions import DimensionError, ParameterError
@@ -299,21 +299,8 @@ def certify_safe_set(prior: PriorModel, model: PredictiveModel, backup: LQRBacku
         raise ParameterError(f"lipschitz_metric must be one of {LIPSCHITZ_METRICS}, got "
                              f"{lipschitz_metric!r}")
     noise = check_nonnegative(noise_radius, "noise_radius")
-    P = backup.cost_to_go if lyapunov is None else lyapunov
-    P = check_symmetric_psd(as_matrix(P, "lyapunov", n_x, n_x), "lyapunov", definite=True)
-    if state_constraints is not None and state_constraints.dim != n_x:
-        raise DimensionError(f"state_constraints must have dim n_x = {n_x}, "
-                             f"got {state_constraints.dim}")
-    c_max = largest_level_inside(P, state_constraints)
-    if max_level is None and not np.isfinite(c_max):
-        raise ParameterError("max_level is required without state constraints")
-    search = c_max if max_level is None else min(c_max, check_positive(max_level, "max_level"))
-    count = points_per_dim if points_per_dim is not None else (
-        41 if n_x <= 2 else 15 if n_x == 3 else 9)
-    if isinstance(count, bool) or int(count) != count or count < 2:
-        raise ParameterError(f"points_per_dim must be an integer >= 2, got {points_per_dim!r}")
-    if int(max_cells) < 1 or int(batch) < 1:
-        raise ParameterError("max_cells and batch must be >= 1")
+    P, c_max, search, count = search_settings(backup, lyapunov, n_x, state_constraints,
+                                              max_level, points_per_dim, max_cells, batch)
     min_radius = check_positive(min_radius, "min_radius")
 
     bound = _CellBound(prior, model, backup, beta, P, lip, lipschitz_metric, noise,
@@ -362,3 +349,44 @@ class _CellBound:
         margin = self.rate * (radius if self.metric == "euclidean" else kappa_p)
         norms = np.sqrt(np.einsum("ij,jk,ik->i", centres, self.P, centres))
         return Cells(centres, halves, radius, kappa_p, norms, at_centre, at_centre + margin)
+
+
+def search_settings(backup: LQRBackup, lyapunov: ArrayLike | None, n_x: int,
+                    state_constraints: Polytope | None, max_level: float | None,
+                    points_per_dim: int | None, max_cells: int, batch: int
+                    ) -> tuple[NDArray[np.float64], float, float, int]:
+    """The checked settings of a level search, shared by the one-step and the k-step
+    certificates.
+
+    Returns
+    -------
+    P : ndarray, shape (n_x, n_x)
+        The Lyapunov matrix (default the backup's cost-to-go), symmetric positive definite.
+    c_max : float
+        The largest level inside the state constraints (4.14), ``inf`` without them.
+    search : float
+        The level the search starts from: ``c_max``, capped by ``max_level``.
+    count : int
+        Grid points per dimension (default 41, 15 or 9 for n_x <= 2, 3, more).
+
+    Raises
+    ------
+    DimensionError, ParameterError
+        Named after the offending argument.
+    """
+    P = backup.cost_to_go if lyapunov is None else lyapunov
+    P = check_symmetric_psd(as_matrix(P, "lyapunov", n_x, n_x), "lyapunov", definite=True)
+    if state_constraints is not None and state_constraints.dim != n_x:
+        raise DimensionError(f"state_constraints must have dim n_x = {n_x}, "
+                             f"got {state_constraints.dim}")
+    c_max = largest_level_inside(P, state_constraints)
+    if max_level is None and not np.isfinite(c_max):
+        raise ParameterError("max_level is required without state constraints")
+    search = c_max if max_level is None else min(c_max, check_positive(max_level, "max_level"))
+    count = points_per_dim if points_per_dim is not None else (
+        41 if n_x <= 2 else 15 if n_x == 3 else 9)
+    if isinstance(count, bool) or int(count) != count or count < 2:
+        raise ParameterError(f"points_per_dim must be an integer >= 2, got {points_per_dim!r}")
+    if int(max_cells) < 1 or int(batch) < 1:
+        raise ParameterError("max_cells and batch must be >= 1")
+    return P, c_max, float(search), int(count)

@@ -57,13 +57,13 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from safempc.models._validation import as_matrix, check_positive, check_symmetric_psd
+from safempc.models._validation import as_matrix, check_positive
 from safempc.models.dynamics import PriorModel
 from safempc.models.exceptions import DimensionError, ParameterError
 from safempc.models.guaranteed_residual import GuaranteedTerms
 from safempc.models.residual import LipschitzConstants, ResidualModel
 from safempc.backup import LQRBackup
-from safempc.certificate import SafeSetCertificate, largest_level_inside
+from safempc.certificate import SafeSetCertificate, search_settings
 from safempc.certificate_grid import Cells, box_corners, box_norms, search_level
 from safempc.polytope import Polytope
 from safempc.zonotope_predictor import ZonotopePredictor
@@ -136,21 +136,8 @@ def certify_recurrent_set(prior: PriorModel, model: ResidualModel, backup: LQRBa
     if isinstance(steps, bool) or int(steps) != steps or steps < 1:
         raise ParameterError(f"steps must be an integer >= 1, got {steps!r}")
     predictor = ZonotopePredictor(prior, model, lipschitz, beta, noise_shape=noise_shape)
-    P = backup.cost_to_go if lyapunov is None else lyapunov
-    P = check_symmetric_psd(as_matrix(P, "lyapunov", n_x, n_x), "lyapunov", definite=True)
-    if state_constraints is not None and state_constraints.dim != n_x:
-        raise DimensionError(f"state_constraints must have dim n_x = {n_x}, "
-                             f"got {state_constraints.dim}")
-    c_max = largest_level_inside(P, state_constraints)
-    if max_level is None and not np.isfinite(c_max):
-        raise ParameterError("max_level is required without state constraints")
-    search = c_max if max_level is None else min(c_max, check_positive(max_level, "max_level"))
-    count = points_per_dim if points_per_dim is not None else (
-        41 if n_x <= 2 else 15 if n_x == 3 else 9)
-    if isinstance(count, bool) or int(count) != count or count < 2:
-        raise ParameterError(f"points_per_dim must be an integer >= 2, got {points_per_dim!r}")
-    if int(max_cells) < 1 or int(batch) < 1:
-        raise ParameterError("max_cells and batch must be >= 1")
+    P, c_max, search, count = search_settings(backup, lyapunov, n_x, state_constraints,
+                                              max_level, points_per_dim, max_cells, batch)
     bound = _TubeBound(predictor, np.asarray(model.parameter_vector()), backup, P,
                        int(steps), state_constraints, int(batch))
     found = search_level(bound, P, float(search), int(count), int(max_cells),

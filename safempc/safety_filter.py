@@ -38,8 +38,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from safempc.models._validation import as_array, as_vector, check_positive
-from safempc.models.exceptions import DimensionError, ParameterError
+from safempc.models._validation import as_array, check_positive
+from safempc.models.exceptions import DimensionError, NonFiniteError, ParameterError
 from safempc.controller import TubeMPC
 from safempc.plan import InputSource, StepInfo
 
@@ -193,7 +193,7 @@ class SafetyFilter:
         DimensionError, NonFiniteError
             ``u_rl`` (or ``x``) of the wrong shape or not finite, before any solve.
         """
-        proposal = _proposal(u_rl, self.n_u)
+        proposal = check_action(u_rl, self.n_u, "u_rl")
         controller = self.controller
         controller.set_proposal(proposal, self.weight)
         u = np.asarray(controller.step(x), dtype=float).reshape(self.n_u)
@@ -251,14 +251,30 @@ class SafetyFilter:
         self.controller.update_model(x, u, x_next)
 
 
-def _proposal(u_rl: Any, n_u: int) -> NDArray[np.float64]:
-    """``u_rl`` as a finite vector (n_u,), or a typed error naming it."""
-    if isinstance(u_rl, (str, bytes)) or u_rl is None:
-        raise DimensionError(f"u_rl must be a numeric array of shape ({n_u},), got "
-                             f"{u_rl!r}")
+def check_action(action: Any, n_u: int, name: str = "action") -> NDArray[np.float64]:
+    """``action`` as a finite vector (n_u,) (a scalar when n_u = 1), or a typed error
+    naming ``name``: a policy's proposal to :class:`SafetyFilter` (``u_rl``) or an agent's
+    action to :class:`safempc.envs.PlantEnv` and its wrapper.
+
+    Raises
+    ------
+    DimensionError
+        Not numeric or of another shape.
+    NonFiniteError
+        NaN or infinite entries.
+    """
+    if action is None or isinstance(action, (str, bytes)):
+        raise DimensionError(f"{name} must be a numeric array of shape ({n_u},), got "
+                             f"{action!r}")
     try:
-        array = np.asarray(u_rl, dtype=np.float64)
+        array = np.asarray(action, dtype=np.float64)
     except (TypeError, ValueError) as error:
-        raise DimensionError(f"u_rl must be a numeric array of shape ({n_u},): "
+        raise DimensionError(f"{name} must be a numeric array of shape ({n_u},): "
                              f"{error}") from None
-    return as_vector(array, "u_rl", n_u).copy()
+    if array.ndim == 0 and n_u == 1:
+        array = array.reshape(1)
+    if array.shape != (n_u,):
+        raise DimensionError(f"{name} must have shape ({n_u},), got {array.shape}")
+    if not np.all(np.isfinite(array)):
+        raise NonFiniteError(f"{name} must be finite, got {array}")
+    return array.copy()

@@ -17,13 +17,15 @@ from numpy.typing import ArrayLike, NDArray
 from safempc.models._validation import as_matrix, as_vector, check_nonnegative, \
     check_positive
 from safempc.models.cartpole import CartPole
-from safempc.models.exceptions import DimensionError, NonFiniteError, ParameterError
+from safempc.models.exceptions import DimensionError, ParameterError
 from safempc.models.pendulum import InvertedPendulum
 from safempc.models.plant import Plant
 from safempc.config import SafeMPCConfig
 from safempc.polytope import Polytope
+from safempc.safety_filter import check_action
 
-__all__ = ["PlantEnv", "make_pendulum_env", "make_cartpole_env", "PENDULUM_STATE_BOUNDS"]
+__all__ = ["PlantEnv", "make_pendulum_env", "make_cartpole_env", "check_action",
+           "PENDULUM_STATE_BOUNDS"]
 
 Array = NDArray[np.float64]
 
@@ -201,33 +203,6 @@ class PlantEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
                 "violation": bool(smallest < -self.tolerance),
                 "input": None if applied is None else applied.copy(),
                 "input_clipped": bool(clipped)}
-
-
-def check_action(action: Any, n_u: int, name: str = "action") -> Array:
-    """``action`` as a finite vector (n_u,) (a scalar when n_u = 1), or a typed error.
-
-    Raises
-    ------
-    DimensionError
-        Not numeric or of another shape.
-    NonFiniteError
-        NaN or infinite entries.
-    """
-    if action is None or isinstance(action, (str, bytes)):
-        raise DimensionError(f"{name} must be a numeric array of shape ({n_u},), got "
-                             f"{action!r}")
-    try:
-        array = np.asarray(action, dtype=np.float64)
-    except (TypeError, ValueError) as error:
-        raise DimensionError(f"{name} must be a numeric array of shape ({n_u},): "
-                             f"{error}") from None
-    if array.ndim == 0 and n_u == 1:
-        array = array.reshape(1)
-    if array.shape != (n_u,):
-        raise DimensionError(f"{name} must have shape ({n_u},), got {array.shape}")
-    if not np.all(np.isfinite(array)):
-        raise NonFiniteError(f"{name} must be finite, got {array}")
-    return array.copy()
 
 
 def make_pendulum_env(**options: Any) -> PlantEnv:
