@@ -8,15 +8,18 @@ convention for affine laws ``u = K (x - p) + k``: ``u = K x``, i.e. ``K = -K_dlq
 
 from __future__ import annotations
 
+from typing import Any
+
 import control
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from safempc.models._validation import as_array, as_matrix, as_vector, check_symmetric_psd
 from safempc.models.exceptions import DimensionError, ParameterError
+from safempc.models.dynamics import PriorModel
 from safempc.models.plant import Plant
 
-__all__ = ["LQRBackup"]
+__all__ = ["LQRBackup", "default_gain"]
 
 Array = NDArray[np.float64]
 
@@ -179,3 +182,35 @@ def _frozen(array: Array) -> Array:
     out = np.array(array, dtype=np.float64)
     out.setflags(write=False)
     return out
+
+
+def default_gain(prior: PriorModel, backup: Any) -> NDArray[np.float64]:
+    """The LQR gain ``K`` (``u = K x``) of the prior linearised at the origin, with the
+    backup's weights ``Q`` and ``R``.
+
+    Parameters
+    ----------
+    prior : PriorModel
+        Linearised at ``x = 0, u = 0``.
+    backup : LQRBackup or any backup with LQR weights
+        Must have the LQR weights ``Q``, shape (n_x, n_x), and ``R``, shape (n_u, n_u),
+        as :class:`LQRBackup` has.
+
+    Returns
+    -------
+    ndarray, shape (n_u, n_x)
+
+    Raises
+    ------
+    ParameterError
+        The backup has no ``Q`` and ``R``.
+    """
+    Q = getattr(backup, "Q", None)
+    R = getattr(backup, "R", None)
+    if Q is None or R is None:
+        raise ParameterError("the backup has no Q and R weights; pass feedback_gains in the "
+                             "config")
+    A, B = prior.jacobians(np.zeros(prior.n_x), np.zeros(prior.n_u))
+    K, _, _ = control.dlqr(A, B, Q, R)
+    return -np.asarray(K, dtype=float)
+

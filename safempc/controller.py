@@ -24,7 +24,6 @@ import time
 import warnings
 from typing import Callable, Protocol
 
-import control
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -32,6 +31,7 @@ from safempc.models._validation import as_array, as_vector
 from safempc.models.dynamics import PriorModel
 from safempc.models.exceptions import DimensionError, ParameterError
 from safempc.models.residual import ResidualModel
+from safempc.backup import default_gain
 from safempc.config import MPCConfig, SafeMPCConfig, check_gains
 from safempc.exceptions import BackupWarning, OutsideConstraintsWarning, PlanningError
 from safempc.nlp import SafeMPCProblem, TubePredictor
@@ -471,35 +471,3 @@ def check_models(config: MPCConfig, prior: PriorModel, model: ResidualModel) -> 
     if model.n_inputs != n_x + n_u or model.n_outputs != n_x:
         raise DimensionError(f"model maps {model.n_inputs} -> {model.n_outputs}, needs "
                              f"{n_x + n_u} -> {n_x}")
-
-
-def default_gain(prior: PriorModel, backup: BackupController) -> NDArray[np.float64]:
-    """The LQR gain ``K`` (``u = K x``) of the prior linearised at the origin, with the
-    backup's weights ``Q`` and ``R``.
-
-    Parameters
-    ----------
-    prior : PriorModel
-        Linearised at ``x = 0, u = 0``.
-    backup : BackupController
-        Must have the LQR weights ``Q``, shape (n_x, n_x), and ``R``, shape (n_u, n_u),
-        as :class:`LQRBackup` has.
-
-    Returns
-    -------
-    ndarray, shape (n_u, n_x)
-
-    Raises
-    ------
-    ParameterError
-        The backup has no ``Q`` and ``R``.
-    """
-    Q = getattr(backup, "Q", None)
-    R = getattr(backup, "R", None)
-    if Q is None or R is None:
-        raise ParameterError("the backup has no Q and R weights; pass feedback_gains in the "
-                             "config")
-    A, B = prior.jacobians(np.zeros(prior.n_x), np.zeros(prior.n_u))
-    K, _, _ = control.dlqr(A, B, Q, R)
-    return -np.asarray(K, dtype=float)
-
