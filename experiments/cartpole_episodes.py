@@ -192,7 +192,7 @@ def mpc_config(config: Config, unit: dict[str, Any], plant: sm.CartPole,
         gains = config.feedback_gain_scale * sm.default_gain(prior, backup)
     settings = dict(beta=config.beta, objective="tracking", tracking=tracking,
                     performance=performance, feedback_gains=gains,
-                    solver=config.solver_options())
+                    **config.controller_settings())
     if unit["controller"] == "safempc":
         bound = noise_bound(config, plant)
         return sm.SafeMPCConfig.for_plant(plant, horizon=T, lipschitz=lipschitz,

@@ -29,7 +29,7 @@ __all__ = ["CONSTANTS", "CommonConfig", "ConfigError", "resolve", "parse_assignm
 #: new default (``experiments.registry.load_config``).
 LEGACY_DEFAULTS: dict[str, Any] = {"lengthscale_floor": 0.0, "noise_probability": 0.0,
                                    "tube": "ellipsoid", "constants": "sampled",
-                                   "gain_design": False}
+                                   "gain_design": False, "accept_feasible_iterates": False}
 
 C = TypeVar("C", bound="CommonConfig")
 
@@ -102,6 +102,10 @@ class CommonConfig:
         finds no plan from the origin at T = 3 or 5, and the cart-pole's safe set is not
         invariant under the backup with that noise box (sampled states leave X), so the
         noise-robust premise does not hold there yet.
+    accept_feasible_iterates : bool, default True
+        Controllers use the iterate of a solve that did not converge when it passes the
+        exact re-check (``MPCConfig.accept_feasible_iterates``); runs recorded before the
+        field existed resume with False.
     """
 
     horizons: tuple[int, ...] = (1, 2, 3, 4, 5)
@@ -122,6 +126,7 @@ class CommonConfig:
     constants: str = "sampled"
     lengthscale_floor: float = LENGTHSCALE_FLOOR
     noise_probability: float = 0.0
+    accept_feasible_iterates: bool = True
 
     def __post_init__(self) -> None:
         for name, value in to_dict(self).items():
@@ -168,6 +173,12 @@ class CommonConfig:
         """The Ipopt options of every controller of the experiment."""
         return sm.IpoptOptions(max_iter=self.solver_max_iter,
                                max_cpu_time=self.solver_max_cpu_time)
+
+    def controller_settings(self) -> dict[str, Any]:
+        """The ``MPCConfig`` fields every controller of the experiment shares: the solver
+        (:meth:`solver_options`) and ``accept_feasible_iterates``."""
+        return {"solver": self.solver_options(),
+                "accept_feasible_iterates": self.accept_feasible_iterates}
 
 
 def to_dict(config: Any) -> dict[str, Any]:

@@ -130,7 +130,7 @@ def mpc_config(config: Config, plant: Any, setting: str, horizon: int,
         return sm.SafeMPCConfig.for_plant(plant, horizon=horizon, lipschitz=lipschitz,
                                           beta=config.beta, objective="exploration",
                                           tube=config.tube, noise_shape=noise,
-                                          solver=config.solver_options())
+                                          **config.controller_settings())
     H = config.perf_horizon or horizon
     performance = sm.PerformanceTrajectory(
         H, shared_inputs=min(config.shared_inputs, H, horizon),
@@ -139,7 +139,7 @@ def mpc_config(config: Config, plant: Any, setting: str, horizon: int,
                                       beta=config.beta, objective="exploration_performance",
                                       performance=performance, tube=config.tube,
                                       noise_shape=noise,
-                                      solver=config.solver_options())
+                                      **config.controller_settings())
 
 
 def run_unit(config: Config, unit: dict[str, Any], io: UnitIO, progress: Progress) -> None:

@@ -118,7 +118,7 @@ def mpc_config(config: Config, plant: Any, horizon: int,
     return sm.SafeMPCConfig.for_plant(
         plant, horizon=horizon, lipschitz=lipschitz, beta=config.beta, tube=config.tube,
         objective="initial_std", initial_state_set=sm.Polytope.from_box(-box, box),
-        noise_shape=None if bound is None else bound.shape, solver=config.solver_options())
+        noise_shape=None if bound is None else bound.shape, **config.controller_settings())
 
 
 def run_unit(config: Config, unit: dict[str, Any], io: UnitIO, progress: Progress) -> None:

@@ -198,6 +198,12 @@ class MPCConfig(ABC):
         exact margins re-check >= 0; an RTI step whose iterate fails that check is a
         failed step (Algorithm 3's fallback), and its iterate is still the next step's
         warm start (a starting point, never a plan).
+    accept_feasible_iterates : bool, default True
+        A solve that ends without success (an iteration or CPU-time cap, a real-time
+        iteration short of the solver's own feasibility tolerance) still gives a plan when
+        its iterate is finite and passes the same exact re-check as a converged one:
+        Theorem 7 needs a feasible plan, not an optimal one. ``info.solver_success``
+        tells the two apart. False: only a successful solve is re-checked.
     margin_tolerance : float, default 1e-6
         Every tube constraint of the NLP is tightened by this back-off, so that a solution
         within the solver's tolerances still satisfies the exact constraints; a returned
@@ -220,6 +226,7 @@ class MPCConfig(ABC):
     performance: PerformanceTrajectory | None = None
     initial_state_set: Polytope | None = None
     solver: SolverSpec = field(default_factory=IpoptOptions)
+    accept_feasible_iterates: bool = True
     margin_tolerance: float = 1e-6
     strict: bool = False
     failures_before_warning: int = 10
@@ -235,6 +242,9 @@ class MPCConfig(ABC):
         object.__setattr__(self, "horizon", int(self.horizon))
         check_positive(self.beta, "beta")
         check_positive(self.margin_tolerance, "margin_tolerance")
+        if not isinstance(self.accept_feasible_iterates, (bool, np.bool_)):
+            raise ParameterError("accept_feasible_iterates must be True or False, got "
+                                 f"{self.accept_feasible_iterates!r}")
         try:
             object.__setattr__(self, "solver", solver_options(self.solver))
         except SolverInputError as error:

@@ -371,8 +371,11 @@ class TubeMPC:
 
     def _verify(self, state: NDArray[np.float64], theta: NDArray[np.float64],
                 result: SolveResult) -> tuple[Plan | None, str]:
-        """A plan from the result, if the solver succeeded and every margin holds."""
-        if not result.success:
+        """A plan from the result, if every margin holds and the solver succeeded (or, with
+        ``accept_feasible_iterates``, left a finite iterate)."""
+        usable = result.success or (self.config.accept_feasible_iterates
+                                    and bool(np.isfinite(result.x).all()))
+        if not usable:
             return None, result.status
         solution = self.problem.split(result.x)
         k = solution.k

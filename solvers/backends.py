@@ -10,7 +10,10 @@ object, which also carries the settings:
 - ``"rti"`` or an :class:`.SQPOptions` with ``real_time=True`` (the default when
   ``max_iter == 1``): the same solver doing Diehl's real-time iteration, at most
   ``max_iter`` full steps from the warm start; a solve succeeds when its point is feasible
-  to ``constr_viol_tol``, converged or not.
+  to ``constr_viol_tol``, converged or not. The preset takes one step with up to five
+  second-order corrections and ``constr_viol_tol=1e-6``, the controller's default
+  back-off (``margin_tolerance``): the tube constraints are tightened by 1e-6, so a point
+  within 1e-6 of them still has exact margins >= 0, which the controller re-checks.
 
 ``"sqp"`` and ``"rti"`` are this package's :class:`.SQPSolver`, not CasADi's
 ``sqpmethod`` (with its OSQP plugin): on the tube MPC problem in closed loop the latter
@@ -43,9 +46,11 @@ SolverOptions = Union[IpoptOptions, SQPOptions]
 #: A backend name or an options object.
 SolverSpec = Union[str, IpoptOptions, SQPOptions]
 
-#: What each name stands for: the options' defaults, with one iteration for "rti".
-PRESETS: dict[str, SolverOptions] = {"ipopt": IpoptOptions(), "sqp": SQPOptions(),
-                                     "rti": SQPOptions(max_iter=1)}
+#: What each name stands for: the options' defaults; for "rti" one iteration with up to
+#: five second-order corrections, feasible to the controller's back-off (module docstring).
+PRESETS: dict[str, SolverOptions] = {
+    "ipopt": IpoptOptions(), "sqp": SQPOptions(),
+    "rti": SQPOptions(max_iter=1, corrections=5, constr_viol_tol=1e-6)}
 
 
 def solver_options(spec: SolverSpec) -> SolverOptions:
@@ -60,7 +65,8 @@ def solver_options(spec: SolverSpec) -> SolverOptions:
     -------
     IpoptOptions or SQPOptions
         For a name, its entry of :data:`PRESETS`: ``IpoptOptions()``, ``SQPOptions()``
-        and ``SQPOptions(max_iter=1)`` (real-time mode on).
+        and ``SQPOptions(max_iter=1, corrections=5, constr_viol_tol=1e-6)`` (real-time
+        mode on).
 
     Raises
     ------

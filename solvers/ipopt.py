@@ -11,6 +11,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .functions import jit_options
 from .interrupts import signals_reraised
 from .problem import NLPProblem, SolveResult, SolverInputError
 
@@ -49,6 +50,10 @@ class IpoptOptions:
     record_time : bool, default False
         Record CasADi's per-function timers (``t_wall_nlp_hess_l``, ``t_wall_nlp_jac_g``,
         ``t_wall_total``, ...) in :attr:`SolveResult.stats`, for benchmarks.
+    jit : bool, default False
+        JIT-compile every function Ipopt evaluates with the system's C compiler
+        (:func:`.functions.jit_options`); the compile runs once per solver object, when
+        the solver is built (the cold and the warm-start solver compile separately).
     extra : mapping, optional
         Further Ipopt options by name (without the ``ipopt.`` prefix).
     """
@@ -63,6 +68,7 @@ class IpoptOptions:
     linear_solver: str = "mumps"
     print_level: int = 0
     record_time: bool = False
+    jit: bool = False
     extra: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -73,6 +79,10 @@ class IpoptOptions:
             _check_positive("max_cpu_time", self.max_cpu_time, "a positive number or math.inf")
         for name in ("tol", "constr_viol_tol", "warm_mu_init"):
             _check_positive(name, getattr(self, name), "a positive number")
+        for name in ("exact_hessian", "warm_start", "record_time", "jit"):
+            if not isinstance(getattr(self, name), bool):
+                raise SolverInputError(f"{name} must be True or False, "
+                                       f"got {getattr(self, name)!r}")
         object.__setattr__(self, "extra", dict(self.extra))
 
     def casadi_options(self, warm: bool) -> dict[str, Any]:
@@ -100,8 +110,9 @@ class IpoptOptions:
                 "warm_start_mult_bound_push": 1e-9,
             })
         ipopt.update(self.extra)
-        return {"ipopt": ipopt, "print_time": False, "record_time": bool(self.record_time),
-                "error_on_fail": False}
+        options = {"ipopt": ipopt, "print_time": False, "record_time": bool(self.record_time),
+                   "error_on_fail": False}
+        return {**options, **jit_options()} if self.jit else options
 
 
 def _check_positive(name: str, value: Any, expected: str) -> None:

@@ -299,6 +299,11 @@ class ConvexQP:
         qp = self._osqp
         qp.update(q=q, l=lower, u=upper, Px=self.Px, Ax=self.Ax)
         qp.warm_start(x=np.zeros(self.n), y=y0)
+        return self._finish()
+
+    def _finish(self) -> QPSolution:
+        """Run OSQP from its warm start (with the capped-QP retry) into a solution."""
+        qp = self._osqp
         # OSQP 1.x prints "Polishing not needed ..." through Python's sys.stdout even
         # with verbose=False; it is discarded (output of other threads meanwhile too).
         with contextlib.redirect_stdout(_DISCARD):
@@ -314,6 +319,22 @@ class ConvexQP:
                           x=np.array(result.x, dtype=np.float64),
                           y=np.array(result.y, dtype=np.float64),
                           iterations=int(result.info.iter))
+
+    def resolve_bounds(self, lower: NDArray[np.float64], upper: NDArray[np.float64],
+                       x0: NDArray[np.float64], y0: NDArray[np.float64]) -> QPSolution:
+        """Solve again with new bounds only: ``P``, ``A`` and ``q`` stay those of the last
+        :meth:`solve`, so OSQP reuses its factorisation; warm-started at ``(x0, y0)``.
+
+        Parameters
+        ----------
+        lower, upper : ndarray, shape (m + n,)
+        x0 : ndarray, shape (n,)
+        y0 : ndarray, shape (m + n,)
+        """
+        qp = self._osqp
+        qp.update(l=lower, u=upper)
+        qp.warm_start(x=x0, y=y0)
+        return self._finish()
 
     def _retry(self, capped):  # type: ignore[no-untyped-def]
         """The polished solution at ``retry_eps`` from OSQP's last iterate, or ``capped``."""

@@ -23,7 +23,13 @@ Real-time iteration (``real_time=True``, the default when ``max_iter == 1``): at
 ``max_iter`` full (undamped) steps from the given warm start, as in Diehl's RTI scheme; the
 result is a success only when the returned point satisfies every constraint to
 ``constr_viol_tol`` (status ``'Feasible_Point_Found'``, or ``'Solve_Succeeded'`` when the
-KKT test passed as well).
+KKT test passed as well). A full step that violates the constraints can be followed by up
+to ``corrections`` second-order corrections (Nocedal and Wright, Section 18.3): the QP
+solved again with the same matrices and its constraint bounds shifted by the linearisation
+error ``g(x + d) - g(x) - J_g d`` at the trial point, from ``x``; each costs one evaluation
+of ``f`` and ``g`` and one OSQP solve that reuses the factorisation. A correction changes
+where the step lands, not what a success means: the returned point is still checked
+against every constraint.
 
 Not covered: a QP whose linearised constraints are inconsistent ends the solve as
 ``'Infeasible_Problem_Detected'`` (no elastic mode), even where the NLP is feasible; there
@@ -42,6 +48,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .functions import BufferedFunction, jitted
 from .interrupts import signals_reraised
 from .ipopt import _vector
 from .problem import NLPProblem, SolveResult, SolverInputError
@@ -91,6 +98,12 @@ class SQPOptions:
     expand : bool, default False
         Expand the derivative functions to CasADi SX (faster evaluation for scalar-heavy
         graphs, a larger build; fails for graphs with MX-only operations).
+    corrections : int, default 0
+        Second-order corrections after an infeasible full step, in real-time mode (see the
+        module docstring); 0: none.
+    jit : bool, default False
+        JIT-compile the derivative functions with the system's C compiler
+        (:func:`.functions.jit_options`); the compile runs once, when the solver is built.
     """
 
     max_iter: int = 50
@@ -108,6 +121,8 @@ class SQPOptions:
     qp_max_iter: int = 4000
     qp_polish: bool = True
     expand: bool = False
+    corrections: int = 0
+    jit: bool = False
 
     def __post_init__(self) -> None:
         for name in ("max_iter", "max_block", "qp_max_iter"):
@@ -128,7 +143,11 @@ class SQPOptions:
         if self.regularisation not in REGULARISATIONS:
             raise SolverInputError(f"regularisation must be one of {list(REGULARISATIONS)}, "
                                    f"got {self.regularisation!r}")
-        for name in ("line_search", "qp_polish", "expand"):
+        if not (isinstance(self.corrections, (int, np.integer))
+                and not isinstance(self.corrections, bool) and self.corrections >= 0):
+            raise SolverInputError(f"corrections must be an integer >= 0, "
+                                   f"got {self.corrections!r}")
+        for name in ("line_search", "qp_polish", "expand", "jit"):
             if not isinstance(getattr(self, name), bool):
                 raise SolverInputError(f"{name} must be True or False, "
                                        f"got {getattr(self, name)!r}")
@@ -143,26 +162,6 @@ class SQPOptions:
         return {"verbose": False, "eps_abs": float(self.qp_eps), "eps_rel": float(self.qp_eps),
                 "max_iter": int(self.qp_max_iter), "polishing": bool(self.qp_polish),
                 "warm_starting": True, "eps_prim_inf": 1e-7, "eps_dual_inf": 1e-7}
-
-
-class _Buffered:
-    """A CasADi function evaluated through its zero-copy buffer into fixed arrays."""
-
-    def __init__(self, function: ca.Function) -> None:
-        self.function = function
-        self.args = [np.zeros(function.nnz_in(i)) for i in range(function.n_in())]
-        self.res = [np.zeros(function.nnz_out(i)) for i in range(function.n_out())]
-        self._buffer, self._eval = function.buffer()
-        for i, array in enumerate(self.args):
-            self._buffer.set_arg(i, memoryview(array))
-        for i, array in enumerate(self.res):
-            self._buffer.set_res(i, memoryview(array))
-
-    def __call__(self, *args: Array) -> list[Array]:
-        for slot, value in zip(self.args, args):
-            slot[:] = value
-        self._eval()
-        return self.res
 
 
 class SQPSolver:
@@ -192,7 +191,10 @@ class SQPSolver:
                      ca.Function("sqp_hess", [x, p, lam], [ca.triu(hess)])]
         if self.options.expand:
             functions = [function.expand() for function in functions]
-        self._fg, self._derivs, self._hess = (_Buffered(function) for function in functions)
+        if self.options.jit:
+            functions = [jitted(function) for function in functions]
+        self._fg, self._derivs, self._hess = (BufferedFunction(function)
+                                              for function in functions)
         self._convexify = HessianConvexifier(
             self._hess.function.sparsity_out(0), self.options.regularisation,
             self.options.min_eigenvalue, self.options.max_block)
@@ -273,7 +275,7 @@ class _Run:
         self.f = math.nan
         self.lam = np.zeros(self.m + self.n)
         self.iterations, self.qp_iterations, self.line_search_trials = 0, 0, 0
-        self.modified_hessians, self.mu = 0, 0.0
+        self.modified_hessians, self.mu, self.corrections = 0, 0.0, 0
         self.kkt = (math.inf, math.inf, math.inf)
 
     @property
@@ -297,6 +299,7 @@ class _Run:
         return {"iter_count": self.iterations, "qp_iterations": self.qp_iterations,
                 "line_search_trials": self.line_search_trials,
                 "modified_hessians": self.modified_hessians, "penalty": self.mu,
+                "corrections": self.corrections,
                 "primal_infeasibility": primal, "stationarity": stationarity,
                 "complementarity": complementarity}
 
@@ -364,7 +367,7 @@ class _Run:
                 if "infeasible" in sol.status and "dual" not in sol.status:
                     return f"Infeasible_Problem_Detected (QP {sol.status})", False
                 return f"QP_Failed ({sol.status})", False
-            step = self._step(sol.x, sol.y, grad)
+            step = self._step(sol.x, sol.y, grad, jac_nz)
             if isinstance(step, str):
                 return step, False
             grad, jac_nz = step
@@ -372,12 +375,14 @@ class _Run:
             return "Feasible_Point_Found", True
         return "Maximum_Iterations_Exceeded", False
 
-    def _step(self, d: Array, y: Array, grad: Array) -> str | tuple[Array, Array]:
-        """Take the (damped) step ``d``; returns a failure status, or the gradient and
-        Jacobian nonzeros at the new point.
+    def _step(self, d: Array, y: Array, grad: Array, jac_nz: Array
+              ) -> str | tuple[Array, Array]:
+        """Take the (damped or corrected) step ``d``; returns a failure status, or the
+        gradient and Jacobian nonzeros at the new point.
 
         The full step is evaluated with derivatives (it is accepted near a solution, and
-        always in real-time mode); shorter trials evaluate only ``f`` and ``g``.
+        always in real-time mode); shorter trials and corrections evaluate only ``f`` and
+        ``g``.
         """
         opt = self.opt
         alpha = 1.0
@@ -400,9 +405,35 @@ class _Run:
                 f_t, v_t = self._point(np.clip(self.x + alpha * d, self.lbx, self.ubx))
             if alpha < 1.0:
                 f_t, v_t, grad_t, jac_t = self._point_and_derivatives(v_t[self.m:])
+        elif opt.corrections and opt.real_time:
+            d, y = self._corrected(d, y, jac_nz)
+            f_t, v_t, grad_t, jac_t = self._point_and_derivatives(
+                np.clip(self.x + d, self.lbx, self.ubx))
         else:
             f_t, v_t, grad_t, jac_t = self._point_and_derivatives(
                 np.clip(self.x + d, self.lbx, self.ubx))
         self.f, self.v = f_t, v_t
         self.lam = self.lam + alpha * (y - self.lam)
         return grad_t, jac_t
+
+    def _corrected(self, d: Array, y: Array, jac_nz: Array) -> tuple[Array, Array]:
+        """The step and QP multipliers after up to ``corrections`` second-order corrections
+        of the full step ``d`` (stops at the first feasible trial point or failed QP)."""
+        m, rows, cols = self.m, self.s._jac_rows, self.s._jac_cols
+        for _ in range(self.opt.corrections):
+            _, v_t = self._point(np.clip(self.x + d, self.lbx, self.ubx))
+            primal = float(np.maximum(self.lower[:m] - v_t[:m], v_t[:m] - self.upper[:m])
+                           .max(initial=0.0))
+            if not np.isfinite(v_t).all() or primal <= self.opt.constr_viol_tol:
+                break
+            error = np.zeros(m + self.n)  # the x rows are linear: no error there
+            error[:m] = v_t[:m] - self.v[:m] - np.bincount(rows, weights=jac_nz * d[cols],
+                                                           minlength=m)
+            self.corrections += 1
+            sol = self.s._qp.resolve_bounds(self.lower - self.v - error,
+                                            self.upper - self.v - error, d, y)
+            self.qp_iterations += sol.iterations
+            if not sol.ok:
+                break
+            d, y = sol.x, sol.y
+        return d, y

@@ -2,8 +2,10 @@
 
 One case is a plant, a safety horizon T, a GP capacity, a solver backend and JIT on or
 off. Per case, one closed-loop run on the true plant (noise on, GP updated after every
-step, as in :mod:`experiments.benchmarks.bench_controller`: the pendulum explores, the
-cart-pole tracks the cart to x = 2.5 m) gives the solve time per step (median, p90, max),
+step, as in :mod:`experiments.benchmarks.bench_controller`: the pendulum explores with
+the ellipsoid tube and sampled constants, the cart-pole tracks the cart to x = 2.5 m with
+the tube of its experiment: zonotope, guaranteed constants, gains designed from the
+origin) gives the solve time per step (median, p90, max),
 the median iteration count and the share of steps with a new verified plan, together
 with the NLP build time and the solver build time (with JIT, the C compile is in it).
 
@@ -25,13 +27,9 @@ exception.
 
 from __future__ import annotations
 
-import atexit
 import dataclasses
 import itertools
 import math
-import os
-import shutil
-import tempfile
 import time
 from dataclasses import dataclass, field, fields
 from typing import Any, Callable, Iterable, Sequence
@@ -45,68 +43,20 @@ from experiments.benchmarks.bench_controller import (CARTPOLE_TRACKING, HYPER_SE
                                                      SEED)
 from safempc.simulation import simulate
 from safempc.solvers import (IpoptOptions, IpoptSolver, NLPProblem, SolveResult,
-                             SQPOptions, SQPSolver)
-from safempc.solvers.sqp import _Buffered
+                             SQPSolver)
+from safempc.solvers.backends import PRESETS
+from safempc.solvers.functions import BufferedFunction, jit_options
 
-__all__ = ["BACKENDS", "HORIZONS", "SIZES", "JIT_OPTIONS", "Case", "Row", "backend_factory",
-           "jit_options", "make_cases", "prepare", "limit_functions", "per_step_limit",
-           "run_case", "run_suite"]
+__all__ = ["BACKENDS", "HORIZONS", "SIZES", "Case", "Row", "backend_factory", "make_cases",
+           "prepare", "limit_functions", "per_step_limit", "run_case", "run_suite"]
 
 HORIZONS = (1, 2, 5, 10)
 SIZES = (25, 150, 500)
 BACKENDS = ("ipopt", "sqp", "rti")
-#: CasADi's JIT through the shell compiler (the system's C compiler), without
-#: optimisation flags (issue 20 found ``-O1`` slower than none on these graphs).
-JIT_OPTIONS: dict[str, Any] = {"jit": True, "compiler": "shell",
-                               "jit_options": {"verbose": False}}
-_JIT_DIRECTORY: list[str] = []
-
-
-def jit_options() -> dict[str, Any]:
-    """:data:`JIT_OPTIONS` with the compiler's files in a temporary directory of this
-    process (removed at exit) instead of the working directory."""
-    if not _JIT_DIRECTORY:
-        directory = tempfile.mkdtemp(prefix="safempc-jit-")
-        atexit.register(shutil.rmtree, directory, True)
-        _JIT_DIRECTORY.append(directory)
-    return {**JIT_OPTIONS, "jit_options": {**JIT_OPTIONS["jit_options"],
-                                           "directory": _JIT_DIRECTORY[0] + os.sep}}
-
-
 #: Repeated evaluations of the limit functions per solver point.
 LIMIT_REPEATS = 3
 
 SolverFactory = Callable[[NLPProblem], Any]
-
-
-@dataclass(frozen=True)
-class _JitIpoptOptions(IpoptOptions):
-    """:class:`IpoptOptions` whose ``nlpsol`` is JIT-compiled (every oracle function)."""
-
-    def casadi_options(self, warm: bool) -> dict[str, Any]:
-        return {**super().casadi_options(warm), **jit_options()}
-
-
-def _jitted(function: ca.Function) -> ca.Function:
-    """``function`` behind a JIT-compiled MX wrapper (same inputs, outputs, sparsity)."""
-    args = [ca.MX.sym(function.name_in(i), function.sparsity_in(i))
-            for i in range(function.n_in())]
-    out = function(*args)
-    out = list(out) if isinstance(out, (list, tuple)) else [out]
-    return ca.Function(function.name() + "_jit", args, out, jit_options())
-
-
-class _JitSQPSolver(SQPSolver):
-    """:class:`SQPSolver` with its three derivative functions JIT-compiled.
-
-    ``SQPOptions`` has no JIT setting, so the built functions are replaced by compiled
-    wrappers of the same sparsity (the OSQP workspace, built on that sparsity, stays).
-    """
-
-    def __init__(self, problem: NLPProblem, options: SQPOptions | None = None) -> None:
-        super().__init__(problem, options)
-        self._fg, self._derivs, self._hess = (_Buffered(_jitted(b.function))
-                                              for b in (self._fg, self._derivs, self._hess))
 
 
 def backend_factory(name: str, jit: bool) -> SolverFactory:
@@ -116,9 +66,9 @@ def backend_factory(name: str, jit: bool) -> SolverFactory:
     ----------
     name : {"ipopt", "sqp", "rti"}
         Ipopt with the controller's default options; SQP with OSQP subproblems; its
-        real-time iteration ``SQPOptions(max_iter=1)``.
+        real-time iteration (the ``"rti"`` preset, ``safempc.solvers.backends.PRESETS``).
     jit : bool
-        JIT-compile the backend's CasADi functions (:func:`jit_options`).
+        JIT-compile the backend's CasADi functions (:func:`safempc.solvers.functions.jit_options`).
 
     Returns
     -------
@@ -126,12 +76,11 @@ def backend_factory(name: str, jit: bool) -> SolverFactory:
         ``factory(problem) -> NLPSolver``.
     """
     if name == "ipopt":
-        options = _JitIpoptOptions() if jit else IpoptOptions()
+        options = IpoptOptions(jit=jit)
         return lambda problem: IpoptSolver(problem, options)
     if name in ("sqp", "rti"):
-        sqp = SQPOptions(max_iter=1) if name == "rti" else SQPOptions()
-        solver = _JitSQPSolver if jit else SQPSolver
-        return lambda problem: solver(problem, sqp)
+        sqp = dataclasses.replace(PRESETS[name], jit=jit)
+        return lambda problem: SQPSolver(problem, sqp)
     raise ValueError(f"backend must be one of {list(BACKENDS)}, got {name!r}")
 
 
@@ -280,7 +229,7 @@ def per_step_limit(problem: NLPProblem, points: Iterable[tuple[np.ndarray, np.nd
     wall_ms, cpu_ms : float
         Medians of the wall-clock and of the thread CPU time; NaN when there is no point.
     """
-    jac, hess = (_Buffered(f) for f in limit_functions(problem, jit))
+    jac, hess = (BufferedFunction(f) for f in limit_functions(problem, jit))
     wall, cpu = [], []
     for x, p, lam in points:
         for _ in range(repeats):
@@ -294,15 +243,42 @@ def per_step_limit(problem: NLPProblem, points: Iterable[tuple[np.ndarray, np.nd
     return float(np.median(wall)) * 1e3, float(np.median(cpu)) * 1e3
 
 
+#: Iterations of the cart-pole's gain design (``safempc.design_tube_gains``, not timed).
+GAIN_DESIGN_ITERATIONS = 100
+
+
 def _controller(prepared: _Prepared, case: Case, gp: Any,
                 factory: SolverFactory) -> sm.SafeMPC:
-    objective: dict[str, Any] = ({"objective": "exploration"} if case.plant == "pendulum"
-                                 else {"objective": "tracking",
-                                       "tracking": CARTPOLE_TRACKING})
-    config = sm.SafeMPCConfig.for_plant(prepared.plant, horizon=case.horizon,
-                                        lipschitz=prepared.learned.lipschitz, **objective)
-    return sm.SafeMPC(config, prepared.plant.prior(), gp,
-                      sm.LQRBackup.for_plant(prepared.plant), solver=factory)
+    """The case's SafeMPC. The pendulum explores with the ellipsoid tube and the setup's
+    sampled constants; the cart-pole tracks with the tube that fits it, as in its
+    experiment: the zonotope and the GP's guaranteed constants (its gains are designed by
+    :func:`_design_gains`, after the build is timed)."""
+    plant = prepared.plant
+    if case.plant == "pendulum":
+        config = sm.SafeMPCConfig.for_plant(plant, horizon=case.horizon,
+                                            lipschitz=prepared.learned.lipschitz,
+                                            objective="exploration")
+        return sm.SafeMPC(config, plant.prior(), gp, sm.LQRBackup.for_plant(plant),
+                          solver=factory)
+    model = sm.GuaranteedResidual(gp)
+    config = sm.SafeMPCConfig.for_plant(plant, horizon=case.horizon, lipschitz=model.terms(),
+                                        objective="tracking", tracking=CARTPOLE_TRACKING,
+                                        tube="zonotope")
+    return sm.SafeMPC(config, plant.prior(), model, sm.LQRBackup.for_plant(plant),
+                      solver=factory)
+
+
+def _design_gains(case: Case, controller: sm.SafeMPC) -> None:
+    """The cart-pole's gains for the tube, designed from the origin (T > 1)."""
+    if case.plant != "cartpole" or case.horizon == 1:
+        return
+    config = controller.config
+    design = sm.design_tube_gains(controller.predictor, case.horizon, config.safe_set,
+                                  controller.gains, state=np.zeros(config.n_x),
+                                  state_constraints=config.state_constraints,
+                                  input_constraints=config.input_constraints,
+                                  max_iter=GAIN_DESIGN_ITERATIONS)
+    controller.set_gains(design.gains)
 
 
 def run_case(case: Case, steps: int, prepared: _Prepared) -> Row:
@@ -325,6 +301,7 @@ def run_case(case: Case, steps: int, prepared: _Prepared) -> Row:
         controller = _controller(prepared, case, gp, factory)
         total = time.perf_counter() - start
         row.solver_build_s, row.nlp_build_s = built[0], total - built[0]
+        _design_gains(case, controller)
         recorder = _Recorder(controller.solver)
         record = simulate(prepared.plant, controller, np.zeros(prepared.plant.n_x), steps,
                           learn=True, rng=np.random.default_rng(prepared.noise_seed))

@@ -16,7 +16,7 @@ from experiments.benchmarks import report, suite
 from experiments.benchmarks.suite import Case, Row
 from experiments.cli import main
 from experiments.config import ConfigError
-from safempc.solvers import NLPProblem
+from safempc.solvers import NLPProblem, functions
 
 QUICK_CASES = {("pendulum", T, 25, backend, "False") for T in (1, 2)
                for backend in ("ipopt", "rti")}
@@ -183,7 +183,7 @@ def test_jit_limit_functions_agree_and_leave_no_files(tmp_path: Path,
 
 
 def test_failed_jit_is_a_row_not_a_crash(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setitem(suite.JIT_OPTIONS, "jit_options",
+    monkeypatch.setitem(functions.JIT_OPTIONS, "jit_options",
                         {"compiler": "/nonexistent/cc", "verbose": False})
     row = suite.run_case(Case("pendulum", 1, 25, "rti", True), 2,
                          suite.prepare("pendulum", cheap=True))

@@ -130,10 +130,13 @@ def _plans(run: Path, name: str) -> int:
 @pytest.mark.parametrize("limit", ["solver_max_iter=1", "solver_max_cpu_time=1e-9"])
 def test_solver_limits_reach_every_controller(name, limit, quick_run, cli, tmp_path) -> None:
     # Neither one Ipopt iteration nor a nanosecond of CPU time is enough to converge, so
-    # a run whose controllers really get the config's solver options has no verified
-    # plan at all, where the default has some.
+    # a run whose controllers really get the config's solver options, and plan only with
+    # converged solves, has no verified plan at all, where the default has some. With
+    # accept_feasible_iterates (the default) the capped solves' iterates may plan, so
+    # that setting must reach every controller too.
     assert _plans(quick_run(name), name) > 0
-    capped = cli([name, "--quick", "--set", limit], tmp_path)
+    capped = cli([name, "--quick", "--set", limit, "--set", "accept_feasible_iterates=false"],
+                 tmp_path)
     assert _plans(capped, name) == 0
 
 

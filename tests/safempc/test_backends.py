@@ -84,7 +84,8 @@ def test_the_name_selects_the_backend_and_its_mode() -> None:
     assert _config(2, solver=SQPOptions(max_iter=3, real_time=True)).backend == "rti"
     assert _config(2, solver=SQPOptions(max_iter=3)).backend == "sqp"
     assert _config(2, solver="ipopt").solver == IpoptOptions()
-    assert _config(2, solver="rti").solver == SQPOptions(max_iter=1)
+    assert _config(2, solver="rti").solver == SQPOptions(max_iter=1, corrections=5,
+                                                         constr_viol_tol=1e-6)
     assert _config(2, solver="sqp").solver == SQPOptions()
 
 
@@ -113,11 +114,11 @@ class _Faulty:
 
 @pytest.mark.parametrize("backend", ["sqp", "rti"])
 def test_failed_solves_fall_back_to_the_shifted_plan_then_the_backup(backend: str) -> None:
-    """A failed solve is a failed step even when its point is feasible (the real
-    solution marked as failed): Algorithm 3 applies the shifted plan, then the backup.
-    RTI must not accept its unverified iterate as a plan."""
+    """Without ``accept_feasible_iterates`` a failed solve is a failed step even when its
+    point is feasible (the real solution marked as failed): Algorithm 3 applies the
+    shifted plan, then the backup."""
     horizon = 3
-    config = _config(horizon, solver=backend)
+    config = _config(horizon, solver=backend, accept_feasible_iterates=False)
     backup = _Backup()
     controller = SafeMPC(config, LinearModel(A, B), ConstantResidual(2, 1), backup,
                          solver=_Faulty(config.solver, n_ok=1))
@@ -137,6 +138,37 @@ def test_failed_solves_fall_back_to_the_shifted_plan_then_the_backup(backend: st
         else:
             np.testing.assert_allclose(u, backup(x), atol=1e-12)
     assert sources == [InputSource.SHIFTED] * (horizon - 1) + [InputSource.BACKUP] * 2
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_failed_solve_whose_iterate_passes_the_re_check_is_a_plan(backend: str) -> None:
+    """With ``accept_feasible_iterates`` (the default) the same failed-but-feasible solves
+    give plans, marked as not converged; a failed solve whose iterate is not finite, or
+    violates a margin, still falls back."""
+    config = _config(3, solver=backend)
+    assert config.accept_feasible_iterates
+    controller = SafeMPC(config, LinearModel(A, B), ConstantResidual(2, 1), _Backup(),
+                         solver=_Faulty(config.solver, n_ok=1))
+    x = np.array([0.5, -0.3])
+    u = controller.step(x)
+    for _ in range(3):
+        x = A @ x + B @ u
+        u = controller.step(x)
+        info = controller.info
+        assert info.source is InputSource.PLAN and info.feasible
+        assert not info.solver_success and info.status == "mocked failure"
+        assert controller.plan.min_margin >= 0
+        np.testing.assert_allclose(u, controller.plan.k[0], atol=0)
+    for broken in (np.nan, 5e3):   # a non-finite iterate; one far outside the constraints
+        def bad(result: SolveResult, value: float = broken) -> SolveResult:
+            return SolveResult(False, "Maximum_Iterations_Exceeded", 1, 1e-3,
+                               np.full_like(result.x, value), result.f, result.g,
+                               result.lam_x, result.lam_g)
+        failing = _controller(backend, 3, _Recording(backend, [None, bad]))
+        y = np.array([0.5, -0.3])
+        v = failing.step(y)
+        failing.step(A @ y + B @ v)
+        assert failing.info.source is InputSource.SHIFTED and not failing.info.feasible
 
 
 #: OSQP's status texts.
@@ -162,8 +194,10 @@ def test_osqp_failures_are_failed_steps_not_exceptions(backend: str, fault: str,
                                                        expected: str) -> None:
     """OSQP reports primal infeasibility, its iteration cap or a non-convex QP (after
     the regularisation), or raises: step() returns the fallback's input and info says
-    why; the next healthy QP plans again."""
-    controller = _controller(backend)
+    why; the next healthy QP plans again. (With ``accept_feasible_iterates`` the solver's
+    last iterate, here its start, would pass the re-check and plan: that is tested
+    above.)"""
+    controller = _controller(backend, accept_feasible_iterates=False)
     qp = controller.solver._qp._osqp
     real_solve = qp.solve
     n, m = controller.problem.nlp.n_x, controller.problem.nlp.n_g

@@ -72,7 +72,8 @@ def test_many_failed_solves_in_a_row_are_counted_and_warned(controller_parts) ->
     plant, backup, learned = controller_parts
     options = dataclasses.replace(sm.IpoptOptions(), max_iter=1)   # every solve stops unconverged
     config = sm.SafeMPCConfig.for_plant(plant, horizon=2, lipschitz=learned.lipschitz,
-                                        solver=options, failures_before_warning=3)
+                                        solver=options, failures_before_warning=3,
+                                        accept_feasible_iterates=False)
     controller = sm.SafeMPC(config, plant.prior(), learned.gp, backup)
     counts = []
     with pytest.warns(BackupWarning, match="no plan in 3 consecutive steps") as caught:

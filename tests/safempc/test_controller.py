@@ -67,7 +67,8 @@ def test_first_input_equals_lqr_without_model_error(horizon: int) -> None:
 
 
 class _FailAfter:
-    """A solver factory whose solver succeeds ``n_ok`` times, then fails."""
+    """A solver factory whose solver succeeds ``n_ok`` times, then fails with no usable
+    iterate (NaN), so that not even ``accept_feasible_iterates`` can plan with it."""
 
     def __init__(self, n_ok: int) -> None:
         self.n_ok = n_ok
@@ -83,8 +84,9 @@ class _FailAfter:
                 result = real.solve(*args, **kwargs)
                 if outer.calls <= outer.n_ok:
                     return result
-                return SolveResult(False, "mocked failure", 3, 1e-3, result.x, result.f,
-                                   result.g, result.lam_x, result.lam_g)
+                return SolveResult(False, "mocked failure", 3, 1e-3,
+                                   np.full_like(result.x, np.nan), result.f, result.g,
+                                   result.lam_x, result.lam_g)
 
         return Solver()
 

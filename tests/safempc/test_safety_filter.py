@@ -40,7 +40,8 @@ class _Backup:
 
 
 class _Counting:
-    """A solver factory that counts solves and fails (as a result) once ``fail`` is set."""
+    """A solver factory that counts solves and fails (as a result, with no usable iterate)
+    once ``fail`` is set."""
 
     def __init__(self) -> None:
         self.calls, self.fail = 0, False
@@ -55,8 +56,9 @@ class _Counting:
                 result = real.solve(*args, **kwargs)
                 if not outer.fail:
                     return result
-                return SolveResult(False, "mocked failure", 3, 1e-3, result.x, result.f,
-                                   result.g, result.lam_x, result.lam_g)
+                return SolveResult(False, "mocked failure", 3, 1e-3,
+                                   np.full_like(result.x, np.nan), result.f, result.g,
+                                   result.lam_x, result.lam_g)
 
         return Solver()
 

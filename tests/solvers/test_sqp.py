@@ -388,12 +388,51 @@ def test_real_time_step_with_linear_constraints_is_feasible_not_converged() -> N
     assert result.iterations == 1 and result.g[0] <= 0.5 + 1e-8
 
 
+def _disk_projection() -> NLPProblem:
+    """min (x0 - 2)^2 + (x1 - 1)^2  s.t.  x0^2 + x1^2 <= 1: a convex constraint that a
+    linearisation under-estimates, so a full step from inside lands outside."""
+    x = ca.MX.sym("x", 2)
+    return NLPProblem(x=x, p=ca.MX.sym("p", 0), f=(x[0] - 2) ** 2 + (x[1] - 1) ** 2,
+                      g=ca.sumsqr(x))
+
+
+def test_second_order_corrections_bring_an_infeasible_real_time_step_inside() -> None:
+    problem, start = _disk_projection(), [0.8, 0.3]
+    bounds = ([-5, -5], [5, 5], [-np.inf], [1.0])
+    plain = SQPSolver(problem, SQPOptions(max_iter=1)).solve(start, [], *bounds)
+    assert not plain.success and plain.g[0] > 1.0 + 1e-3      # the full step is outside
+    assert plain.stats["corrections"] == 0
+    corrected = SQPSolver(problem, SQPOptions(max_iter=1, corrections=10)).solve(
+        start, [], *bounds)
+    assert corrected.success and corrected.status == "Feasible_Point_Found"
+    assert corrected.iterations == 1 and 1 <= corrected.stats["corrections"] <= 10
+    assert corrected.g[0] <= 1.0 + 1e-8
+    np.testing.assert_allclose(corrected.g[0], ca.sumsqr(ca.DM(corrected.x)).__float__(),
+                               rtol=1e-12)            # g is that of the returned point
+    # The correction moves the point along the boundary towards the solution, not back
+    # to the start: the objective is below the start's.
+    assert corrected.f < (start[0] - 2) ** 2 + (start[1] - 1) ** 2
+
+
+def test_corrections_are_not_taken_after_a_feasible_step_nor_outside_real_time() -> None:
+    x = ca.MX.sym("x", 2)
+    linear = NLPProblem(x=x, p=ca.MX.sym("p", 0), f=ca.sumsqr(x - 3), g=x[0] + x[1])
+    result = SQPSolver(linear, SQPOptions(max_iter=1, corrections=5)).solve(
+        [0.0, 0.0], [], [-5, -5], [5, 5], [-np.inf], [1.0])
+    assert result.success and result.stats["corrections"] == 0
+    full = SQPSolver(_disk_projection(), SQPOptions(corrections=5)).solve(
+        [0.8, 0.3], [], [-5, -5], [5, 5], [-np.inf], [1.0])
+    assert full.success and full.stats["corrections"] == 0     # the line search globalises
+    np.testing.assert_allclose(full.x, np.array([2.0, 1.0]) / math.sqrt(5), atol=1e-6)
+
+
 @pytest.mark.parametrize("field,value", [
     ("max_iter", 0), ("max_iter", 2.0), ("max_iter", True), ("qp_max_iter", -1),
     ("max_block", 0), ("tol", -1.0), ("tol", math.inf), ("constr_viol_tol", float("nan")),
     ("min_eigenvalue", 0.0), ("qp_eps", "1e-6"), ("armijo", 1.0), ("backtrack", 0.0),
     ("backtrack", 1), ("regularisation", "clip"), ("line_search", 1), ("real_time", "yes"),
-    ("qp_polish", None), ("expand", "no")])
+    ("qp_polish", None), ("expand", "no"), ("corrections", -1), ("corrections", 1.0),
+    ("corrections", True), ("jit", "yes")])
 def test_bad_options_raise(field: str, value: object) -> None:
     with pytest.raises(SolverInputError, match=field):
         SQPOptions(**{field: value})
