@@ -114,3 +114,23 @@ def test_the_readme_table_is_the_recorded_grid_summary() -> None:
     with open(recorded / "table.csv") as handle:
         assert list(csv.DictReader(handle))[5]["final_cost"] == str(
             summary["rows"][5]["final_cost"])
+
+
+def test_the_readme_pendulum_table_is_the_recorded_pendulum_runs() -> None:
+    """The top-level README's information-gain table (after 200) is the kept static and
+    dynamic tables, rounded to 0.1, and those tables are of the default horizons."""
+    root = Path(__file__).parents[2]
+    recorded = root / "experiments" / "recorded" / "pendulum-floor"
+
+    def gains(name: str, setting: str | None = None) -> str:
+        with open(recorded / f"{name}_table.csv") as handle:
+            rows = [r for r in csv.DictReader(handle)
+                    if setting is None or r["setting"] == setting]
+        assert [int(r["horizon"]) for r in rows] == [1, 2, 3, 4, 5]
+        return " | ".join(f"{float(r['final_information_gain']):.1f}" for r in rows)
+
+    readme = (root / "README.md").read_text()
+    assert f"| static | {gains('static')} |" in readme
+    assert f"| dynamic, exploration only | {gains('dynamic', 'exploration')} |" in readme
+    assert (f"| dynamic, with performance trajectory | {gains('dynamic', 'performance')} |"
+            in readme)
