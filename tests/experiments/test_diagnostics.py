@@ -7,6 +7,7 @@ import pytest
 
 import safempc as sm
 from experiments import cartpole_episodes
+from experiments.diagnostics import cartpole_plan_shares as plan_shares
 from experiments.diagnostics import cartpole_tube_growth as diagnostic
 from experiments.learning import initial_gp, lipschitz_from
 from experiments.registry import load_config
@@ -92,3 +93,28 @@ def test_calibration_picks_the_rule_with_the_best_mean_held_out_likelihood() -> 
     assert len(table.splitlines()) == 2 + 5
     assert "| a | none | 1.000 | 1.000 | 2.000 |" in table
     assert "0.500 / 0.500" in table
+
+
+def test_plan_shares_count_steps_by_where_they_start() -> None:
+    """Known answer on the unit square: the last state of an episode has no step, and a
+    state on the boundary counts as inside."""
+    square = sm.Polytope.from_box([0.0, 0.0], [1.0, 1.0])
+    states = np.array([[[0.5, 0.5], [2.0, 0.5], [1.0, 1.0], [9.0, 9.0]]])  # 1 episode
+    feasible = np.array([[True, True, False]])
+    counts = plan_shares.plan_shares(states, feasible, square)
+    assert counts.tolist() == [1, 2, 1, 1]   # inside: 2 steps, 1 planned; outside: 1, 1
+
+
+def test_plan_shares_print_one_row_per_safempc_controller(quick_run, capsys) -> None:
+    run = quick_run("cartpole")
+    capsys.readouterr()
+    assert plan_shares.main([str(run)]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    _, config = load_config(RunDir(run))
+    groups = {(u["horizon"], u["perf_horizon"]) for u in cartpole_episodes.units(config)
+              if u["controller"] == "safempc"}
+    assert len(lines) == 1 + len(groups)
+    m = load_npz(RunDir(run).path / "metrics.npz")
+    planned = sum(int(m[k].sum()) for k in m if k.endswith("/n_plan") and "safempc" in k)
+    steps = sum(m[k].size for k in m if k.endswith("/feasible") and "safempc" in k)
+    assert lines[1].split()[-1] == f"{planned / steps:.0%}"

@@ -1,0 +1,81 @@
+"""Where a cart-pole SafeMPC plans: the share of steps with a new plan inside the safe
+set and outside it.
+
+A plan's tube must end in X_safe after T steps, and the backup that keeps the state in X
+does not keep it in X_safe (the shipped set is where the backup is safe, not an invariant
+set of it). Without a performance trajectory (H = 0) the short-horizon tracking drives the
+cart away from its target, out of X_safe in x (a nominal MPC on the true plant with a
+perfect model does the same), and from there few tubes fit. This prints, per SafeMPC
+(T, H) of the finished units of a run: the share of steps that start in X_safe, the plan
+share of those steps and of the others, and the plan share over all steps.
+
+Run from the repository root::
+
+    python -m experiments.diagnostics.cartpole_plan_shares RUN_DIR [RUN_DIR ...]
+
+``RUN_DIR`` is a cart-pole run or a sweep of them; unfinished units are left out.
+"""
+
+from __future__ import annotations
+
+import argparse
+from collections import defaultdict
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+from numpy.typing import NDArray
+
+import safempc as sm
+from experiments import cartpole_episodes
+from experiments.registry import load_config
+from experiments.results import expand_sweeps
+
+
+def plan_shares(states: NDArray[np.float64], feasible: NDArray[np.bool_],
+                safe_set: sm.Polytope) -> NDArray[np.int64]:
+    """Counts ``[inside and planned, inside, outside and planned, outside]``.
+
+    Parameters
+    ----------
+    states : ndarray, shape (..., L + 1, n_x)
+        Each episode's states (the last one has no step).
+    feasible : ndarray of bool, shape (..., L)
+        Whether the step applied a new verified plan.
+    safe_set : Polytope
+    """
+    starts = np.asarray(states)[..., :-1, :]
+    inside = np.all(starts @ safe_set.H.T <= safe_set.h + 1e-9, axis=-1)
+    planned = np.asarray(feasible, dtype=bool)
+    return np.array([np.sum(inside & planned), np.sum(inside),
+                     np.sum(~inside & planned), np.sum(~inside)], dtype=np.int64)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("runs", nargs="+", type=Path)
+    args = parser.parse_args(argv)
+    safe_set = sm.Polytope(*sm.CartPole().safe_set)
+    counts: dict[tuple[int, int], NDArray[np.int64]] = defaultdict(lambda: np.zeros(4, int))
+    seeds: dict[tuple[int, int], int] = defaultdict(int)
+    for run in expand_sweeps(args.runs):
+        _, config = load_config(run)
+        for unit in cartpole_episodes.units(config):
+            path = run.unit_path(unit["key"])
+            if unit["controller"] != "safempc" or not path.exists():
+                continue
+            metrics = run.load_unit(unit["key"])
+            group = (unit["horizon"], unit["perf_horizon"])
+            counts[group] += plan_shares(metrics["states"], metrics["feasible"], safe_set)
+            seeds[group] += 1
+    print("T  H  seeds  steps in X_safe  plan share there  outside  all")
+    for (T, H), (in_plan, inside, out_plan, outside) in sorted(counts.items()):
+        total = inside + outside
+        print(f"{T:<2} {H:<2} {seeds[T, H]:>5}  {inside / total:>15.0%}  "
+              f"{in_plan / max(inside, 1):>16.0%}  {out_plan / max(outside, 1):>7.0%}  "
+              f"{(in_plan + out_plan) / total:>4.0%}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
