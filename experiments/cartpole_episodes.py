@@ -28,6 +28,7 @@ from dataclasses import dataclass
 from typing import Any, Mapping
 
 import numpy as np
+import scipy.linalg
 
 import safempc as sm
 from experiments import cartpole_plots
@@ -47,6 +48,8 @@ __all__ = ["DESCRIPTION", "Config", "QUICK", "ITERATIONS_FIELD", "PLOTS", "units
 
 DESCRIPTION = "episodic cart-pole: SafeMPC against cautious MPC"
 
+#: Where the tracking cost's terminal weight comes from (``Config.terminal_weight``).
+TERMINAL_WEIGHTS = ("state", "lqr")
 #: Keeps (x', theta, theta', u) of z = (x, x', theta, theta', u).
 INPUT_MAP = np.hstack([np.zeros((4, 1)), np.eye(4)])
 
@@ -76,9 +79,19 @@ class Config(CommonConfig):
         Episode start ``(-1, 0, 0, 0)`` plus a uniform spread of these half-widths.
     target : tuple of float, default (2.5, 0, 0, 0)
     state_weight : tuple of float, default (1, 0.1, 0.5, 0.1)
-        Diagonal of Q (also the terminal weight).
+        Diagonal of Q.
     input_weight : float, default 0.1
         R.
+    terminal_weight : {"state", "lqr"}, default "state"
+        The weight of the last planned state's distance to the target: Q itself, or the
+        cost-to-go of the prior's infinite-horizon LQR with (Q, R) (the discrete Riccati
+        solution), which makes a short horizon plan like the long one. With Q and no
+        performance trajectory (H = 0) the plans drive the cart away from the target (a
+        nominal T = 3 MPC with a perfect model on the true plant drifts from x = -1 to
+        -7.1 in 50 steps; with "lqr" it reaches 2.49). Measured for SafeMPC (seed 0, T = 3,
+        H = 0, 3 episodes): with "lqr" the cost falls from 284 to 190 (with Q it rises from
+        about 1,000 to 1,500), but the cart then runs out of X_safe at speed and plans in
+        35 % of the steps (about 55 % with Q).
     feedback_gain_scale : float, default 1.0
         The tube's feedback gains are this multiple of the LQR gain of the prior with the
         backup's weights (1: the controller's default gains); the start of the design.
@@ -112,6 +125,7 @@ class Config(CommonConfig):
     target: tuple[float, ...] = (2.5, 0.0, 0.0, 0.0)
     state_weight: tuple[float, ...] = (1.0, 0.1, 0.5, 0.1)
     input_weight: float = 0.1
+    terminal_weight: str = "state"
     feedback_gain_scale: float = 1.0
     tube: str = "zonotope"
     constants: str = "guaranteed"
@@ -129,6 +143,9 @@ class Config(CommonConfig):
             raise ConfigError("perf_horizons must be non-empty and >= 0 (0: none)")
         if min(self.cautious_horizons, default=1) < 1:
             raise ConfigError("cautious_horizons must be >= 1")
+        if self.terminal_weight not in TERMINAL_WEIGHTS:
+            raise ConfigError(f"terminal_weight must be one of {TERMINAL_WEIGHTS}, "
+                              f"got {self.terminal_weight!r}")
         for name, size in (("start", 4), ("start_spread", 4), ("target", 4),
                            ("state_weight", 4), ("region", 5), ("initial_spread", 4)):
             if len(getattr(self, name)) != size:
@@ -183,8 +200,10 @@ def mpc_config(config: Config, unit: dict[str, Any], plant: sm.CartPole,
     :func:`noise_bound`) or ``CautiousMPCConfig`` (``lipschitz`` unused)."""
     prior, backup = plant.prior(), sm.LQRBackup.for_plant(plant)
     T, H = unit["horizon"], unit["perf_horizon"]
-    tracking = sm.TrackingCost(np.diag(config.state_weight), [[config.input_weight]],
-                               target=np.array(config.target))
+    Q, R = np.diag(config.state_weight), np.array([[config.input_weight]])
+    terminal = (scipy.linalg.solve_discrete_are(prior.A, prior.B, Q, R)
+                if config.terminal_weight == "lqr" else None)   # None: Q
+    tracking = sm.TrackingCost(Q, R, terminal_weight=terminal, target=np.array(config.target))
     performance = (sm.PerformanceTrajectory(H, shared_inputs=min(config.shared_inputs, H, T))
                    if H > 0 else None)
     gains = None  # 1: the controller's default, the prior's LQR gain

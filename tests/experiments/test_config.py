@@ -9,7 +9,10 @@ import sys
 import tempfile
 from pathlib import Path
 
+import numpy as np
 import pytest
+
+import safempc as sm
 
 from experiments.cli import build_parser, main, resolve_config
 from experiments import cartpole_episodes, dynamic_exploration, static_exploration
@@ -165,3 +168,22 @@ def test_a_run_recorded_before_the_tube_keys_loads_as_it_ran(quick_run, tmp_path
     _, current = load_config(RunDir(quick_run("cartpole")))
     assert (current.tube, current.constants, current.gain_design) == ("zonotope",
                                                                       "guaranteed", True)
+
+
+def test_the_cartpole_terminal_weight_is_q_or_the_priors_lqr_cost_to_go() -> None:
+    """"state" leaves the terminal weight at Q; "lqr" sets the prior's Riccati solution,
+    checked by its defining equation; the key reaches cautious MPC too."""
+    plant = sm.CartPole()
+    lipschitz = sm.LipschitzConstants(np.ones(4), np.ones(4))
+    for controller in ("safempc", "cautious"):
+        unit = {"controller": controller, "horizon": 2, "perf_horizon": 0, "seed": 0}
+        Q = np.diag(cartpole_episodes.Config().state_weight)
+        plain = cartpole_episodes.mpc_config(cartpole_episodes.Config(), unit, plant, lipschitz)
+        np.testing.assert_array_equal(plain.tracking.terminal_weight, Q)
+        config = cartpole_episodes.Config(terminal_weight="lqr")
+        P = cartpole_episodes.mpc_config(config, unit, plant, lipschitz).tracking.terminal_weight
+        A, B, R = plant.prior().A, plant.prior().B, np.array([[config.input_weight]])
+        gain = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+        np.testing.assert_allclose(A.T @ P @ A - A.T @ P @ B @ gain + Q, P, rtol=1e-9)
+    with pytest.raises(ConfigError, match="terminal_weight"):
+        cartpole_episodes.Config(terminal_weight="P")
