@@ -134,3 +134,20 @@ def test_the_readme_pendulum_table_is_the_recorded_pendulum_runs() -> None:
     assert f"| dynamic, exploration only | {gains('dynamic', 'exploration')} |" in readme
     assert (f"| dynamic, with performance trajectory | {gains('dynamic', 'performance')} |"
             in readme)
+
+
+def test_the_readme_h0_table_is_the_recorded_h0_run() -> None:
+    """The README's second cart-pole table is what the kept summary of the H = 0 run
+    with the tube that fits prints, and that run is every SafeMPC unit with H = 0."""
+    root = Path(__file__).parents[2]
+    recorded = root / "experiments" / "recorded" / "cartpole-h0"
+    summary = json.loads((recorded / "summary.json").read_text())
+    config = cartpole_episodes.Config()
+    table = cartpole_episodes.markdown_rows(config, summary["controllers"]).splitlines()
+    readme = (root / "README.md").read_text().splitlines()
+    start = readme.index(table[2])
+    assert readme[start - 2:start + len(table) - 2] == table
+    assert len(table) == 2 + 5
+    assert sorted((r["horizon"], r["seed"]) for r in summary["rows"]) == sorted(
+        (T, seed) for T in config.horizons for seed in config.seeds)
+    assert {r["perf_horizon"] for r in summary["rows"]} == {0}
