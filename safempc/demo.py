@@ -19,6 +19,7 @@ import numpy as np
 from safempc.models.pendulum import InvertedPendulum
 from safempc.backup import LQRBackup
 from safempc.config import SafeMPCConfig
+from safempc.solvers.backends import BACKENDS
 from safempc.controller import SafeMPC
 from safempc.recipe import SetupRecipe
 from safempc.simulation import SimulationRecord, simulate
@@ -37,7 +38,7 @@ class DemoResult:
 
 
 def run_demo(horizon: int = 3, n_steps: int = 100, seed: int = 0, n_initial: int = 25,
-             beta: float = 2.0, n_hyper: int = 200) -> DemoResult:
+             beta: float = 2.0, n_hyper: int = 200, solver: str = "ipopt") -> DemoResult:
     """Run the demo and return its record.
 
     Parameters
@@ -51,6 +52,8 @@ def run_demo(horizon: int = 3, n_steps: int = 100, seed: int = 0, n_initial: int
     beta : float, default 2.0
     n_hyper : int, default 200
         Random transitions for the one-off hyperparameter fit.
+    solver : {"ipopt", "sqp", "rti"}, default "ipopt"
+        The NLP backend (``SafeMPCConfig.solver``).
 
     The tube bounds the noise-free dynamics: the plant's process noise enters through the
     GP's observation noise but is not added to the tube (pass ``noise_shape`` in the
@@ -73,10 +76,11 @@ def run_demo(horizon: int = 3, n_steps: int = 100, seed: int = 0, n_initial: int
     gp, lipschitz = learned.gp, learned.lipschitz
     gain_before = gp.information_gain()
     config = SafeMPCConfig.for_plant(plant, horizon=horizon, lipschitz=lipschitz, beta=beta,
-                                     objective="exploration")
+                                     objective="exploration", solver=solver)
     controller = SafeMPC(config, prior, gp, backup)
     record = simulate(plant, controller, np.zeros(plant.n_x), n_steps, learn=True, rng=rng,
-                      metadata={"horizon": horizon, "seed": seed, "beta": beta})
+                      metadata={"horizon": horizon, "seed": seed, "beta": beta,
+                                "solver": config.backend})
     return DemoResult(record=record, controller=controller,
                       information_gain=(gain_before, gp.information_gain()),
                       wall_time=time.perf_counter() - start)
@@ -89,12 +93,13 @@ def summary(result: DemoResult) -> str:
     counts = record.source_counts()
     lines = [
         f"SafeMPC on the inverted pendulum: T = {record.metadata['horizon']}, "
-        f"{record.n_steps} steps, seed {record.metadata['seed']}",
+        f"{record.n_steps} steps, seed {record.metadata['seed']}, "
+        f"solver {record.metadata.get('solver', 'ipopt')}",
         f"  new feasible plan      {np.mean(record.feasible):6.1%} of steps",
         f"  inputs applied         " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())),
         f"  solve time [ms]        median {np.median(times):.1f}, "
         f"p90 {np.percentile(times, 90):.1f}, max {np.max(times):.1f}",
-        f"  Ipopt iterations       median {np.median(record.iterations):.0f}",
+        f"  solver iterations      median {np.median(record.iterations):.0f}",
         f"  constraint violations  {record.n_violations}",
         f"  largest |theta| [deg]  {np.degrees(np.max(np.abs(record.states[:, 0]))):.1f}",
         f"  information gain       {result.information_gain[0]:.2f} -> "
@@ -152,8 +157,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=100, help="closed-loop steps")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--plot", default="safempc_demo.png", help="output PNG path")
+    parser.add_argument("--solver", choices=BACKENDS, default="ipopt",
+                        help="NLP backend: interior point (default), SQP on OSQP, or its "
+                             "real-time iteration")
     args = parser.parse_args(argv)
-    result = run_demo(horizon=args.horizon, n_steps=args.steps, seed=args.seed)
+    result = run_demo(horizon=args.horizon, n_steps=args.steps, seed=args.seed,
+                      solver=args.solver)
     print(summary(result))
     print(f"  plot                   {plot(result, args.plot)}")
     return 0

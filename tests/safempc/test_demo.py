@@ -33,3 +33,22 @@ def test_a_short_demo_prints_its_summary_and_writes_a_plot(tmp_path: Path, capsy
         assert ax.get_legend().get_window_extent().y0 > top, ax.get_title()
     monkeypatch.undo()
     plt.close(fig)
+
+
+def test_the_demo_takes_the_backend_by_name(tmp_path: Path, capsys) -> None:
+    """--solver reaches the controller (one RTI iteration per step) and the summary names
+    it; an unknown name is refused by the parser."""
+    path = tmp_path / "demo.png"
+    assert demo.main(["--horizon", "2", "--steps", "3", "--solver", "rti",
+                      "--plot", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert "seed 0, solver rti" in out and "solver iterations      median 1" in out
+    result = demo.run_demo(horizon=2, n_steps=2, solver="sqp", n_hyper=20)
+    assert result.controller.config.backend == "sqp"
+    try:
+        demo.main(["--solver", "osqp"])
+    except SystemExit as error:
+        assert error.code == 2
+    else:
+        raise AssertionError("an unknown backend was accepted")
+    assert "invalid choice: 'osqp'" in capsys.readouterr().err
