@@ -92,18 +92,26 @@ def test_nothing_but_units_writes_a_unit_key(name, quick_run, tmp_path, monkeypa
     assert f"{len(renamed(config))} of {len(renamed(config))} units finished" in out
 
 
+def _recorded_cartpole_table(name: str) -> tuple[Path, dict, list[str]]:
+    """The directory and summary of ``experiments/recorded/NAME`` and the markdown table
+    its per-controller rows print (``status --markdown``), after asserting that the
+    README holds that table row by row (found by its first data row: the header repeats)."""
+    recorded = Path(__file__).parents[2] / "experiments" / "recorded" / name
+    summary = json.loads((recorded / "summary.json").read_text())
+    table = cartpole_episodes.markdown_rows(cartpole_episodes.Config(),
+                                            summary["controllers"]).splitlines()
+    readme = (Path(__file__).parents[2] / "README.md").read_text().splitlines()
+    start = readme.index(table[2]) - 2
+    assert readme[start:start + len(table)] == table
+    return recorded, summary, table
+
+
 def test_the_readme_table_is_the_recorded_grid_summary() -> None:
     """The cart-pole table of the top-level README is what the kept summary of the full
     grid prints (``status --markdown`` of its run directory printed it), row by row, and
     the kept table holds every unit of the default grid."""
-    root = Path(__file__).parents[2]
-    recorded = root / "experiments" / "recorded" / "cartpole-grid"
-    summary = json.loads((recorded / "summary.json").read_text())
+    recorded, summary, table = _recorded_cartpole_table("cartpole-grid")
     config = cartpole_episodes.Config()
-    table = cartpole_episodes.markdown_rows(config, summary["controllers"]).splitlines()
-    readme = (root / "README.md").read_text().splitlines()
-    start = readme.index(table[0])
-    assert readme[start:start + len(table)] == table
     assert len(table) == 2 + 24
     fields = ("controller", "horizon", "perf_horizon", "seed")
     expected = sorted(tuple(unit[f] for f in fields)
@@ -139,14 +147,8 @@ def test_the_readme_pendulum_table_is_the_recorded_pendulum_runs() -> None:
 def test_the_readme_h0_table_is_the_recorded_h0_run() -> None:
     """The README's second cart-pole table is what the kept summary of the H = 0 run
     with the tube that fits prints, and that run is every SafeMPC unit with H = 0."""
-    root = Path(__file__).parents[2]
-    recorded = root / "experiments" / "recorded" / "cartpole-h0"
-    summary = json.loads((recorded / "summary.json").read_text())
+    _, summary, table = _recorded_cartpole_table("cartpole-h0")
     config = cartpole_episodes.Config()
-    table = cartpole_episodes.markdown_rows(config, summary["controllers"]).splitlines()
-    readme = (root / "README.md").read_text().splitlines()
-    start = readme.index(table[2])
-    assert readme[start - 2:start + len(table) - 2] == table
     assert len(table) == 2 + 5
     assert sorted((r["horizon"], r["seed"]) for r in summary["rows"]) == sorted(
         (T, seed) for T in config.horizons for seed in config.seeds)
