@@ -123,7 +123,10 @@ class TubeMPC:
         self.problem = SafeMPCProblem(config, prior, model, predictor)
         factory = solver or (lambda nlp: make_solver(nlp, config.solver))
         self.solver = factory(self.problem.nlp)
-        self._keep_iterates = config.backend == "rti"
+        # RTI goes on from its own iterates: the solver says so (a factory's solver too),
+        # else the configured backend does.
+        self._keep_iterates = bool(getattr(self.solver, "real_time",
+                                           config.backend == "rti"))
         self.n_builds = 1
         low, high = config.input_constraints.bounding_box()
         self._input_low, self._input_high = low, high

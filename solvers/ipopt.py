@@ -133,6 +133,9 @@ class IpoptSolver:
     options : IpoptOptions, optional
     """
 
+    #: Not a real-time iteration: a failed solve's iterate is no warm start.
+    real_time = False
+
     def __init__(self, problem: NLPProblem, options: IpoptOptions | None = None) -> None:
         self.problem = problem
         self.options = options or IpoptOptions()

@@ -119,7 +119,13 @@ class SolveResult:
 
 
 class NLPSolver(Protocol):
-    """A backend that solves one :class:`NLPProblem` repeatedly."""
+    """A backend that solves one :class:`NLPProblem` repeatedly.
+
+    A solver may also have a ``real_time`` attribute: True tells a controller that it
+    does real-time iterations, so that a failed step's iterate is the next step's warm
+    start (:class:`.sqp.SQPSolver` has it; without it the controller goes by its
+    configured backend's name).
+    """
 
     problem: NLPProblem
 

@@ -203,6 +203,11 @@ class SQPSolver:
                             self.options.osqp_settings())
         self.n_solves = 0
 
+    @property
+    def real_time(self) -> bool:
+        """Whether this solver does real-time iterations (its options' ``real_time``)."""
+        return bool(self.options.real_time)
+
     def solve(self, x0: ArrayLike, p: ArrayLike, lbx: ArrayLike, ubx: ArrayLike,
               lbg: ArrayLike, ubg: ArrayLike, lam_x0: ArrayLike | None = None,
               lam_g0: ArrayLike | None = None) -> SolveResult:

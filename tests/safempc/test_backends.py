@@ -280,7 +280,9 @@ class _Recording:
                 result = result if make is None else make(result)
                 outer.results.append(result)
                 return result
-        return Solver()
+        wrapped = Solver()
+        wrapped.real_time = real.real_time   # what the controller asks a solver
+        return wrapped
 
 
 def _unverified(result: SolveResult) -> SolveResult:
@@ -321,6 +323,26 @@ def test_rti_continues_from_its_unverified_iterate_but_never_plans_with_it(backe
     # The third solve is real: from either start it plans again, verified.
     assert controller.info.source is InputSource.PLAN
     assert controller.plan.min_margin >= 0
+
+
+def test_a_factorys_real_time_solver_goes_on_from_its_iterate_whatever_the_config() -> None:
+    """The warm-start rule follows the solver the factory built, not the configured
+    backend's name: an RTI solver under the default (Ipopt) configuration still starts
+    the next step from its failed iterate (regression: the benchmark's RTI rows ran
+    without it)."""
+    factory = _Recording("rti", [None, _unverified, None])
+    controller = SafeMPC(_config(3), LinearModel(A, B), ConstantResidual(2, 1), _Backup(),
+                         solver=factory)
+    controller.set_target(TARGET)
+    assert controller.config.backend == "ipopt"
+    x = np.array([0.5, -0.3])
+    u = controller.step(x)
+    x = A @ x + B @ u
+    u = controller.step(x)
+    controller.step(A @ x + B @ u)
+    failed, problem = factory.results[1], controller.problem
+    np.testing.assert_array_equal(factory.starts[2][0],
+                                  problem.shift(failed.x, problem.split(failed.x).k[-1]))
 
 
 def test_rti_restarts_from_the_backup_guess_once_the_backup_acts() -> None:
