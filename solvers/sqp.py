@@ -23,7 +23,9 @@ Real-time iteration (``real_time=True``, the default when ``max_iter == 1``): at
 ``max_iter`` full (undamped) steps from the given warm start, as in Diehl's RTI scheme; the
 result is a success only when the returned point satisfies every constraint to
 ``constr_viol_tol`` (status ``'Feasible_Point_Found'``, or ``'Solve_Succeeded'`` when the
-KKT test passed as well). A full step that violates the constraints can be followed by up
+KKT test passed at an iterate before the last). The last step's point is evaluated without
+derivatives, since only its feasibility is decided there (its stationarity and
+complementarity are reported as NaN); that saves one constraint Jacobian per step. A full step that violates the constraints can be followed by up
 to ``corrections`` second-order corrections (Nocedal and Wright, Section 18.3): the QP
 solved again with the same matrices and its constraint bounds shifted by the linearisation
 error ``g(x + d) - g(x) - J_g d`` at the trial point, from ``x``; each costs one evaluation
@@ -372,18 +374,25 @@ class _Run:
                 if "infeasible" in sol.status and "dual" not in sol.status:
                     return f"Infeasible_Problem_Detected (QP {sol.status})", False
                 return f"QP_Failed ({sol.status})", False
-            step = self._step(sol.x, sol.y, grad, jac_nz)
+            last = opt.real_time and self.iterations >= opt.max_iter
+            step = self._step(sol.x, sol.y, grad, jac_nz, derivatives=not last)
             if isinstance(step, str):
                 return step, False
+            if last:  # RTI's last step decides feasibility only: no derivatives there
+                if not (math.isfinite(self.f) and np.isfinite(self.v).all()):
+                    return "Invalid_Number_Detected", False
+                feasible = self._feasible_point()
+                break
             grad, jac_nz = step
         if opt.real_time and feasible:
             return "Feasible_Point_Found", True
         return "Maximum_Iterations_Exceeded", False
 
-    def _step(self, d: Array, y: Array, grad: Array, jac_nz: Array
-              ) -> str | tuple[Array, Array]:
+    def _step(self, d: Array, y: Array, grad: Array, jac_nz: Array,
+              derivatives: bool = True) -> str | tuple[Array | None, Array | None]:
         """Take the (damped or corrected) step ``d``; returns a failure status, or the
-        gradient and Jacobian nonzeros at the new point.
+        gradient and Jacobian nonzeros at the new point (None without ``derivatives``:
+        the last step of a real-time iteration, where only feasibility is decided).
 
         The full step is evaluated with derivatives (it is accepted near a solution, and
         always in real-time mode); shorter trials and corrections evaluate only ``f`` and
@@ -410,27 +419,33 @@ class _Run:
                 f_t, v_t = self._point(np.clip(self.x + alpha * d, self.lbx, self.ubx))
             if alpha < 1.0:
                 f_t, v_t, grad_t, jac_t = self._point_and_derivatives(v_t[self.m:])
-        elif opt.corrections and opt.real_time:
-            d, y = self._corrected(d, y, jac_nz)
-            f_t, v_t, grad_t, jac_t = self._point_and_derivatives(
-                np.clip(self.x + d, self.lbx, self.ubx))
         else:
-            f_t, v_t, grad_t, jac_t = self._point_and_derivatives(
-                np.clip(self.x + d, self.lbx, self.ubx))
+            point = None
+            if opt.corrections and opt.real_time:
+                d, y, point = self._corrected(d, y, jac_nz)
+            x_t = np.clip(self.x + d, self.lbx, self.ubx)
+            if derivatives:
+                f_t, v_t, grad_t, jac_t = self._point_and_derivatives(x_t)
+            else:
+                f_t, v_t = point if point is not None else self._point(x_t)
+                grad_t = jac_t = None
         self.f, self.v = f_t, v_t
         self.lam = self.lam + alpha * (y - self.lam)
         return grad_t, jac_t
 
-    def _corrected(self, d: Array, y: Array, jac_nz: Array) -> tuple[Array, Array]:
+    def _corrected(self, d: Array, y: Array, jac_nz: Array
+                   ) -> tuple[Array, Array, tuple[float, Array] | None]:
         """The step and QP multipliers after up to ``corrections`` second-order corrections
-        of the full step ``d`` (stops at the first feasible trial point or failed QP)."""
+        of the full step ``d`` (stops at the first feasible trial point or failed QP),
+        and ``(f, [g; x])`` at the returned step if it was evaluated here (else None)."""
         m, rows, cols = self.m, self.s._jac_rows, self.s._jac_cols
         for _ in range(self.opt.corrections):
-            _, v_t = self._point(np.clip(self.x + d, self.lbx, self.ubx))
+            point = self._point(np.clip(self.x + d, self.lbx, self.ubx))
+            v_t = point[1]
             primal = float(np.maximum(self.lower[:m] - v_t[:m], v_t[:m] - self.upper[:m])
                            .max(initial=0.0))
             if not np.isfinite(v_t).all() or primal <= self.opt.constr_viol_tol:
-                break
+                return d, y, point
             error = np.zeros(m + self.n)  # the x rows are linear: no error there
             error[:m] = v_t[:m] - self.v[:m] - np.bincount(rows, weights=jac_nz * d[cols],
                                                            minlength=m)
@@ -439,6 +454,15 @@ class _Run:
                                             self.upper - self.v - error, d, y)
             self.qp_iterations += sol.iterations
             if not sol.ok:
-                break
+                return d, y, point
             d, y = sol.x, sol.y
-        return d, y
+        return d, y, None
+
+    def _feasible_point(self) -> bool:
+        """Whether the current point meets every constraint to ``constr_viol_tol``; the KKT
+        record gets its violation (stationarity and complementarity unknown: NaN)."""
+        m = self.m
+        primal = float(np.maximum(self.lower[:m] - self.v[:m], self.v[:m] - self.upper[:m])
+                       .max(initial=0.0))
+        self.kkt = (primal, math.nan, math.nan)
+        return primal <= self.opt.constr_viol_tol

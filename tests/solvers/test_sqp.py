@@ -426,6 +426,28 @@ def test_corrections_are_not_taken_after_a_feasible_step_nor_outside_real_time()
     np.testing.assert_allclose(full.x, np.array([2.0, 1.0]) / math.sqrt(5), atol=1e-6)
 
 
+def test_a_real_time_iteration_evaluates_derivatives_once() -> None:
+    """RTI differentiates at its start only: the last point is checked for feasibility
+    (its stationarity is NaN), while the iterated SQP differentiates every new point."""
+    problem, (lbx, ubx, lbg, ubg) = _pendulum()
+    p = [0.5, 0.0, 1.2]
+    exact = SQPSolver(problem).solve(np.zeros(problem.n_x), p, lbx, ubx, lbg, ubg)
+    counts = {}
+    for name, options in (("rti", SQPOptions(max_iter=1, corrections=3)),
+                          ("sqp", SQPOptions(max_iter=2, real_time=False))):
+        solver = SQPSolver(problem, options)
+        inner, calls = solver._derivs, []
+        solver._derivs = lambda *args, inner=inner, calls=calls: calls.append(1) or inner(*args)
+        result = solver.solve(exact.x, [0.501, 0.0, 1.2], lbx, ubx, lbg, ubg, exact.lam_x,
+                              exact.lam_g)
+        counts[name] = (len(calls), result)
+    calls, rti = counts["rti"]
+    assert calls == 1 and rti.success and rti.status == "Feasible_Point_Found"
+    assert math.isnan(rti.stats["stationarity"]) and rti.stats["primal_infeasibility"] <= 1e-8
+    calls, sqp = counts["sqp"]
+    assert calls == 1 + sqp.iterations and math.isfinite(sqp.stats["stationarity"])
+
+
 @pytest.mark.parametrize("field,value", [
     ("max_iter", 0), ("max_iter", 2.0), ("max_iter", True), ("qp_max_iter", -1),
     ("max_block", 0), ("tol", -1.0), ("tol", math.inf), ("constr_viol_tol", float("nan")),
