@@ -37,6 +37,7 @@ from experiments.learning import (coverage_summary, initial_gp, noise_summary,
                                   prepare_setup, replay, true_residuals, tube_model)
 from experiments.progress import Progress
 from experiments.registry import Finished
+from safempc.solvers.interrupts import signals_reraised
 from experiments.results import RunDir
 from experiments.unit_io import UnitIO
 from experiments.units import unit_key
@@ -275,23 +276,26 @@ def run_unit(config: Config, unit: dict[str, Any], io: UnitIO, progress: Progres
         controller.set_gains(m["gains"][start - 1])  # the design resumes where it was
     progress.start(E, start, f"cartpole {key}")
     for e in range(start, E):
-        controller.reset()
-        m["gain_usage"][e] = redesign_gains(config, controller)
-        m["gains"][e] = controller.gains
-        x0 = np.array(config.start) + rng.uniform(-1, 1, 4) * np.array(config.start_spread)
-        record = sm.simulate(plant, controller, x0, L, learn=False, rng=rng)
-        m["states"][e], m["inputs"][e] = record.states, record.inputs
-        m["cost"][e] = stage_cost(config, record.states, record.inputs)
-        m["failure"][e] = bool(record.state_violations.any())
-        m["violating_steps"][e] = int(record.state_violations.sum())
-        m["solve_times"][e], m["feasible"][e] = record.solve_times, record.feasible
-        counts = record.source_counts()
-        for name in ("plan", "shifted", "backup"):
-            m[f"n_{name}"][e] = counts.get(name, 0)
-        m["coverage_ratio"][e] = _ratios(gp, plant, record.states, record.inputs)
-        gp.add(*_batch(record.states, record.inputs, prior))
-        io.save_checkpoint(key, m, e + 1, rng)
-        progress.tick(cost=m["cost"][e], failures=float(m["failure"][:e + 1].sum()))
+        # A Ctrl-C that a CasADi call between the controller's steps swallowed (not
+        # seen raised, but recorded) is raised at the end of the episode at the latest.
+        with signals_reraised():
+            controller.reset()
+            m["gain_usage"][e] = redesign_gains(config, controller)
+            m["gains"][e] = controller.gains
+            x0 = np.array(config.start) + rng.uniform(-1, 1, 4) * np.array(config.start_spread)
+            record = sm.simulate(plant, controller, x0, L, learn=False, rng=rng)
+            m["states"][e], m["inputs"][e] = record.states, record.inputs
+            m["cost"][e] = stage_cost(config, record.states, record.inputs)
+            m["failure"][e] = bool(record.state_violations.any())
+            m["violating_steps"][e] = int(record.state_violations.sum())
+            m["solve_times"][e], m["feasible"][e] = record.solve_times, record.feasible
+            counts = record.source_counts()
+            for name in ("plan", "shifted", "backup"):
+                m[f"n_{name}"][e] = counts.get(name, 0)
+            m["coverage_ratio"][e] = _ratios(gp, plant, record.states, record.inputs)
+            gp.add(*_batch(record.states, record.inputs, prior))
+            io.save_checkpoint(key, m, e + 1, rng)
+            progress.tick(cost=m["cost"][e], failures=float(m["failure"][:e + 1].sum()))
     io.save_unit(key, m)
 
 

@@ -34,6 +34,7 @@ from experiments.learning import (coverage_summary, initial_gp, noise_summary,
                                   prepare_setup, replay, true_residuals, tube_model)
 from experiments.progress import Progress
 from experiments.registry import Finished
+from safempc.solvers.interrupts import signals_reraised
 from experiments.results import RunDir
 from experiments.unit_io import UnitIO
 from experiments.units import load_units, stack_units, unit_key
@@ -144,28 +145,30 @@ def run_unit(config: Config, unit: dict[str, Any], io: UnitIO, progress: Progres
     controller = sm.SafeMPC(mpc_config(config, plant, T, constants), prior, model, backup)
     progress.start(n, start, f"static {key}")
     for i in range(start, n):
-        best, best_objective = None, np.inf
-        for _ in range(config.restarts):
-            x_guess = rng.uniform(-box, box)
-            k_guess = rng.uniform(plant.input_lower, plant.input_upper, size=(T, n_u))
-            plan, info = controller.plan_once(x_guess, k_guess)
-            m["solve_time"][i] += info.solve_time
-            if plan is not None:
-                m["n_feasible"][i] += 1
-                if info.objective < best_objective:
-                    best, best_objective = plan, info.objective
-        if best is not None:
-            x0, u0 = best.x0, best.k[0]
-            x_next = np.asarray(plant.step(x0, u0, rng), float).reshape(n_x)
-            residual = x_next - np.asarray(prior(x0, u0), float).reshape(n_x)
-            m["coverage_ratio"][i] = _ratio(gp, plant, x0, u0)
-            gp.add(np.hstack([x0, u0])[None], residual[None])
-            m["sampled"][i] = True
-            m["x0"][i], m["u0"][i], m["x_next"][i], m["residual"][i] = x0, u0, x_next, residual
-            m["objective"][i] = best_objective
-        m["information_gain"][i + 1] = gp.information_gain(_collected(setup["Z0"], m, i + 1))
-        io.save_checkpoint(key, m, i + 1, rng)
-        progress.tick(gain=m["information_gain"][i + 1])
+        # A Ctrl-C that a CasADi call swallowed is raised at the end of the iteration.
+        with signals_reraised():
+            best, best_objective = None, np.inf
+            for _ in range(config.restarts):
+                x_guess = rng.uniform(-box, box)
+                k_guess = rng.uniform(plant.input_lower, plant.input_upper, size=(T, n_u))
+                plan, info = controller.plan_once(x_guess, k_guess)
+                m["solve_time"][i] += info.solve_time
+                if plan is not None:
+                    m["n_feasible"][i] += 1
+                    if info.objective < best_objective:
+                        best, best_objective = plan, info.objective
+            if best is not None:
+                x0, u0 = best.x0, best.k[0]
+                x_next = np.asarray(plant.step(x0, u0, rng), float).reshape(n_x)
+                residual = x_next - np.asarray(prior(x0, u0), float).reshape(n_x)
+                m["coverage_ratio"][i] = _ratio(gp, plant, x0, u0)
+                gp.add(np.hstack([x0, u0])[None], residual[None])
+                m["sampled"][i] = True
+                m["x0"][i], m["u0"][i], m["x_next"][i], m["residual"][i] = x0, u0, x_next, residual
+                m["objective"][i] = best_objective
+            m["information_gain"][i + 1] = gp.information_gain(_collected(setup["Z0"], m, i + 1))
+            io.save_checkpoint(key, m, i + 1, rng)
+            progress.tick(gain=m["information_gain"][i + 1])
     io.save_unit(key, {**m, "safe_set_H": plant.safe_set[0], "safe_set_h": plant.safe_set[1]})
 
 

@@ -283,39 +283,40 @@ def design_tube_gains(predictor: Any, horizon: int, terminal_set: Polytope,
         raise ParameterError(f"sharpness must be a positive number, got {sharpness!r}")
     if not isinstance(max_iter, (int, np.integer)) or isinstance(max_iter, bool) or max_iter < 1:
         raise ParameterError(f"max_iter must be an integer >= 1, got {max_iter!r}")
-    problem = _problem(predictor, horizon, terminal_set, state, inputs, state_constraints,
-                       input_constraints, theta)
-    n_x, n_u, T = predictor.n_x, predictor.n_u, int(horizon)
-    K_init = check_gains(initial_gains, T, n_u, n_x, "initial_gains")
-    stacked = np.hstack(list(K_init))
-    smooth_max = problem.objective(float(sharpness))
-    free = slice(n_u * n_x, None)  # K_0 (the first n_x columns, column-major) is fixed
+    # Ctrl-C inside any CasADi call of the design (building the tube too) is not lost.
+    with signals_reraised():
+        problem = _problem(predictor, horizon, terminal_set, state, inputs,
+                           state_constraints, input_constraints, theta)
+        n_x, n_u, T = predictor.n_x, predictor.n_u, int(horizon)
+        K_init = check_gains(initial_gains, T, n_u, n_x, "initial_gains")
+        stacked = np.hstack(list(K_init))
+        smooth_max = problem.objective(float(sharpness))
+        free = slice(n_u * n_x, None)  # K_0 (the first n_x columns, column-major) is fixed
 
-    def value_and_gradient(v: NDArray[np.float64]) -> tuple[float, NDArray[np.float64]]:
-        full = stacked.ravel(order="F").copy()
-        full[free] = v
-        J, grad = smooth_max(full.reshape(n_u, n_x * T, order="F"))
-        return float(J), np.asarray(grad).ravel(order="F")[free]
+        def value_and_gradient(v: NDArray[np.float64]) -> tuple[float, NDArray[np.float64]]:
+            full = stacked.ravel(order="F").copy()
+            full[free] = v
+            J, grad = smooth_max(full.reshape(n_u, n_x * T, order="F"))
+            return float(J), np.asarray(grad).ravel(order="F")[free]
 
-    x_init = stacked.ravel(order="F")[free]
-    if x_init.size:
-        with signals_reraised():  # Ctrl-C inside a CasADi evaluation is not lost
+        x_init = stacked.ravel(order="F")[free]
+        if x_init.size:
             result = minimize(value_and_gradient, x_init, jac=True, method="L-BFGS-B",
                               options={"maxiter": int(max_iter)})
-        solution, iterations = result.x, int(result.nit)
-        converged, message = bool(result.success), str(result.message)
-    else:  # T = 1: no gain acts on the tube
-        solution, iterations, converged, message = x_init, 0, True, "nothing to design"
-    full = stacked.ravel(order="F").copy()
-    full[free] = solution
-    designed = full.reshape(n_u, n_x * T, order="F")
-    usage_before = np.asarray(problem.usage(stacked)).ravel()
-    usage_after = np.asarray(problem.usage(designed)).ravel()
-    if usage_after.max() > usage_before.max():  # a smooth maximum may trade the true one
-        designed, usage_after = stacked, usage_before
-    gains = np.stack([designed[:, t * n_x:(t + 1) * n_x] for t in range(T)])
-    return GainDesign(gains=gains, usage=float(usage_after.max()),
-                      initial_usage=float(usage_before.max()),
-                      binding=problem.labels[int(np.argmax(usage_after))],
-                      iterations=iterations, converged=converged, message=message,
-                      seconds=time.perf_counter() - start)
+            solution, iterations = result.x, int(result.nit)
+            converged, message = bool(result.success), str(result.message)
+        else:  # T = 1: no gain acts on the tube
+            solution, iterations, converged, message = x_init, 0, True, "nothing to design"
+        full = stacked.ravel(order="F").copy()
+        full[free] = solution
+        designed = full.reshape(n_u, n_x * T, order="F")
+        usage_before = np.asarray(problem.usage(stacked)).ravel()
+        usage_after = np.asarray(problem.usage(designed)).ravel()
+        if usage_after.max() > usage_before.max():  # a smooth maximum may trade the max
+            designed, usage_after = stacked, usage_before
+        gains = np.stack([designed[:, t * n_x:(t + 1) * n_x] for t in range(T)])
+        return GainDesign(gains=gains, usage=float(usage_after.max()),
+                          initial_usage=float(usage_before.max()),
+                          binding=problem.labels[int(np.argmax(usage_after))],
+                          iterations=iterations, converged=converged, message=message,
+                          seconds=time.perf_counter() - start)

@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import json
+import signal
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+import safempc as sm
 from experiments import cartpole_episodes, dynamic_exploration, static_exploration
-from experiments.cli import EXIT_INTERRUPTED, main
+from experiments.cli import EXIT_CTRL_C, EXIT_INTERRUPTED, main
 from experiments.config import resolve
 from experiments.results import load_npz
 
@@ -170,3 +172,31 @@ def test_a_run_stopped_while_its_seeds_are_prepared_resumes(command, cli, same_m
     assert calls == [0, 1, 1]   # the resume prepared only the missing seed
     reference_child = next(p for p in reference.iterdir() if p.is_dir()) if sweep else reference
     same_metrics(reference_child, child)
+
+
+@pytest.mark.parametrize("name,target", [
+    ("cartpole", (sm.TubeMPC, "reset")),                          # between episodes
+    ("static", (sm.GPResidualModel, "information_gain"))])        # between iterations
+def test_a_ctrl_c_swallowed_between_steps_still_stops_the_run(name, target, tmp_path,
+                                                              small_setup, monkeypatch,
+                                                              capsys) -> None:
+    """A Ctrl-C whose KeyboardInterrupt a call in the unit's loop swallows (as CasADi can,
+    outside the controller's own guard) still stops an in-process run with the Ctrl-C
+    exit code: each episode / iteration re-raises what the SIGINT handler raised."""
+    owner, attribute = target
+    original, calls, fired = getattr(owner, attribute), [], []
+
+    def swallowing(self, *args, **kwargs):
+        calls.append(1)
+        if len(calls) == 2:  # the first call comes before the loop (the constructor's)
+            fired.append(signal.getsignal(signal.SIGINT))
+            try:
+                signal.raise_signal(signal.SIGINT)
+            except KeyboardInterrupt:
+                pass                                                  # lost, as in CasADi
+        return original(self, *args, **kwargs)
+
+    monkeypatch.setattr(owner, attribute, swallowing)
+    code = main([name, "--quick", *small_setup, "--out", str(tmp_path), "--quiet"])
+    assert fired and code == EXIT_CTRL_C
+    assert "interrupted (Ctrl-C)" in capsys.readouterr().err
