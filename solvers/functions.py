@@ -4,6 +4,10 @@
   (``compiler="shell"``), with no optimisation flag (on the tube MPC graphs ``-O1`` compiled
   for longer and evaluated slower than none). The generated sources and libraries go to a
   temporary directory of this process, removed at exit, not to the working directory.
+- :func:`jit_working_directory`: ``casadi.nlpsol`` writes the C source of its JIT into
+  the working directory whatever ``jit_options`` say (and removes it from the options'
+  directory, so it stays behind); building a JIT solver inside this block puts it, like
+  the rest, in the temporary directory.
 - :class:`BufferedFunction`: evaluation through CasADi's zero-copy buffer into arrays
   allocated once, which skips the conversion of arguments and results per call.
 """
@@ -14,13 +18,15 @@ import atexit
 import os
 import shutil
 import tempfile
-from typing import Any
+from contextlib import contextmanager
+from typing import Any, Iterator
 
 import casadi as ca
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["JIT_OPTIONS", "BufferedFunction", "jit_options", "jitted"]
+__all__ = ["JIT_OPTIONS", "BufferedFunction", "jit_options", "jit_working_directory",
+           "jitted"]
 
 #: CasADi's JIT settings (:func:`jit_options` adds the directory of the compiler's files).
 JIT_OPTIONS: dict[str, Any] = {"jit": True, "compiler": "shell",
@@ -43,6 +49,24 @@ def jit_options() -> dict[str, Any]:
         _DIRECTORY.append(directory)
     return {**JIT_OPTIONS, "jit_options": {**JIT_OPTIONS["jit_options"],
                                            "directory": _DIRECTORY[0] + os.sep}}
+
+
+@contextmanager
+def jit_working_directory(active: bool = True) -> Iterator[None]:
+    """Within the block, the working directory is that of :func:`jit_options`' files
+    (if ``active``); the previous one is restored after it, also on an exception.
+
+    The change is process-wide, so use it only around building a solver, which is short.
+    """
+    if not active:
+        yield
+        return
+    previous = os.getcwd()
+    os.chdir(jit_options()["jit_options"]["directory"])
+    try:
+        yield
+    finally:
+        os.chdir(previous)
 
 
 def jitted(function: ca.Function) -> ca.Function:

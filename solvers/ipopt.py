@@ -11,7 +11,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .functions import jit_options
+from .functions import jit_options, jit_working_directory
 from .interrupts import signals_reraised
 from .problem import NLPProblem, SolveResult, SolverInputError
 
@@ -140,9 +140,12 @@ class IpoptSolver:
         self.problem = problem
         self.options = options or IpoptOptions()
         nlp = problem.as_dict()
-        self._cold = ca.nlpsol("safempc_cold", "ipopt", nlp, self.options.casadi_options(False))
-        self._warm = (ca.nlpsol("safempc_warm", "ipopt", nlp, self.options.casadi_options(True))
-                      if self.options.warm_start else None)
+        with jit_working_directory(self.options.jit):  # nlpsol's JIT source lands there
+            self._cold = ca.nlpsol("safempc_cold", "ipopt", nlp,
+                                   self.options.casadi_options(False))
+            self._warm = (ca.nlpsol("safempc_warm", "ipopt", nlp,
+                                    self.options.casadi_options(True))
+                          if self.options.warm_start else None)
         self.n_solves = 0
 
     def solve(self, x0: ArrayLike, p: ArrayLike, lbx: ArrayLike, ubx: ArrayLike,

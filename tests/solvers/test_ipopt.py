@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -122,3 +124,17 @@ def test_problem_checks_shapes() -> None:
     x = ca.MX.sym("x", 2, 2)
     with pytest.raises(SolverInputError, match="x"):
         NLPProblem(x=x, p=ca.MX.sym("p"), f=ca.sum1(ca.vec(x)), g=ca.MX(0, 1))
+
+
+def test_a_jit_solver_solves_as_the_plain_one_and_leaves_no_files(tmp_path, monkeypatch
+                                                                   ) -> None:
+    """IpoptOptions(jit=True): the same solution, and nothing written into the working
+    directory (casadi.nlpsol puts its JIT source there whatever its options say; 18 MB of
+    them once reached a commit) while the working directory is restored."""
+    monkeypatch.chdir(tmp_path)
+    problem = _projection_problem()
+    plain = IpoptSolver(problem).solve([0.0, 0.0], [3.0], [-10, -10], [10, 10], [1.0], [2.0])
+    compiled = IpoptSolver(problem, IpoptOptions(jit=True)).solve(
+        [0.0, 0.0], [3.0], [-10, -10], [10, 10], [1.0], [2.0])
+    np.testing.assert_allclose(compiled.x, plain.x, atol=1e-8)
+    assert Path.cwd() == tmp_path and list(tmp_path.iterdir()) == []
