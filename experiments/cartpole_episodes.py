@@ -28,7 +28,6 @@ from dataclasses import dataclass
 from typing import Any, Mapping
 
 import numpy as np
-import scipy.linalg
 
 import safempc as sm
 from experiments import cartpole_plots
@@ -202,7 +201,8 @@ def mpc_config(config: Config, unit: dict[str, Any], plant: sm.CartPole,
     prior, backup = plant.prior(), sm.LQRBackup.for_plant(plant)
     T, H = unit["horizon"], unit["perf_horizon"]
     Q, R = np.diag(config.state_weight), np.array([[config.input_weight]])
-    terminal = (scipy.linalg.solve_discrete_are(prior.A, prior.B, Q, R)
+    terminal = (sm.LQRBackup(prior.A, prior.B, Q, R, plant.input_lower,
+                             plant.input_upper).cost_to_go
                 if config.terminal_weight == "lqr" else None)   # None: Q
     tracking = sm.TrackingCost(Q, R, terminal_weight=terminal, target=np.array(config.target))
     performance = (sm.PerformanceTrajectory(H, shared_inputs=min(config.shared_inputs, H, T))

@@ -320,6 +320,12 @@ class _Run:
         f, g, grad, jac_nz = self.s._derivs(x, self.p)
         return float(f[0]), np.concatenate([g, x]), grad.copy(), jac_nz.copy()
 
+    def _primal(self, v: Array) -> float:
+        """The largest violation of ``lbg <= g <= ubg`` in ``v = [g; x]`` (0 if none)."""
+        m = self.m
+        return float(np.maximum(self.lower[:m] - v[:m], v[:m] - self.upper[:m])
+                     .max(initial=0.0))
+
     def _violation(self, v: Array) -> float:
         """l1 norm of the constraint violation of the g rows (x is always in its bounds)."""
         m = self.m
@@ -329,8 +335,7 @@ class _Run:
     def _converged(self, grad: Array, jac_nz: Array) -> tuple[bool, bool]:
         """(KKT test passed, feasible) at the current point and multipliers."""
         v, lam, m = self.v, self.lam, self.m
-        primal = float(np.maximum(self.lower[:m] - v[:m], v[:m] - self.upper[:m]).max(
-            initial=0.0))
+        primal = self._primal(v)
         rows, cols = self.s._jac_rows, self.s._jac_cols
         dual = grad + lam[m:] + np.bincount(cols, weights=jac_nz * lam[rows],
                                             minlength=self.n)
@@ -442,9 +447,7 @@ class _Run:
         for _ in range(self.opt.corrections):
             point = self._point(np.clip(self.x + d, self.lbx, self.ubx))
             v_t = point[1]
-            primal = float(np.maximum(self.lower[:m] - v_t[:m], v_t[:m] - self.upper[:m])
-                           .max(initial=0.0))
-            if not np.isfinite(v_t).all() or primal <= self.opt.constr_viol_tol:
+            if not np.isfinite(v_t).all() or self._primal(v_t) <= self.opt.constr_viol_tol:
                 return d, y, point
             error = np.zeros(m + self.n)  # the x rows are linear: no error there
             error[:m] = v_t[:m] - self.v[:m] - np.bincount(rows, weights=jac_nz * d[cols],
@@ -461,8 +464,6 @@ class _Run:
     def _feasible_point(self) -> bool:
         """Whether the current point meets every constraint to ``constr_viol_tol``; the KKT
         record gets its violation (stationarity and complementarity unknown: NaN)."""
-        m = self.m
-        primal = float(np.maximum(self.lower[:m] - self.v[:m], self.v[:m] - self.upper[:m])
-                       .max(initial=0.0))
+        primal = self._primal(self.v)
         self.kkt = (primal, math.nan, math.nan)
         return primal <= self.opt.constr_viol_tol

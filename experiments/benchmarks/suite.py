@@ -38,6 +38,7 @@ import casadi as ca
 import numpy as np
 
 import safempc as sm
+from experiments import cartpole_episodes
 from experiments.config import ConfigError
 from experiments.benchmarks.bench_controller import (CARTPOLE_TRACKING, HYPER_SEED, PLANTS,
                                                      SEED)
@@ -243,10 +244,6 @@ def per_step_limit(problem: NLPProblem, points: Iterable[tuple[np.ndarray, np.nd
     return float(np.median(wall)) * 1e3, float(np.median(cpu)) * 1e3
 
 
-#: Iterations of the cart-pole's gain design (``safempc.design_tube_gains``, not timed).
-GAIN_DESIGN_ITERATIONS = 100
-
-
 def _controller(prepared: _Prepared, case: Case, gp: Any,
                 factory: SolverFactory) -> sm.SafeMPC:
     """The case's SafeMPC. The pendulum explores with the ellipsoid tube and the setup's
@@ -269,16 +266,11 @@ def _controller(prepared: _Prepared, case: Case, gp: Any,
 
 
 def _design_gains(case: Case, controller: sm.SafeMPC) -> None:
-    """The cart-pole's gains for the tube, designed from the origin (T > 1)."""
-    if case.plant != "cartpole" or case.horizon == 1:
-        return
-    config = controller.config
-    design = sm.design_tube_gains(controller.predictor, case.horizon, config.safe_set,
-                                  controller.gains, state=np.zeros(config.n_x),
-                                  state_constraints=config.state_constraints,
-                                  input_constraints=config.input_constraints,
-                                  max_iter=GAIN_DESIGN_ITERATIONS)
-    controller.set_gains(design.gains)
+    """The cart-pole's gains for the tube, designed as its experiment designs them before
+    an episode (:func:`experiments.cartpole_episodes.redesign_gains`: from the origin,
+    ``gain_design_iterations``; nothing for T = 1)."""
+    if case.plant == "cartpole":
+        cartpole_episodes.redesign_gains(cartpole_episodes.Config(), controller)
 
 
 def run_case(case: Case, steps: int, prepared: _Prepared) -> Row:

@@ -45,8 +45,8 @@ def plan_shares(states: NDArray[np.float64], feasible: NDArray[np.bool_],
     safe_set : Polytope
     """
     starts = np.asarray(states)[..., :-1, :]
-    inside = np.all(starts @ safe_set.H.T <= safe_set.h + 1e-9, axis=-1)
-    planned = np.asarray(feasible, dtype=bool)
+    inside = safe_set.contains(starts.reshape(-1, starts.shape[-1]), tol=1e-9)
+    planned = np.asarray(feasible, dtype=bool).reshape(-1)
     return np.array([np.sum(inside & planned), np.sum(inside),
                      np.sum(~inside & planned), np.sum(~inside)], dtype=np.int64)
 
