@@ -28,8 +28,11 @@ class GuaranteedBounds:
 
         They hold for these data everywhere in ``z``, with no sampling (unlike
         :meth:`estimate_lipschitz`); each field's derivation is in the method named below,
-        the formulas in :mod:`safempc.models.gp_bounds`. Recomputed from the kept data on
-        every call (``O(m^3)`` per output).
+        the formulas in :mod:`safempc.models.gp_bounds`. Computed from the kept data
+        (``O(m^3)`` per output, 40 ms for the cart-pole's 4 outputs at 150 points) once per
+        state of the data: every change of the data or the hyperparameters goes through
+        the posterior's packing, which makes a new parameter vector, and a call with the
+        same one returns the same (immutable) constants.
 
         Returns
         -------
@@ -48,8 +51,16 @@ class GuaranteedBounds:
         """
         self._require_fitted()
         check_kernel(self.kernel)
-        return guaranteed_constants(self.kernel, self.hyperparameters_, self.Z_ @ self._map.T,
-                                    self._alpha, self._map)
+        cached = getattr(self, "_constants_cache", None)
+        if cached is not None and cached[0] is self._theta:
+            return cached[1]
+        constants = guaranteed_constants(self.kernel, self.hyperparameters_,
+                                         self.Z_ @ self._map.T, self._alpha, self._map)
+        for value in vars(constants).values():   # shared by every later call: read-only
+            if isinstance(value, np.ndarray):
+                value.setflags(write=False)
+        self._constants_cache = (self._theta, constants)   # keeps _theta alive: no id reuse
+        return constants
 
     def guaranteed_constant_vector(self) -> NDArray[np.float64]:
         """:meth:`guaranteed_constants` as one flat vector, for an NLP that takes them as

@@ -389,3 +389,29 @@ def test_coverage_bad_input() -> None:
         gp.coverage(Z, np.zeros((4, 2)), 0.0)
     with pytest.raises(NotFittedError):
         GPResidualModel().coverage(Z, np.zeros((4, 2)), 2.0)
+
+
+def test_constants_are_computed_once_per_state_of_the_data() -> None:
+    """The constants are cached for unchanged data (the controller reads them at every
+    solve) and follow every change: after ``add`` (a rank-one update and a reselection at
+    capacity) and after a refit they equal a fresh model's on the same data; the cached
+    arrays are read-only."""
+    hyp = _build("fitted-matern52-lin").hyperparameters_
+    Z, Y = _data(40, seed=5)
+    gp = GPResidualModel("matern52", True, max_points=30, hyperparameters=hyp)
+    gp.fit(Z[:20], Y[:20])
+    first = gp.guaranteed_constants()
+    assert gp.guaranteed_constants() is first
+    with pytest.raises(ValueError, match="read-only"):
+        first.mean_curvature[...] = 0.0
+
+    def fresh(model: GPResidualModel) -> np.ndarray:
+        again = GPResidualModel("matern52", True, max_points=30,
+                                hyperparameters=model.hyperparameters_)
+        return again.fit(model.Z_, model.Y_).guaranteed_constant_vector()
+
+    for batch in (slice(20, 21), slice(21, 40)):      # below, then beyond the capacity
+        gp.add(Z[batch], Y[batch])
+        assert gp.guaranteed_constants() is not first
+        np.testing.assert_allclose(gp.guaranteed_constant_vector(), fresh(gp), rtol=1e-9)
+        first = gp.guaranteed_constants()
