@@ -111,6 +111,12 @@ class Config(CommonConfig):
         and the Lipschitz estimate.
     initial_spread : tuple of float
         Half-widths of the box of initial states of the backup data.
+    safe_set_scale : float, default 1.0
+        SafeMPC's terminal set is the shipped safe set scaled about the origin by this
+        factor in (0, 1] (:func:`safe_set`). Below 1 it gives the backup a margin against
+        the process noise the tube does not bound: the worst sampled state of the shipped
+        set leaves X under the plant's noise within 50 steps in 59 % of the runs, of the
+        set scaled by 0.8 in 2 % (``safempc.noise_exit_shares``).
     """
 
     seeds: tuple[int, ...] = (0, 1, 2, 3, 4, 5)
@@ -133,9 +139,12 @@ class Config(CommonConfig):
     gain_design_iterations: int = 100
     region: tuple[float, ...] = (3.0, 1.7, 0.5, 1.5, 4.0)
     initial_spread: tuple[float, ...] = (0.1, 0.1, 0.05, 0.1)
+    safe_set_scale: float = 1.0
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if not 0.0 < self.safe_set_scale <= 1.0:
+            raise ConfigError(f"safe_set_scale must lie in (0, 1], got {self.safe_set_scale}")
         if self.episodes < 1 or self.episode_length < 1 or self.gain_design_iterations < 1:
             raise ConfigError("episodes, episode_length and gain_design_iterations must be "
                               ">= 1")
@@ -181,6 +190,13 @@ def prepare_seed(config: Config, seed: int) -> dict[str, np.ndarray]:
                          np.array(config.initial_spread), input_map=INPUT_MAP)
 
 
+def safe_set(config: Config) -> sm.Polytope:
+    """SafeMPC's terminal set: the cart-pole's shipped safe set scaled about the origin by
+    ``safe_set_scale`` (a subset of it, so still safe for the backup)."""
+    H, h = sm.CartPole().safe_set
+    return sm.Polytope(H, config.safe_set_scale * h)
+
+
 def noise_bound(config: Config, plant: Any) -> Any:
     """The tube's noise bound: all ``episode_length`` draws of an episode lie in it with
     probability ``noise_probability`` (None if that is 0)."""
@@ -216,6 +232,7 @@ def mpc_config(config: Config, unit: dict[str, Any], plant: sm.CartPole,
     if unit["controller"] == "safempc":
         bound = noise_bound(config, plant)
         return sm.SafeMPCConfig.for_plant(plant, horizon=T, lipschitz=lipschitz,
+                                          safe_set=safe_set(config),
                                           noise_shape=None if bound is None else bound.shape,
                                           tube=config.tube, **settings)
     return sm.CautiousMPCConfig.for_plant(plant, horizon=T, **settings)

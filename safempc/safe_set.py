@@ -28,7 +28,7 @@ from safempc.backup import LQRBackup
 from safempc.polytope import Polytope
 
 __all__ = ["SafeSetReport", "verify_safe_set", "largest_verified_scale",
-           "check_safe_set_inside"]
+           "check_safe_set_inside", "NoiseExitReport", "noise_exit_shares"]
 
 Array = NDArray[np.float64]
 
@@ -240,6 +240,116 @@ def largest_verified_scale(plant: Plant, backup: LQRBackup, safe_set: Polytope,
         else:
             high = middle
     return low
+
+
+@dataclass(frozen=True, eq=False)
+class NoiseExitReport:
+    """The outcome of :func:`noise_exit_shares`.
+
+    Attributes
+    ----------
+    starts : ndarray, shape (n_starts, n_x)
+        The initial states.
+    exit_shares : ndarray, shape (n_starts,)
+        Per initial state, the share of its noisy runs that left ``X`` within ``steps``.
+    noise_free_margins : ndarray, shape (n_starts,)
+        Per initial state, the smallest margin ``h - H x`` to ``X`` of its noise-free run
+        (negative: the backup leaves ``X`` even without noise).
+    runs : int
+        Noisy runs per initial state.
+    steps : int
+        Closed-loop steps of each run.
+    """
+
+    starts: Array
+    exit_shares: Array
+    noise_free_margins: Array
+    runs: int
+    steps: int
+
+    @property
+    def worst(self) -> float:
+        """The largest exit share over the initial states."""
+        return float(self.exit_shares.max())
+
+    def standard_error(self) -> float:
+        """The binomial standard error of the worst share, ``sqrt(p (1 - p) / runs)``."""
+        p = self.worst
+        return float(np.sqrt(p * (1.0 - p) / self.runs))
+
+
+def noise_exit_shares(plant: Plant, backup: LQRBackup, state_constraints: Polytope,
+                      steps: int, *, starts: ArrayLike | None = None,
+                      safe_set: Polytope | None = None, n_samples: int = 200,
+                      runs: int = 200,
+                      rng: np.random.Generator | None = None) -> NoiseExitReport:
+    """How often the saturated backup leaves ``X`` under the plant's own process noise.
+
+    Where :func:`verify_safe_set` adds a worst-case box corner at every step, this is a
+    Monte-Carlo estimate under the plant's noise model (``plant.step(x, u, rng)``, for the
+    shipped plants Gaussian with ``plant.noise_std``): from each initial state, ``runs``
+    noisy closed-loop runs of ``steps`` steps, and the share that leaves ``X``. It is an
+    estimate with a binomial error (:meth:`NoiseExitReport.standard_error`), not a bound:
+    the premise of Theorem 7 excludes noise the tube does not bound, and this says how
+    likely that noise is to matter once the backup has taken over.
+
+    Parameters
+    ----------
+    plant : safempc.models.plant.Plant
+        The true plant, with its noise.
+    backup : LQRBackup
+    state_constraints : Polytope
+        ``X`` (may be unbounded).
+    steps : int
+        Closed-loop steps per run (for example an episode's length).
+    starts : array_like, shape (n_starts, n_x), optional
+        The initial states; default: ``n_samples`` states of ``safe_set`` sampled as
+        :func:`verify_safe_set` does (vertices, boundary, interior).
+    safe_set : Polytope, optional
+        Needed when ``starts`` is not given.
+    n_samples : int, default 200
+        Samples of ``safe_set`` besides its vertices.
+    runs : int, default 200
+        Noisy runs per initial state.
+    rng : numpy.random.Generator, optional
+        Source of the samples and the noise; default ``numpy.random.default_rng(0)``.
+
+    Returns
+    -------
+    NoiseExitReport
+    """
+    n_x = plant.n_x
+    if not isinstance(state_constraints, Polytope) or state_constraints.dim != n_x:
+        raise DimensionError(f"state_constraints must be a Polytope of dimension {n_x}")
+    for name, value in (("steps", steps), ("runs", runs), ("n_samples", n_samples)):
+        if isinstance(value, bool) or int(value) != value or value < 1:
+            raise ParameterError(f"{name} must be an integer >= 1, got {value!r}")
+    rng = np.random.default_rng(0) if rng is None else rng
+    if starts is None:
+        if not isinstance(safe_set, Polytope) or safe_set.dim != n_x:
+            raise ParameterError("noise_exit_shares needs starts or a safe_set Polytope of "
+                                 f"dimension {n_x}")
+        x0 = _sample_states(safe_set, int(n_samples), rng)
+    else:
+        x0 = as_matrix(starts, "starts", cols=n_x)
+    n, r = x0.shape[0], int(runs)
+    clean = x0.copy()
+    noisy = np.repeat(x0, r, axis=0)
+    clean_margin = state_constraints.margins(clean).min(axis=1)
+    left = state_constraints.margins(noisy).min(axis=1) < 0.0
+    with np.errstate(over="ignore", invalid="ignore"):
+        for _ in range(int(steps)):
+            clean = plant.step(clean, backup(clean))
+            clean_margin = np.minimum(clean_margin,
+                                      state_constraints.margins(clean).min(axis=1))
+            active = ~left
+            if np.any(active):
+                noisy[active] = plant.step(noisy[active], backup(noisy[active]), rng)
+                margin = state_constraints.margins(noisy[active]).min(axis=1)
+                left[active] = ~(margin >= 0.0)     # NaN (diverged) counts as left
+    clean_margin[~np.isfinite(clean_margin)] = -np.inf
+    return NoiseExitReport(starts=x0, exit_shares=left.reshape(n, r).mean(axis=1),
+                           noise_free_margins=clean_margin, runs=r, steps=int(steps))
 
 
 def _sample_states(safe_set: Polytope, n_samples: int, rng: np.random.Generator) -> Array:

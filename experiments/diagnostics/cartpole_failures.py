@@ -36,7 +36,7 @@ import argparse
 from collections import Counter, defaultdict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -68,8 +68,8 @@ class Failure:
         Smallest normalised margin ``(h - H x) / ||H_i||`` of ``x_{k+T}`` to X_safe
         (negative: outside); NaN without a plan or when ``k + T`` is past the violation.
     backup_margin : float
-        Smallest margin to X of the noise-free backup from ``x_{k+T}`` over the remaining
-        steps (NaN as above).
+        Smallest margin ``h - H x`` to X of the noise-free backup from ``x_{k+T}`` over
+        the remaining steps (NaN as above).
     noise_exit_share : float
         Share of the noisy backup runs from ``x_{k+T}`` that leave X in those steps.
     """
@@ -82,7 +82,7 @@ class Failure:
     noise_exit_share: float
 
 
-def explain_failure(plant: Any, backup: Callable[[Array], Array], safe_set: sm.Polytope,
+def explain_failure(plant: Any, backup: sm.LQRBackup, safe_set: sm.Polytope,
                     state_constraints: sm.Polytope, states: Array,
                     feasible: NDArray[np.bool_], horizon: int, rng: np.random.Generator,
                     samples: int = 1000) -> Failure:
@@ -90,9 +90,9 @@ def explain_failure(plant: Any, backup: Callable[[Array], Array], safe_set: sm.P
 
     Parameters
     ----------
-    plant : object with ``step(x, u, rng=None)`` (batched) and ``n_x``
-        The true plant; ``rng`` adds its process noise.
-    backup : callable, (N, n_x) -> (N, n_u)
+    plant : safempc.models.plant.Plant
+        The true plant; its ``step(x, u, rng)`` adds its process noise.
+    backup : LQRBackup
         The saturated backup.
     safe_set, state_constraints : Polytope
         X_safe and X (X may be unbounded).
@@ -127,14 +127,12 @@ def explain_failure(plant: Any, backup: Callable[[Array], Array], safe_set: sm.P
         return Failure("inside the plan", first, last, nan, nan, nan)
     remaining = states.shape[0] - 1 - end
     x_end = states[end]
-    clean = _backup_run(plant, backup, x_end[None], remaining, None)
-    backup_margin = float(_min_margin(state_constraints, clean).min())
-    noisy = _backup_run(plant, backup, np.repeat(x_end[None], int(samples), 0), remaining,
-                        rng)
-    exits = (_min_margin(state_constraints, noisy) < 0.0).any(axis=0)
+    runs = sm.noise_exit_shares(plant, backup, state_constraints, remaining,
+                                starts=x_end[None], runs=samples, rng=rng)
+    backup_margin = float(runs.noise_free_margins[0])
     end_margin = float(_min_margin(safe_set, x_end[None])[0])
     cause = "backup without noise" if backup_margin < 0.0 else "noise after the plan"
-    return Failure(cause, first, last, end_margin, backup_margin, float(exits.mean()))
+    return Failure(cause, first, last, end_margin, backup_margin, float(runs.exit_shares[0]))
 
 
 def _min_margin(polytope: sm.Polytope, points: Array) -> Array:
@@ -143,18 +141,6 @@ def _min_margin(polytope: sm.Polytope, points: Array) -> Array:
     flat = points.reshape(-1, points.shape[-1])
     margins = (polytope.h - flat @ polytope.H.T) / norms
     return margins.min(axis=1).reshape(points.shape[:-1])
-
-
-def _backup_run(plant: Any, backup: Callable[[Array], Array], starts: Array, steps: int,
-                rng: np.random.Generator | None) -> Array:
-    """The backup's closed loop from each start: states of shape (steps + 1, N, n_x)."""
-    run = np.empty((steps + 1,) + starts.shape)
-    run[0] = x = starts
-    for t in range(steps):
-        with np.errstate(over="ignore", invalid="ignore"):
-            x = plant.step(x, backup(x), rng)
-        run[t + 1] = x
-    return run
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -166,13 +152,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     plant = sm.CartPole()
     backup = sm.LQRBackup.for_plant(plant)
-    safe_set = sm.Polytope(*plant.safe_set)
     X = sm.Polytope(*plant.state_constraints, bounded=False)
     rng = np.random.default_rng(args.seed)
     found: dict[tuple[int, int], list[Failure]] = defaultdict(list)
     episodes: Counter[tuple[int, int]] = Counter()
     for run in expand_sweeps(args.runs):
         _, config = load_config(run)
+        safe_set = cartpole_episodes.safe_set(config)   # the run's terminal set
         for unit in cartpole_episodes.units(config):
             path = run.unit_path(unit["key"])
             if unit["controller"] != "safempc" or not path.exists():

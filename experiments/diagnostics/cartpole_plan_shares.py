@@ -55,11 +55,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("runs", nargs="+", type=Path)
     args = parser.parse_args(argv)
-    safe_set = sm.Polytope(*sm.CartPole().safe_set)
     counts: dict[tuple[int, int], NDArray[np.int64]] = defaultdict(lambda: np.zeros(4, int))
     seeds: dict[tuple[int, int], int] = defaultdict(int)
     for run in expand_sweeps(args.runs):
         _, config = load_config(run)
+        safe_set = cartpole_episodes.safe_set(config)   # the run's terminal set
         for unit in cartpole_episodes.units(config):
             path = run.unit_path(unit["key"])
             if unit["controller"] != "safempc" or not path.exists():

@@ -187,3 +187,23 @@ def test_the_cartpole_terminal_weight_is_q_or_the_priors_lqr_cost_to_go() -> Non
         np.testing.assert_allclose(A.T @ P @ A - A.T @ P @ B @ gain + Q, P, rtol=1e-9)
     with pytest.raises(ConfigError, match="terminal_weight"):
         cartpole_episodes.Config(terminal_weight="P")
+
+
+def test_the_cartpole_safe_set_scale_reaches_safempc_and_the_diagnostics() -> None:
+    """The default is the shipped set; a scale shrinks every offset about the origin, and
+    the scaled set lies inside the shipped one (so the backup's safety carries over)."""
+    plant = sm.CartPole()
+    lipschitz = sm.LipschitzConstants(np.ones(4), np.ones(4))
+    unit = {"controller": "safempc", "horizon": 2, "perf_horizon": 0, "seed": 0}
+    reference = sm.Polytope(*plant.safe_set)          # rows normalised as the config's
+    shipped = cartpole_episodes.mpc_config(cartpole_episodes.Config(), unit, plant, lipschitz)
+    np.testing.assert_array_equal(shipped.safe_set.h, reference.h)
+    config = cartpole_episodes.Config(safe_set_scale=0.8)
+    scaled = cartpole_episodes.mpc_config(config, unit, plant, lipschitz).safe_set
+    np.testing.assert_array_equal(scaled.H, reference.H)
+    np.testing.assert_allclose(scaled.h, 0.8 * reference.h, rtol=1e-12)
+    assert np.all(scaled.excess_over(shipped.safe_set) <= 1e-9)
+    np.testing.assert_allclose(cartpole_episodes.safe_set(config).h, scaled.h)
+    for bad in (0.0, 1.2, -0.5):
+        with pytest.raises(ConfigError, match="safe_set_scale"):
+            cartpole_episodes.Config(safe_set_scale=bad)

@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 
 from safempc.backup import LQRBackup
-from safempc.exceptions import ParameterError
+from safempc.exceptions import DimensionError, ParameterError
 from safempc.models.cartpole import CartPole
 from safempc.models.noise import gaussian_noise_bound
 from safempc.models.pendulum import InvertedPendulum
 from safempc.polytope import Polytope
-from safempc.safe_set import verify_safe_set
+from safempc.safe_set import noise_exit_shares, verify_safe_set
 
 
 def _pendulum() -> tuple[InvertedPendulum, LQRBackup, Polytope]:
@@ -54,3 +54,70 @@ def test_bad_noise_shape_is_named() -> None:
     plant, backup, safe = _pendulum()
     with pytest.raises(ParameterError, match="noise_shape"):
         verify_safe_set(plant, backup, safe, n_samples=10, noise_shape=np.diag([1.0, -1.0]))
+
+
+class _ScalarPlant:
+    """``x+ = a x + b + u + std w``, batched, as ``Plant.step`` is."""
+
+    n_x = 1
+
+    def __init__(self, a: float, b: float, std: float) -> None:
+        self.a, self.b, self.std = a, b, std
+
+    def step(self, x, u, rng=None):
+        x_next = self.a * np.asarray(x) + self.b + np.asarray(u)
+        if rng is not None:
+            x_next = x_next + self.std * rng.standard_normal(x_next.shape)
+        return x_next
+
+
+_BELOW_ONE = Polytope(np.array([[1.0]]), np.array([1.0]), bounded=False)   # x <= 1
+
+
+def test_noise_exit_share_is_the_gaussian_tail_on_a_known_case() -> None:
+    """One step of ``x+ = x / 2 + 0.5 w`` from 0.4 leaves x <= 1 iff w > 1.6; from 0.9
+    (below 1, so starting inside) iff w > 1.1. The noise-free run's smallest margin is its
+    start's."""
+    from scipy.stats import norm
+
+    report = noise_exit_shares(_ScalarPlant(0.5, 0.0, 0.5), np.zeros_like, _BELOW_ONE, 1,
+                               starts=[[0.4], [0.9]], runs=40_000,
+                               rng=np.random.default_rng(1))
+    np.testing.assert_allclose(report.exit_shares, norm.sf([1.6, 1.1]), atol=0.005)
+    np.testing.assert_allclose(report.noise_free_margins, [0.6, 0.1], atol=1e-12)
+    assert report.worst == report.exit_shares[1] and 0 < report.standard_error() < 0.003
+
+
+def test_noise_exit_share_counts_a_run_once_and_a_start_outside_as_left() -> None:
+    """A drift of 0.3 per step from 0.5 crosses x = 1 at step 2 without noise: every run
+    leaves (counted once, share 1) and the margin is 1 - 1.4; a start outside has left."""
+    report = noise_exit_shares(_ScalarPlant(1.0, 0.3, 1e-9), np.zeros_like, _BELOW_ONE, 3,
+                               starts=[[0.5], [1.5]], runs=10)
+    assert report.exit_shares.tolist() == [1.0, 1.0]
+    np.testing.assert_allclose(report.noise_free_margins, [1.0 - 1.4, 1.0 - 2.4])
+
+
+def test_noise_exit_shares_without_noise_agree_with_the_noise_free_margin() -> None:
+    """Cross-check on the cart-pole with its noise switched off: a start's runs all leave
+    X exactly when its noise-free run does (the oversized source set has both kinds)."""
+    plant = CartPole(noise_std=np.zeros(4))
+    backup = LQRBackup.for_plant(plant)
+    X = Polytope(*plant.state_constraints, bounded=False)
+    H, h = plant.safe_set
+    report = noise_exit_shares(plant, backup, X, 60, safe_set=Polytope(H, 1.3 * h),
+                               n_samples=150, runs=2, rng=np.random.default_rng(3))
+    left = report.noise_free_margins < 0
+    assert 0 < left.sum() < left.size
+    np.testing.assert_array_equal(report.exit_shares, left.astype(float))
+
+
+def test_noise_exit_shares_bad_input_is_named() -> None:
+    plant = CartPole()
+    backup = LQRBackup.for_plant(plant)
+    X = Polytope(*plant.state_constraints, bounded=False)
+    with pytest.raises(ParameterError, match="steps"):
+        noise_exit_shares(plant, backup, X, 0, starts=np.zeros((1, 4)))
+    with pytest.raises(ParameterError, match="starts or a safe_set"):
+        noise_exit_shares(plant, backup, X, 5)
+    with pytest.raises(DimensionError, match="state_constraints"):
+        noise_exit_shares(plant, backup, _BELOW_ONE, 5, starts=np.zeros((1, 4)))
