@@ -42,9 +42,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 import safempc as sm
-from experiments import cartpole_episodes
-from experiments.registry import load_config
-from experiments.results import expand_sweeps
+from experiments.diagnostics.cartpole_plan_shares import finished_safempc_units
 
 Array = NDArray[np.float64]
 
@@ -156,20 +154,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     rng = np.random.default_rng(args.seed)
     found: dict[tuple[int, int], list[Failure]] = defaultdict(list)
     episodes: Counter[tuple[int, int]] = Counter()
-    for run in expand_sweeps(args.runs):
-        _, config = load_config(run)
-        safe_set = cartpole_episodes.safe_set(config)   # the run's terminal set
-        for unit in cartpole_episodes.units(config):
-            path = run.unit_path(unit["key"])
-            if unit["controller"] != "safempc" or not path.exists():
-                continue
-            metrics = run.load_unit(unit["key"])
-            group = (unit["horizon"], unit["perf_horizon"])
-            episodes[group] += len(metrics["failure"])
-            for e in np.flatnonzero(metrics["failure"]):
-                found[group].append(explain_failure(
-                    plant, backup, safe_set, X, metrics["states"][e], metrics["feasible"][e],
-                    unit["horizon"], rng, args.samples))
+    for safe_set, unit, metrics in finished_safempc_units(args.runs):
+        group = (unit["horizon"], unit["perf_horizon"])
+        episodes[group] += len(metrics["failure"])
+        for e in np.flatnonzero(metrics["failure"]):
+            found[group].append(explain_failure(
+                plant, backup, safe_set, X, metrics["states"][e], metrics["feasible"][e],
+                unit["horizon"], rng, args.samples))
     print("T  H   failed  " + "  ".join(CAUSES)
           + "  end margin to X_safe  noise-free backup margin  noisy exit share (median)")
     for group in sorted(episodes):

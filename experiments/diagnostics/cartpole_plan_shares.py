@@ -21,7 +21,7 @@ from __future__ import annotations
 import argparse
 from collections import defaultdict
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Iterator, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -51,23 +51,28 @@ def plan_shares(states: NDArray[np.float64], feasible: NDArray[np.bool_],
                      np.sum(~inside & planned), np.sum(~inside)], dtype=np.int64)
 
 
+def finished_safempc_units(runs: Sequence[Path]
+                           ) -> Iterator[tuple[sm.Polytope, dict[str, Any], dict[str, np.ndarray]]]:
+    """Each finished SafeMPC unit of the cart-pole runs (or sweeps of them) ``runs``:
+    ``(terminal set of its run, unit, metrics)``."""
+    for run in expand_sweeps(runs):
+        _, config = load_config(run)
+        safe_set = cartpole_episodes.safe_set(config)   # the run's terminal set
+        for unit in cartpole_episodes.units(config):
+            if unit["controller"] == "safempc" and run.unit_path(unit["key"]).exists():
+                yield safe_set, unit, run.load_unit(unit["key"])
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("runs", nargs="+", type=Path)
     args = parser.parse_args(argv)
     counts: dict[tuple[int, int], NDArray[np.int64]] = defaultdict(lambda: np.zeros(4, int))
     seeds: dict[tuple[int, int], int] = defaultdict(int)
-    for run in expand_sweeps(args.runs):
-        _, config = load_config(run)
-        safe_set = cartpole_episodes.safe_set(config)   # the run's terminal set
-        for unit in cartpole_episodes.units(config):
-            path = run.unit_path(unit["key"])
-            if unit["controller"] != "safempc" or not path.exists():
-                continue
-            metrics = run.load_unit(unit["key"])
-            group = (unit["horizon"], unit["perf_horizon"])
-            counts[group] += plan_shares(metrics["states"], metrics["feasible"], safe_set)
-            seeds[group] += 1
+    for safe_set, unit, metrics in finished_safempc_units(args.runs):
+        group = (unit["horizon"], unit["perf_horizon"])
+        counts[group] += plan_shares(metrics["states"], metrics["feasible"], safe_set)
+        seeds[group] += 1
     print("T  H  seeds  steps in X_safe  plan share there  outside  all")
     for (T, H), (in_plan, inside, out_plan, outside) in sorted(counts.items()):
         total = inside + outside

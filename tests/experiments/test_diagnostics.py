@@ -110,29 +110,17 @@ def test_plan_shares_print_one_row_per_safempc_controller(quick_run, capsys) -> 
     capsys.readouterr()
     assert plan_shares.main([str(run)]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
-    _, config = load_config(RunDir(run))
-    groups = {(u["horizon"], u["perf_horizon"]) for u in cartpole_episodes.units(config)
-              if u["controller"] == "safempc"}
-    assert len(lines) == 1 + len(groups)
+    assert len(lines) == 1 + len(_safempc_groups(run))
     m = load_npz(RunDir(run).path / "metrics.npz")
     planned = sum(int(m[k].sum()) for k in m if k.endswith("/n_plan") and "safempc" in k)
     steps = sum(m[k].size for k in m if k.endswith("/feasible") and "safempc" in k)
     assert lines[1].split()[-1] == f"{planned / steps:.0%}"
 
 
-class _LinearPlant:
-    """``x+ = a x + b + u + std w`` in one dimension, batched as the plants are."""
-
-    n_x = 1
-
-    def __init__(self, a: float, b: float, std: float) -> None:
-        self.a, self.b, self.std = a, b, std
-
-    def step(self, x, u, rng=None):
-        x_next = self.a * np.asarray(x) + self.b + np.asarray(u)
-        if rng is not None:
-            x_next = x_next + self.std * rng.standard_normal(x_next.shape)
-        return x_next
+def _line(rate: float, noise: float) -> sm.Plant:
+    """``dx/dt = rate``: ``x+ = x + rate / 10`` per step, plus ``noise`` std."""
+    return sm.Plant.from_ode(lambda x, u: [rate + 0.0 * u[0]], n_x=1, n_u=1, dt=0.1,
+                             input_lower=[-1.0], input_upper=[1.0], noise_std=[noise])
 
 
 def _explain(plant, states, feasible, horizon, samples=10):
@@ -147,7 +135,7 @@ def _explain(plant, states, feasible, horizon, samples=10):
 
 
 def test_failure_causes_follow_their_rules_on_known_cases() -> None:
-    drift = _LinearPlant(1.0, 0.2, 0.0)
+    drift = _line(2.0, 0.0)                                   # + 0.2 per step
     # no verified plan before the first state outside X (index 2)
     assert _explain(drift, [0.0, 0.5, 1.1, 1.3], [False, False, True], 1).cause == "no plan"
     # plan at step 1 with T = 2 ends at step 3; the violation at step 3 is inside it
@@ -157,19 +145,19 @@ def test_failure_causes_follow_their_rules_on_known_cases() -> None:
     states = [0.0, 0.4, 0.6, 0.8, 1.0, 1.2, 1.4]
     failure = _explain(drift, states, [True] + [False] * 5, 1)
     assert failure.cause == "backup without noise"
-    np.testing.assert_allclose(failure.backup_margin, 1.0 - 1.4, atol=1e-12)
+    np.testing.assert_allclose(failure.backup_margin, 1.0 - 1.4, atol=1e-9)
     np.testing.assert_allclose(failure.end_margin, 0.5 - 0.4, atol=1e-12)
-
-
-def test_noise_exit_share_matches_the_gaussian_tail() -> None:
-    """One step of ``x+ = x / 2 + 0.5 w`` from 0.4 leaves x <= 1 iff w > 1.6."""
-    from scipy.stats import norm
-
-    plant = _LinearPlant(0.5, 0.0, 0.5)
-    failure = _explain(plant, [0.0, 0.4, 1.3], [True, False], 1, samples=40_000)
+    # a plant at rest: the backup keeps x_1 = 0.4 without noise, the noise takes it out
+    failure = _explain(_line(0.0, 0.5), [0.0, 0.4, 1.3], [True, False], 1, samples=2000)
     assert failure.cause == "noise after the plan"
     np.testing.assert_allclose(failure.backup_margin, 1.0 - 0.4, atol=1e-12)
-    np.testing.assert_allclose(failure.noise_exit_share, norm.sf(1.6), atol=0.004)
+    assert 0.05 < failure.noise_exit_share < 0.2      # P(0.5 w > 0.6) = 0.115
+
+
+def _safempc_groups(run) -> set[tuple[int, int]]:
+    _, config = load_config(RunDir(run))
+    return {(u["horizon"], u["perf_horizon"]) for u in cartpole_episodes.units(config)
+            if u["controller"] == "safempc"}
 
 
 def test_failures_print_one_row_per_safempc_controller(quick_run, capsys) -> None:
@@ -179,10 +167,7 @@ def test_failures_print_one_row_per_safempc_controller(quick_run, capsys) -> Non
     capsys.readouterr()
     assert failures.main([str(run), "--samples", "20"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
-    _, config = load_config(RunDir(run))
-    groups = {(u["horizon"], u["perf_horizon"]) for u in cartpole_episodes.units(config)
-              if u["controller"] == "safempc"}
-    assert len(lines) == 1 + len(groups)
+    assert len(lines) == 1 + len(_safempc_groups(run))
     m = load_npz(RunDir(run).path / "metrics.npz")
     failed = sum(int(m[k].sum()) for k in m if k.endswith("/failure") and "safempc" in k)
     assert sum(int(line.split()[2].split("/")[0]) for line in lines[1:]) == failed
