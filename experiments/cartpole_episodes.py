@@ -111,12 +111,14 @@ class Config(CommonConfig):
         and the Lipschitz estimate.
     initial_spread : tuple of float
         Half-widths of the box of initial states of the backup data.
-    safe_set_scale : float, default 1.0
+    safe_set_scale : float, default 0.8
         SafeMPC's terminal set is the shipped safe set scaled about the origin by this
-        factor in (0, 1] (:func:`safe_set`). Below 1 it gives the backup a margin against
-        the process noise the tube does not bound: the worst sampled state of the shipped
-        set leaves X under the plant's noise within 50 steps in 59 % of the runs, of the
-        set scaled by 0.8 in 2 % (``safempc.noise_exit_shares``).
+        factor in (0, 1] (:func:`safe_set`), which gives the backup a margin against the
+        process noise the tube does not bound. Under the plant's noise, the backup leaves
+        X within an episode's 50 steps in 1.4 % of the runs from the worst of 420 sampled
+        states of the set scaled by 0.8, against 59 % from the worst of the shipped set
+        (``safempc.noise_exit_shares``); 1.0 is the shipped set, as runs before this key
+        used.
     """
 
     seeds: tuple[int, ...] = (0, 1, 2, 3, 4, 5)
@@ -139,7 +141,7 @@ class Config(CommonConfig):
     gain_design_iterations: int = 100
     region: tuple[float, ...] = (3.0, 1.7, 0.5, 1.5, 4.0)
     initial_spread: tuple[float, ...] = (0.1, 0.1, 0.05, 0.1)
-    safe_set_scale: float = 1.0
+    safe_set_scale: float = 0.8
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -338,7 +340,8 @@ def collect(config: Config, run: RunDir) -> tuple[dict[str, np.ndarray], dict[st
             metrics[f"{unit['key']}/{name}"] = value
     return metrics, {"rows": [summary_row(config, unit, u) for unit, u in finished],
                      "controllers": controller_rows(config, finished),
-                     **noise_summary(sm.CartPole(), noise_bound(config, sm.CartPole()))}
+                     **noise_summary(sm.CartPole(), noise_bound(config, sm.CartPole()),
+                                    safe_set(config))}
 
 
 def summary_row(config: Config, unit: dict[str, Any], u: dict[str, np.ndarray]

@@ -186,10 +186,12 @@ def coverage_summary(ratios: np.ndarray | None, beta: float) -> dict[str, Any]:
 NOISE_CHECK_SAMPLES = 400
 
 
-def noise_summary(plant: Any, bound: Any) -> dict[str, Any]:
+def noise_summary(plant: Any, bound: Any, safe_set: sm.Polytope | None = None
+                  ) -> dict[str, Any]:
     """The tube's noise bound and the safe set's check under that noise, as summary fields.
 
-    ``safempc.verify_safe_set`` of the plant's safe set and backup with ``noise_shape`` for
+    ``safempc.verify_safe_set`` of ``safe_set`` (default: the plant's) and the backup
+    with ``noise_shape`` for
     ``bound.steps`` steps (a random corner of the noise box at every step,
     :data:`NOISE_CHECK_SAMPLES` initial states, ``default_rng(0)``): ``safe_set_noise``
     holds whether it passed (no state left ``X``, every final state back in the safe
@@ -201,7 +203,7 @@ def noise_summary(plant: Any, bound: Any) -> dict[str, Any]:
                 "safe_set_noise": None}
     state = plant.state_constraints
     report = sm.verify_safe_set(plant, sm.LQRBackup.for_plant(plant),
-                                sm.Polytope(*plant.safe_set),
+                                sm.Polytope(*plant.safe_set) if safe_set is None else safe_set,
                                 None if state is None else sm.Polytope(*state, bounded=False),
                                 n_samples=NOISE_CHECK_SAMPLES, horizon=bound.steps,
                                 rng=np.random.default_rng(0), noise_shape=bound.shape)

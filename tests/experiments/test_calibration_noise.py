@@ -161,3 +161,21 @@ def test_noise_summary_verifies_the_safe_set_under_the_stated_box() -> None:
     assert fields["noise_probability"] == 0.99 and fields["noise_steps"] == 20
     check = fields["safe_set_noise"]
     assert check["n_checked"] > 0 and isinstance(check["passed"], bool)
+
+
+def test_noise_summary_checks_the_terminal_set_it_is_given() -> None:
+    """The cart-pole passes its run's (scaled) terminal set: the check is that of
+    ``verify_safe_set`` on it, which differs from the check of the shipped set."""
+    from experiments.learning import NOISE_CHECK_SAMPLES, noise_summary
+    plant = sm.CartPole()
+    bound = gaussian_noise_bound(plant.noise_std, 0.99, 3)
+    terminal = cartpole_episodes.safe_set(cartpole_episodes.Config(safe_set_scale=0.5))
+    check = noise_summary(plant, bound, terminal)["safe_set_noise"]
+    report = sm.verify_safe_set(plant, sm.LQRBackup.for_plant(plant), terminal,
+                                sm.Polytope(*plant.state_constraints, bounded=False),
+                                n_samples=NOISE_CHECK_SAMPLES, horizon=3,
+                                rng=np.random.default_rng(0), noise_shape=bound.shape)
+    assert check["min_constraint_margin"] == report.min_constraint_margin
+    assert check["ended_outside"] == report.n_not_converged
+    shipped = noise_summary(plant, bound)["safe_set_noise"]
+    assert shipped["min_constraint_margin"] < check["min_constraint_margin"]

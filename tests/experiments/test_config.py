@@ -16,7 +16,7 @@ import safempc as sm
 
 from experiments.cli import build_parser, main, resolve_config
 from experiments import cartpole_episodes, dynamic_exploration, static_exploration
-from experiments.config import ConfigError, parse_assignment, resolve, to_toml
+from experiments.config import LEGACY_DEFAULTS, ConfigError, parse_assignment, resolve, to_toml
 from experiments.sweep import expand_grid
 
 
@@ -190,15 +190,18 @@ def test_the_cartpole_terminal_weight_is_q_or_the_priors_lqr_cost_to_go() -> Non
 
 
 def test_the_cartpole_safe_set_scale_reaches_safempc_and_the_diagnostics() -> None:
-    """The default is the shipped set; a scale shrinks every offset about the origin, and
-    the scaled set lies inside the shipped one (so the backup's safety carries over)."""
+    """A scale shrinks every offset about the origin (the default 0.8, 1 the shipped
+    set), and the scaled set lies inside the shipped one (so the backup's safety carries
+    over); a run recorded before the key resumes with the shipped set."""
     plant = sm.CartPole()
     lipschitz = sm.LipschitzConstants(np.ones(4), np.ones(4))
     unit = {"controller": "safempc", "horizon": 2, "perf_horizon": 0, "seed": 0}
     reference = sm.Polytope(*plant.safe_set)          # rows normalised as the config's
-    shipped = cartpole_episodes.mpc_config(cartpole_episodes.Config(), unit, plant, lipschitz)
+    config = cartpole_episodes.Config(safe_set_scale=1.0)
+    shipped = cartpole_episodes.mpc_config(config, unit, plant, lipschitz)
     np.testing.assert_array_equal(shipped.safe_set.h, reference.h)
-    config = cartpole_episodes.Config(safe_set_scale=0.8)
+    config = cartpole_episodes.Config()
+    assert config.safe_set_scale == 0.8 and LEGACY_DEFAULTS["safe_set_scale"] == 1.0
     scaled = cartpole_episodes.mpc_config(config, unit, plant, lipschitz).safe_set
     np.testing.assert_array_equal(scaled.H, reference.H)
     np.testing.assert_allclose(scaled.h, 0.8 * reference.h, rtol=1e-12)
@@ -207,3 +210,16 @@ def test_the_cartpole_safe_set_scale_reaches_safempc_and_the_diagnostics() -> No
     for bad in (0.0, 1.2, -0.5):
         with pytest.raises(ConfigError, match="safe_set_scale"):
             cartpole_episodes.Config(safe_set_scale=bad)
+    from experiments.registry import load_config
+    from experiments.results import RunDir
+
+    with tempfile.TemporaryDirectory() as folder:
+        run = RunDir(Path(folder))
+        run.write_json("meta.json", {"experiment": "cartpole"})
+        text = to_toml(cartpole_episodes.Config())
+        old = "\n".join(line for line in text.splitlines()
+                        if not line.startswith("safe_set_scale"))
+        run.file("config.toml").write_text(old + "\n")
+        assert load_config(run)[1].safe_set_scale == 1.0
+        run.file("config.toml").write_text(text)
+        assert load_config(run)[1].safe_set_scale == 0.8

@@ -35,7 +35,8 @@ def test_tube_growth_matches_an_independent_evaluation(quick_run) -> None:
                                         config.beta,
                                         noise_shape=None if bound is None else bound.shape)
     gain = sm.default_gain(plant.prior(), sm.LQRBackup.for_plant(plant))
-    H, h = plant.safe_set
+    terminal_set = cartpole_episodes.safe_set(config)   # the run's terminal set
+    H, h = terminal_set.H, terminal_set.h
     norms = np.linalg.norm(H, axis=1)
     for T in range(1, horizon + 1):
         centres, shapes = predictor.predict(np.zeros(4), np.zeros((1, T)),

@@ -146,10 +146,35 @@ def test_the_readme_pendulum_table_is_the_recorded_pendulum_runs() -> None:
 
 def test_the_readme_h0_table_is_the_recorded_h0_run() -> None:
     """The README's second cart-pole table is what the kept summary of the H = 0 run
-    with the tube that fits prints, and that run is every SafeMPC unit with H = 0."""
-    _, summary, table = _recorded_cartpole_table("cartpole-h0")
+    with the tube that fits prints, and that run is every SafeMPC unit with H = 0 under
+    the default terminal set; the comparison with the shipped set is read from that
+    set's kept run."""
+    recorded, summary, table = _recorded_cartpole_table("cartpole-h0-scale08")
     config = cartpole_episodes.Config()
     assert len(table) == 2 + 5
     assert sorted((r["horizon"], r["seed"]) for r in summary["rows"]) == sorted(
         (T, seed) for T in config.horizons for seed in config.seeds)
     assert {r["perf_horizon"] for r in summary["rows"]} == {0}
+    assert "safe_set_scale = 0.8" in (recorded / "config.toml").read_text()
+    assert config.safe_set_scale == 0.8
+    shipped = json.loads((recorded.parent / "cartpole-h0" / "summary.json").read_text())
+    rows = sorted(shipped["controllers"], key=lambda row: row["horizon"])
+    shares = ", ".join(f"{100 * row['plan_share']:.0f}" for row in rows[:-1])
+    readme = " ".join((Path(__file__).parents[2] / "README.md").read_text().split())
+    assert f"more steps plan, {shares} and {100 * rows[-1]['plan_share']:.0f} % for" in readme
+    costs = ", ".join(f"{row['final_cost']:,.0f}" for row in rows[:-1])
+    assert f"(episode 8: {costs} and {rows[-1]['final_cost']:,.0f})" in readme
+
+
+def test_the_readme_noise_margin_figures_are_the_recorded_runs() -> None:
+    """The T = 1, H = 10 and 15 rows with the scaled terminal set fail no episode (the
+    kept summary), and the failure diagnostic's kept output for the shipped set has the
+    23 failures the README explains, all noise after the plan."""
+    recorded = Path(__file__).parents[2] / "experiments" / "recorded" / "cartpole-noise-margin"
+    summary = json.loads((recorded / "summary.json").read_text())
+    assert sorted((r["horizon"], r["perf_horizon"], r["failed_episodes"], r["episodes"])
+                  for r in summary["controllers"]) == [(1, 10, 0, 48), (1, 15, 0, 48)]
+    lines = (recorded / "failures_shipped_set.txt").read_text().splitlines()[1:]
+    failed = [int(line.split()[2].split("/")[0]) for line in lines]
+    noise = [int(line.split()[6]) for line in lines]   # T H failed and the four causes
+    assert sum(failed) == 23 and noise == failed
