@@ -42,9 +42,9 @@ from experiments.unit_io import UnitIO
 from experiments.units import unit_key
 
 __all__ = ["DESCRIPTION", "Config", "QUICK", "ITERATIONS_FIELD", "PLOTS", "units",
-           "prepare_seed", "noise_bound", "run_unit", "collect", "summary_row",
-           "status_rows", "overlay", "controller_rows", "mpc_config", "markdown_table", "markdown_rows",
-           "INPUT_MAP"]
+           "safe_set", "prepare_seed", "noise_bound", "run_unit", "collect", "summary_row",
+           "status_rows", "overlay", "controller_rows", "mpc_config", "markdown_table",
+           "markdown_rows", "INPUT_MAP"]
 
 DESCRIPTION = "episodic cart-pole: SafeMPC against cautious MPC"
 
@@ -115,10 +115,10 @@ class Config(CommonConfig):
         SafeMPC's terminal set is the shipped safe set scaled about the origin by this
         factor in (0, 1] (:func:`safe_set`), which gives the backup a margin against the
         process noise the tube does not bound. Under the plant's noise, the backup leaves
-        X within an episode's 50 steps in 1.4 % of the runs from the worst of 420 sampled
-        states of the set scaled by 0.8, against 59 % from the worst of the shipped set
-        (``safempc.noise_exit_shares``); 1.0 is the shipped set, as runs before this key
-        used.
+        X within an episode's 50 steps in 1.4-1.8 % of the runs (two seeds) from the
+        worst of 420 sampled states of the set scaled by 0.8, against 59 % from the worst
+        of the shipped set (``safempc.noise_exit_shares``); 1.0 is the shipped set, as
+        runs before this key used.
     """
 
     seeds: tuple[int, ...] = (0, 1, 2, 3, 4, 5)
@@ -193,10 +193,21 @@ def prepare_seed(config: Config, seed: int) -> dict[str, np.ndarray]:
 
 
 def safe_set(config: Config) -> sm.Polytope:
-    """SafeMPC's terminal set: the cart-pole's shipped safe set scaled about the origin by
-    ``safe_set_scale`` (a subset of it, so still safe for the backup)."""
+    """SafeMPC's terminal set.
+
+    Parameters
+    ----------
+    config : Config
+        Reads ``safe_set_scale``.
+
+    Returns
+    -------
+    Polytope
+        The cart-pole's shipped safe set scaled about the origin by ``safe_set_scale``: a
+        subset of it (the origin is inside), so still safe for the backup.
+    """
     H, h = sm.CartPole().safe_set
-    return sm.Polytope(H, config.safe_set_scale * h)
+    return sm.Polytope(H, config.safe_set_scale * h)   # the recorded runs' exact numbers
 
 
 def noise_bound(config: Config, plant: Any) -> Any:

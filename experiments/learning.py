@@ -190,13 +190,25 @@ def noise_summary(plant: Any, bound: Any, safe_set: sm.Polytope | None = None
                   ) -> dict[str, Any]:
     """The tube's noise bound and the safe set's check under that noise, as summary fields.
 
-    ``safempc.verify_safe_set`` of ``safe_set`` (default: the plant's) and the backup
-    with ``noise_shape`` for
-    ``bound.steps`` steps (a random corner of the noise box at every step,
-    :data:`NOISE_CHECK_SAMPLES` initial states, ``default_rng(0)``): ``safe_set_noise``
-    holds whether it passed (no state left ``X``, every final state back in the safe
-    set), how many left ``X`` and how many ended outside the safe set. All None without a
-    bound (``noise_box`` None: the tube ignores the noise).
+    The check is ``safempc.verify_safe_set`` of ``safe_set`` and the plant's backup with
+    ``noise_shape``, for ``bound.steps`` steps: a random corner of the noise box at every
+    step, from :data:`NOISE_CHECK_SAMPLES` initial states, drawn from ``default_rng(0)``.
+
+    Parameters
+    ----------
+    plant : sm.InvertedPendulum or sm.CartPole
+    bound : safempc.models.noise.NoiseBound or None
+        The tube's noise bound; None: the tube ignores the noise.
+    safe_set : Polytope, optional
+        The terminal set to check; default: the plant's safe set.
+
+    Returns
+    -------
+    dict
+        ``noise_probability``, ``noise_steps``, ``noise_box`` and ``safe_set_noise``:
+        whether the check passed (no state left ``X``, every final state back in the safe
+        set), how many states left ``X`` and how many ended outside the safe set. All None
+        without a bound.
     """
     if bound is None:
         return {"noise_probability": None, "noise_steps": None, "noise_box": None,

@@ -12,6 +12,10 @@ corner of its bounding box ``+-sqrt(W_ii)`` with independent random signs (the e
 points of the box, so excursions are larger than for draws inside it), one sequence per
 initial state; the loop must then stay in ``X`` and END IN ``X_safe`` (noise keeps it
 from converging to the origin). A pass is evidence for those sequences only.
+
+:func:`noise_exit_shares` asks the statistical question instead: under the plant's own
+noise model, how often does the backup, started at given states, leave ``X`` within a
+number of steps? A Monte-Carlo estimate with a binomial error, not a bound.
 """
 
 from __future__ import annotations
@@ -272,8 +276,10 @@ class NoiseExitReport:
         """The largest exit share over the initial states."""
         return float(self.exit_shares.max())
 
+    @property
     def standard_error(self) -> float:
-        """The binomial standard error of the worst share, ``sqrt(p (1 - p) / runs)``."""
+        """The binomial standard error ``sqrt(p (1 - p) / runs)`` of the worst share
+        ``p`` (of that one state; the maximum over many states is biased upwards)."""
         p = self.worst
         return float(np.sqrt(p * (1.0 - p) / self.runs))
 
@@ -296,8 +302,9 @@ def noise_exit_shares(plant: Plant, backup: LQRBackup, state_constraints: Polyto
     Parameters
     ----------
     plant : safempc.models.plant.Plant
-        The true plant, with its noise.
-    backup : LQRBackup
+        The true plant, with its noise; ``step(x, u, rng)`` is called on batches.
+    backup : LQRBackup or callable
+        The saturated backup, ``(N, n_x) -> (N, n_u)``.
     state_constraints : Polytope
         ``X`` (may be unbounded).
     steps : int
@@ -306,7 +313,7 @@ def noise_exit_shares(plant: Plant, backup: LQRBackup, state_constraints: Polyto
         The initial states; default: ``n_samples`` states of ``safe_set`` sampled as
         :func:`verify_safe_set` does (vertices, boundary, interior).
     safe_set : Polytope, optional
-        Needed when ``starts`` is not given.
+        The set to sample; give exactly one of ``starts`` and ``safe_set``.
     n_samples : int, default 200
         Samples of ``safe_set`` besides its vertices.
     runs : int, default 200
@@ -317,6 +324,15 @@ def noise_exit_shares(plant: Plant, backup: LQRBackup, state_constraints: Polyto
     Returns
     -------
     NoiseExitReport
+
+    Raises
+    ------
+    DimensionError
+        If ``state_constraints`` is not a Polytope of the plant's dimension.
+    ParameterError
+        If ``steps``, ``runs`` or ``n_samples`` is not an integer >= 1, or not exactly one
+        of ``starts`` and ``safe_set`` is given (or ``safe_set`` is not a Polytope of the
+        plant's dimension).
     """
     n_x = plant.n_x
     if not isinstance(state_constraints, Polytope) or state_constraints.dim != n_x:
@@ -325,10 +341,12 @@ def noise_exit_shares(plant: Plant, backup: LQRBackup, state_constraints: Polyto
         if isinstance(value, bool) or int(value) != value or value < 1:
             raise ParameterError(f"{name} must be an integer >= 1, got {value!r}")
     rng = np.random.default_rng(0) if rng is None else rng
+    if (starts is None) == (safe_set is None):
+        raise ParameterError("noise_exit_shares needs exactly one of starts and a "
+                             "safe_set to sample")
     if starts is None:
         if not isinstance(safe_set, Polytope) or safe_set.dim != n_x:
-            raise ParameterError("noise_exit_shares needs starts or a safe_set Polytope of "
-                                 f"dimension {n_x}")
+            raise ParameterError(f"safe_set must be a Polytope of dimension {n_x}")
         x0 = _sample_states(safe_set, int(n_samples), rng)
     else:
         x0 = as_matrix(starts, "starts", cols=n_x)

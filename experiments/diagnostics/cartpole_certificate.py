@@ -60,10 +60,17 @@ def main(argv: list[str] | None = None) -> int:
     guaranteed = sm.GuaranteedResidual(gp)
     X = sm.Polytope(*plant.state_constraints, bounded=False)
     P = backup.cost_to_go
-    corners = sm.Polytope(*plant.safe_set).vertices()
-    shipped = float(np.max(np.einsum("ij,jk,ik->i", corners, P, corners)))
+
+    def level_of(polytope: sm.Polytope) -> float:
+        """The level of V whose set contains the polytope (its largest vertex value)."""
+        corners = polytope.vertices()
+        return float(np.max(np.einsum("ij,jk,ik->i", corners, P, corners)))
+
+    shipped = level_of(sm.Polytope(*plant.safe_set))
+    terminal = level_of(cartpole_episodes.safe_set(config))
     print(f"c_max = {sm.largest_level_inside(P, X):.4g}; the shipped safe set needs "
-          f"level {shipped:.4g}; beta = {beta:g}")
+          f"level {shipped:.4g}, the experiment's terminal set (scaled by "
+          f"{config.safe_set_scale:g}) {terminal:.4g}; beta = {beta:g}")
     variants = (("guaranteed", guaranteed, guaranteed.terms()),
                 ("sampled", gp, lipschitz_from(setup)))
     for k in (int(v) for v in args.steps.split(",")):

@@ -19,13 +19,14 @@ four causes, told apart here from its recorded states and plan flags:
     the noise-free backup from ``x_{k+T}`` stays in X, but the recorded run, with the
     plant's process noise, did not: the noise that the tube does not bound.
 
-For each failure it also prints the margin of ``x_{k+T}`` to X_safe, the noise-free
-backup's smallest margin to X, and the share of ``--samples`` noisy backup runs from
-``x_{k+T}`` (the plant's own noise, seeded) that leave X within the remaining steps.
+For the failures of the last two causes it also gives the margin of ``x_{k+T}`` to
+X_safe, the noise-free backup's smallest margin to X, and the share of ``--samples`` noisy
+backup runs from ``x_{k+T}`` (the plant's own noise, seeded) that leave X within the
+remaining steps: their medians per (T, H) row, and with ``--list`` a line per failure.
 
 Run from the repository root::
 
-    python -m experiments.diagnostics.cartpole_failures RUN_DIR [RUN_DIR ...] [--samples 1000]
+    python -m experiments.diagnostics.cartpole_failures RUN_DIR [RUN_DIR ...] [--samples 1000] [--list]
 
 ``RUN_DIR`` is a cart-pole run or a sweep of them; unfinished units are left out.
 """
@@ -36,7 +37,7 @@ import argparse
 from collections import Counter, defaultdict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 from numpy.typing import NDArray
@@ -45,6 +46,9 @@ import safempc as sm
 from experiments.diagnostics.cartpole_plan_shares import finished_safempc_units
 
 Array = NDArray[np.float64]
+
+#: A state is outside X beyond this margin, as ``safempc.simulate`` counts violations.
+VIOLATION_TOL = 1e-9
 
 #: The causes, in the order of the rules that assign them.
 CAUSES = ("no plan", "inside the plan", "backup without noise", "noise after the plan")
@@ -64,7 +68,8 @@ class Failure:
         The last step before it that applied a new verified plan.
     end_margin : float
         Smallest normalised margin ``(h - H x) / ||H_i||`` of ``x_{k+T}`` to X_safe
-        (negative: outside); NaN without a plan or when ``k + T`` is past the violation.
+        (negative: outside); NaN without a plan or when ``k + T`` is at or past the
+        violation.
     backup_margin : float
         Smallest margin ``h - H x`` to X of the noise-free backup from ``x_{k+T}`` over
         the remaining steps (NaN as above).
@@ -80,7 +85,7 @@ class Failure:
     noise_exit_share: float
 
 
-def explain_failure(plant: Any, backup: sm.LQRBackup, safe_set: sm.Polytope,
+def explain_failure(plant: Any, backup: Callable[[Array], Array], safe_set: sm.Polytope,
                     state_constraints: sm.Polytope, states: Array,
                     feasible: NDArray[np.bool_], horizon: int, rng: np.random.Generator,
                     samples: int = 1000) -> Failure:
@@ -90,8 +95,8 @@ def explain_failure(plant: Any, backup: sm.LQRBackup, safe_set: sm.Polytope,
     ----------
     plant : safempc.models.plant.Plant
         The true plant; its ``step(x, u, rng)`` adds its process noise.
-    backup : LQRBackup
-        The saturated backup.
+    backup : LQRBackup or callable
+        The saturated backup, ``(N, n_x) -> (N, n_u)``.
     safe_set, state_constraints : Polytope
         X_safe and X (X may be unbounded).
     states : ndarray, shape (L + 1, n_x)
@@ -105,13 +110,17 @@ def explain_failure(plant: Any, backup: sm.LQRBackup, safe_set: sm.Polytope,
     samples : int, default 1000
         Number of noisy backup runs.
 
+    Returns
+    -------
+    Failure
+
     Raises
     ------
     ValueError
         If no state of ``states`` lies outside X.
     """
     states = np.asarray(states, dtype=float)
-    outside = _min_margin(state_constraints, states) < 0.0
+    outside = _min_margin(state_constraints, states) < -VIOLATION_TOL
     if not outside.any():
         raise ValueError("the episode has no state outside the state constraints")
     first = int(np.argmax(outside))
@@ -141,12 +150,20 @@ def _min_margin(polytope: sm.Polytope, points: Array) -> Array:
     return margins.min(axis=1).reshape(points.shape[:-1])
 
 
+def _end_state(states: Array, failure: Failure, horizon: int) -> str:
+    """``x_{k+T}`` of a failure with a plan that ended before the violation, rounded."""
+    if failure.last_plan is None or failure.last_plan + horizon >= failure.first_violation:
+        return "-"
+    return str(np.round(states[failure.last_plan + horizon], 3).tolist())
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("runs", nargs="+", type=Path)
     parser.add_argument("--samples", type=int, default=1000,
                         help="noisy backup runs per failure (default 1000)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the noisy runs")
+    parser.add_argument("--list", action="store_true", help="also a line per failure")
     args = parser.parse_args(argv)
     plant = sm.CartPole()
     backup = sm.LQRBackup.for_plant(plant)
@@ -158,15 +175,23 @@ def main(argv: Sequence[str] | None = None) -> int:
         group = (unit["horizon"], unit["perf_horizon"])
         episodes[group] += len(metrics["failure"])
         for e in np.flatnonzero(metrics["failure"]):
-            found[group].append(explain_failure(
-                plant, backup, safe_set, X, metrics["states"][e], metrics["feasible"][e],
-                unit["horizon"], rng, args.samples))
+            failure = explain_failure(plant, backup, safe_set, X, metrics["states"][e],
+                                      metrics["feasible"][e], unit["horizon"], rng,
+                                      args.samples)
+            found[group].append(failure)
+            if args.list:
+                print(f"{unit['key']} episode {e + 1}: {failure.cause}; first violation "
+                      f"at state {failure.first_violation}, last plan at step "
+                      f"{failure.last_plan}; end margin {failure.end_margin:+.3f}, "
+                      f"noise-free backup margin {failure.backup_margin:+.3f}, noisy exit "
+                      f"share {failure.noise_exit_share:.3f}; end state "
+                      f"{_end_state(metrics['states'][e], failure, unit['horizon'])}")
     print("T  H   failed  " + "  ".join(CAUSES)
           + "  end margin to X_safe  noise-free backup margin  noisy exit share (median)")
     for group in sorted(episodes):
         failures = found.get(group, [])
         counts = Counter(f.cause for f in failures)
-        tail = [f for f in failures if np.isfinite(f.backup_margin)]
+        tail = [f for f in failures if not np.isnan(f.backup_margin)]   # last two causes
         medians = ("   -" if not tail else
                    f"{np.median([f.end_margin for f in tail]):+.3f}  "
                    f"{np.median([f.backup_margin for f in tail]):+.3f}  "

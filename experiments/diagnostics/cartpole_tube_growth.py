@@ -112,11 +112,11 @@ def main(argv: list[str] | None = None) -> int:
         for t, row in enumerate(steps):
             print(f"{t + 1:>4} {row['semi_axis']:>10.4g} "
                   + " ".join(f"{row[n]:>15.4g}" for n in TERMS) + f" {terminal[t]:>16.4g}")
-    safe_set = cartpole_episodes.safe_set(load_config(runs[-1])[1])   # the run's
-    low, high = safe_set.bounding_box()
-    print(f"x0 lies {float(safe_set.margins(state).min()):.4g} inside the safe set (distance "
-          f"to its nearest face); the set's half-widths (x, x', theta, theta'): "
-          f"{np.round((high - low) / 2, 3)}")
+        safe_set = cartpole_episodes.safe_set(load_config(run)[1])   # this run's
+        low, high = safe_set.bounding_box()
+        print(f"x0 lies {float(safe_set.margins(state).min()):.4g} inside the safe set "
+              f"(distance to its nearest face); the set's half-widths (x, x', theta, "
+              f"theta'): {np.round((high - low) / 2, 3)}")
     return 0
 
 

@@ -116,6 +116,13 @@ def test_plan_shares_print_one_row_per_safempc_controller(quick_run, capsys) -> 
     planned = sum(int(m[k].sum()) for k in m if k.endswith("/n_plan") and "safempc" in k)
     steps = sum(m[k].size for k in m if k.endswith("/feasible") and "safempc" in k)
     assert lines[1].split()[-1] == f"{planned / steps:.0%}"
+    # the units come with their run's own terminal set (the default: the scaled one)
+    shipped = sm.Polytope(*sm.CartPole().safe_set)
+    units = list(plan_shares.finished_safempc_units([run]))
+    assert len(units) == len(_safempc_groups(run)) == 1       # the quick run: one unit
+    for terminal, unit, _ in units:
+        assert unit["controller"] == "safempc"
+        np.testing.assert_allclose(terminal.h, 0.8 * shipped.h, rtol=1e-12)
 
 
 def _line(rate: float, noise: float) -> sm.Plant:
@@ -169,6 +176,25 @@ def test_failures_print_one_row_per_safempc_controller(quick_run, capsys) -> Non
     assert failures.main([str(run), "--samples", "20"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
     assert len(lines) == 1 + len(_safempc_groups(run))
-    m = load_npz(RunDir(run).path / "metrics.npz")
-    failed = sum(int(m[k].sum()) for k in m if k.endswith("/failure") and "safempc" in k)
-    assert sum(int(line.split()[2].split("/")[0]) for line in lines[1:]) == failed
+
+
+def test_failures_count_and_list_a_failed_episode(monkeypatch, capsys) -> None:
+    """A unit whose first episode leaves x <= 3 at state 6 after a plan at step 0 (T = 1)
+    that ended at the origin: one failure of two episodes, noise after the plan, listed."""
+    from experiments.diagnostics import cartpole_failures as failures
+
+    states = np.zeros((2, 11, 4))
+    states[0, 6:, 0] = 3.5
+    feasible = np.zeros((2, 10), bool)
+    feasible[:, 0] = True
+    unit = {"key": "safempc-T1-H0-s0", "horizon": 1, "perf_horizon": 0}
+    metrics = {"states": states, "feasible": feasible, "failure": np.array([True, False])}
+    terminal = cartpole_episodes.safe_set(cartpole_episodes.Config())
+    monkeypatch.setattr(failures, "finished_safempc_units",
+                        lambda runs: iter([(terminal, unit, metrics)]))
+    assert failures.main(["unused", "--samples", "50", "--list"]) == 0
+    listed, header, row = capsys.readouterr().out.strip().splitlines()
+    assert listed.startswith("safempc-T1-H0-s0 episode 1: noise after the plan; first "
+                             "violation at state 6, last plan at step 0")
+    assert header.startswith("T  H") and row.split()[:7] == ["1", "0", "1/2", "0", "0",
+                                                            "0", "1"]

@@ -168,13 +168,40 @@ def test_the_readme_h0_table_is_the_recorded_h0_run() -> None:
 
 def test_the_readme_noise_margin_figures_are_the_recorded_runs() -> None:
     """The T = 1, H = 10 and 15 rows with the scaled terminal set fail no episode (the
-    kept summary), and the failure diagnostic's kept output for the shipped set has the
-    23 failures the README explains, all noise after the plan."""
-    recorded = Path(__file__).parents[2] / "experiments" / "recorded" / "cartpole-noise-margin"
+    kept summary and diagnostic), and the README's account of the failures with the
+    shipped set is the kept diagnostic's: their count, all noise after the plan, and the
+    ranges of the end states' margins, the noise-free backup margins and the exit shares."""
+    import re
+
+    root = Path(__file__).parents[2]
+    recorded = root / "experiments" / "recorded" / "cartpole-noise-margin"
     summary = json.loads((recorded / "summary.json").read_text())
     assert sorted((r["horizon"], r["perf_horizon"], r["failed_episodes"], r["episodes"])
                   for r in summary["controllers"]) == [(1, 10, 0, 48), (1, 15, 0, 48)]
-    lines = (recorded / "failures_shipped_set.txt").read_text().splitlines()[1:]
-    failed = [int(line.split()[2].split("/")[0]) for line in lines]
-    noise = [int(line.split()[6]) for line in lines]   # T H failed and the four causes
-    assert sum(failed) == 23 and noise == failed
+
+    def rows(name: str) -> tuple[list[str], list[list[str]]]:
+        lines = (recorded / name).read_text().splitlines()
+        header = next(i for i, line in enumerate(lines) if line.startswith("T  H"))
+        return lines[:header], [line.split() for line in lines[header + 1:]]
+
+    listed, table = rows("failures_scale_0.8.txt")
+    assert not listed and [row[2] for row in table] == ["0/48", "0/48"]
+    listed, table = rows("failures_shipped_set.txt")
+    failed = [int(row[2].split("/")[0]) for row in table]
+    assert [int(row[6]) for row in table] == failed       # T H failed, then the causes
+    assert len(listed) == sum(failed) and all("noise after the plan" in f for f in listed)
+
+    def span(pattern: str) -> tuple[float, float]:
+        values = [float(re.search(pattern, line).group(1)) for line in listed]
+        return min(values), max(values)
+
+    readme = " ".join((root / "README.md").read_text().split())
+    assert f"Every one of these {sum(failed)} failures is noise after the plan" in readme
+    low, high = span(r"end margin ([-+.0-9]+)")
+    assert f"ended within {-low:.2f} of X_safe" in readme and high < 0.19
+    low, high = span(r"backup margin ([-+.0-9]+)")
+    assert f"stays {low:.2f}-{high:.2f} m inside X" in readme
+    low, high = span(r"exit share ([.0-9]+)")
+    assert f"past x = 3 in {100 * low:.1f}-{100 * high:.1f} % of 1,000" in readme
+    low, high = span(r"end state \[([-.0-9]+)")
+    assert f"at x = {low:.1f}-{high:.1f} and moving towards the wall" in readme

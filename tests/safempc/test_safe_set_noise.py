@@ -85,7 +85,7 @@ def test_noise_exit_share_is_the_gaussian_tail_on_a_known_case() -> None:
                                rng=np.random.default_rng(1))
     np.testing.assert_allclose(report.exit_shares, norm.sf([1.6, 1.1]), atol=0.005)
     np.testing.assert_allclose(report.noise_free_margins, [0.6, 0.1], atol=1e-12)
-    assert report.worst == report.exit_shares[1] and 0 < report.standard_error() < 0.003
+    assert report.worst == report.exit_shares[1] and 0 < report.standard_error < 0.003
 
 
 def test_noise_exit_share_counts_a_run_once_and_a_start_outside_as_left() -> None:
@@ -117,7 +117,12 @@ def test_noise_exit_shares_bad_input_is_named() -> None:
     X = Polytope(*plant.state_constraints, bounded=False)
     with pytest.raises(ParameterError, match="steps"):
         noise_exit_shares(plant, backup, X, 0, starts=np.zeros((1, 4)))
-    with pytest.raises(ParameterError, match="starts or a safe_set"):
+    with pytest.raises(ParameterError, match="exactly one of starts and a safe_set"):
         noise_exit_shares(plant, backup, X, 5)
+    with pytest.raises(ParameterError, match="exactly one of starts and a safe_set"):
+        noise_exit_shares(plant, backup, X, 5, starts=np.zeros((1, 4)),
+                          safe_set=Polytope(*plant.safe_set))
+    with pytest.raises(ParameterError, match="safe_set must be a Polytope of dimension 4"):
+        noise_exit_shares(plant, backup, X, 5, safe_set=_BELOW_ONE)
     with pytest.raises(DimensionError, match="state_constraints"):
         noise_exit_shares(plant, backup, _BELOW_ONE, 5, starts=np.zeros((1, 4)))
