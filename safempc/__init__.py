@@ -49,8 +49,8 @@ from safempc.polytope import Polytope
 from safempc.predictor import EllipsoidalPredictor
 from safempc.recipe import LearnedSetup, SetupRecipe
 from safempc.safety_filter import FilterInfo, FilterSource, SafetyFilter
-from safempc.safe_set import (NoiseExitReport, SafeSetReport, largest_verified_scale,
-                              noise_exit_shares, verify_safe_set)
+from safempc.safe_set import (NoiseExitReport, SafeSetReport, largest_noise_robust_scale,
+                              largest_verified_scale, noise_exit_shares, verify_safe_set)
 from safempc.simulation import SimulationRecord, simulate
 from safempc.tightening import TubeConstraints
 from safempc.zonotope import Zonotope
@@ -86,6 +86,7 @@ __all__ = [
     "simulate", "SimulationRecord", "verify_safe_set", "SafeSetReport",
     "certify_safe_set", "SafeSetCertificate", "largest_level_inside", "certify_recurrent_set",
     "largest_verified_scale", "noise_exit_shares", "NoiseExitReport",
+    "largest_noise_robust_scale",
     # geometry
     "Polytope", "Ellipsoid", "EllipsoidalPredictor", "TubeConstraints",
     "Zonotope", "ZonotopePredictor", "ZonotopeTubeConstraints",

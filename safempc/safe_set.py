@@ -21,6 +21,7 @@ number of steps? A Monte-Carlo estimate with a binomial error, not a bound.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -32,7 +33,8 @@ from safempc.backup import LQRBackup
 from safempc.polytope import Polytope
 
 __all__ = ["SafeSetReport", "verify_safe_set", "largest_verified_scale",
-           "check_safe_set_inside", "NoiseExitReport", "noise_exit_shares"]
+           "check_safe_set_inside", "NoiseExitReport", "noise_exit_shares",
+           "largest_noise_robust_scale"]
 
 Array = NDArray[np.float64]
 
@@ -227,13 +229,20 @@ def largest_verified_scale(plant: Plant, backup: LQRBackup, safe_set: Polytope,
     **verify_options
         Passed on to :func:`verify_safe_set`.
     """
-    if not upper > 0:
-        raise ParameterError(f"upper must be positive, got {upper}")
-
     def passes(scale: float) -> bool:
         return verify_safe_set(plant, backup, safe_set.scaled(scale), state_constraints,
                                **verify_options).passed  # type: ignore[arg-type]
 
+    return _largest_passing_scale(passes, upper, iterations)
+
+
+def _largest_passing_scale(passes: Callable[[float], bool], upper: float,
+                           iterations: int) -> float:
+    """Bisection for the largest factor in (0, upper] that ``passes``, assuming passing is
+    monotone in the factor: ``upper`` if it passes, 0.0 if nothing above
+    ``upper / 2**iterations`` does."""
+    if not upper > 0:
+        raise ParameterError(f"upper must be positive, got {upper}")
     if passes(upper):
         return float(upper)
     low, high = 0.0, float(upper)
@@ -368,6 +377,52 @@ def noise_exit_shares(plant: Plant, backup: LQRBackup, state_constraints: Polyto
     clean_margin[~np.isfinite(clean_margin)] = -np.inf
     return NoiseExitReport(starts=x0, exit_shares=left.reshape(n, r).mean(axis=1),
                            noise_free_margins=clean_margin, runs=r, steps=int(steps))
+
+
+def largest_noise_robust_scale(plant: Plant, backup: LQRBackup, safe_set: Polytope,
+                               state_constraints: Polytope, steps: int,
+                               max_exit_share: float, *, upper: float = 1.0,
+                               iterations: int = 8, n_samples: int = 200, runs: int = 200,
+                               seed: int = 0) -> float:
+    """The largest factor ``s <= upper`` whose ``safe_set.scaled(s)`` the backup leaves,
+    under the plant's noise, in at most ``max_exit_share`` of the runs from its worst
+    sampled state (:func:`noise_exit_shares`).
+
+    Bisection as :func:`largest_verified_scale`; every factor is estimated with the same
+    seed, so the comparison between factors is not blurred by new noise. An estimate, as
+    :func:`noise_exit_shares` is: a terminal set with a margin for the backup phase, not
+    a bound on it.
+
+    Parameters
+    ----------
+    plant, backup, safe_set, state_constraints
+        As in :func:`noise_exit_shares`; ``safe_set`` is scaled about the origin.
+    steps : int
+        Closed-loop steps per run (an episode's length).
+    max_exit_share : float
+        The largest acceptable share, in [0, 1).
+    upper : float, default 1.0
+    iterations : int, default 8
+    n_samples, runs : int, default 200
+        As in :func:`noise_exit_shares`.
+    seed : int, default 0
+        Seed of the samples and the noise of every factor.
+
+    Returns
+    -------
+    float
+        The factor (0.0 if none above ``upper / 2**iterations`` passes).
+    """
+    if not 0.0 <= max_exit_share < 1.0:
+        raise ParameterError(f"max_exit_share must lie in [0, 1), got {max_exit_share}")
+
+    def passes(scale: float) -> bool:
+        report = noise_exit_shares(plant, backup, state_constraints, steps,
+                                   safe_set=safe_set.scaled(scale), n_samples=n_samples,
+                                   runs=runs, rng=np.random.default_rng(seed))
+        return report.worst <= max_exit_share
+
+    return _largest_passing_scale(passes, upper, iterations)
 
 
 def _sample_states(safe_set: Polytope, n_samples: int, rng: np.random.Generator) -> Array:

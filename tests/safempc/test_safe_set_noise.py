@@ -11,7 +11,7 @@ from safempc.models.cartpole import CartPole
 from safempc.models.noise import gaussian_noise_bound
 from safempc.models.pendulum import InvertedPendulum
 from safempc.polytope import Polytope
-from safempc.safe_set import noise_exit_shares, verify_safe_set
+from safempc.safe_set import largest_noise_robust_scale, noise_exit_shares, verify_safe_set
 
 
 def _pendulum() -> tuple[InvertedPendulum, LQRBackup, Polytope]:
@@ -126,3 +126,29 @@ def test_noise_exit_shares_bad_input_is_named() -> None:
         noise_exit_shares(plant, backup, X, 5, safe_set=_BELOW_ONE)
     with pytest.raises(DimensionError, match="state_constraints"):
         noise_exit_shares(plant, backup, _BELOW_ONE, 5, starts=np.zeros((1, 4)))
+
+
+class _PlanePlant(_ScalarPlant):
+    """The same law in each of two coordinates (the safe set's vertices need 2-D)."""
+
+    n_x = 2
+
+
+def test_largest_noise_robust_scale_is_the_gaussian_quantile_on_a_known_case() -> None:
+    """One step of ``x+ = x / 2 + 0.5 w`` from a corner of [-s, s]^2 with x_1 = s leaves
+    x_1 <= 1 with probability ``P(w > 2 - s)``; a 5 % cap gives ``s = 2 - z_0.95 = 0.355``
+    (the Monte Carlo error of 50,000 runs moves it by about 0.01)."""
+    from scipy.stats import norm
+
+    X = Polytope(np.array([[1.0, 0.0]]), np.array([1.0]), bounded=False)
+    square = Polytope.from_box([-1.0, -1.0], [1.0, 1.0])
+    scale = largest_noise_robust_scale(_PlanePlant(0.5, 0.0, 0.5), np.zeros_like, square,
+                                       X, 1, 0.05, iterations=10, n_samples=2,
+                                       runs=50_000)
+    np.testing.assert_allclose(scale, 2.0 - norm.isf(0.05), atol=0.03)
+    # a set that passes as it is comes back unscaled
+    assert largest_noise_robust_scale(_PlanePlant(0.5, 0.0, 1e-3), np.zeros_like, square,
+                                      X, 1, 0.01, n_samples=2, runs=100) == 1.0
+    with pytest.raises(ParameterError, match="max_exit_share"):
+        largest_noise_robust_scale(_PlanePlant(0.5, 0.0, 0.5), np.zeros_like, square, X,
+                                   1, 1.0)
