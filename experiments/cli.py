@@ -37,7 +37,7 @@ from experiments.progress import Interrupted
 from experiments.registry import EXPERIMENTS, experiment
 from experiments.results import RunDir, expand_sweeps
 from experiments.runner import execute, start_run
-from experiments.status import describe_status, markdown_status
+from experiments.status import describe_status, markdown_status, merged_markdown_status
 from experiments.sweep import expand_grid, format_table, run_sweep, start_sweep
 
 __all__ = ["main", "build_parser", "resolve_config"]
@@ -148,6 +148,9 @@ def build_parser() -> argparse.ArgumentParser:
     status.add_argument("runs", nargs="+", help="run or sweep directories")
     status.add_argument("--markdown", action="store_true",
                         help="a cart-pole run's per-controller results as a Markdown table")
+    status.add_argument("--merge", action="store_true",
+                        help="with --markdown: one table of the finished controllers of all "
+                             "the runs")
     plot = commands.add_parser("plot", help="redraw runs and overlay several")
     plot.add_argument("runs", nargs="+", help="run or sweep directories")
     plot.add_argument("--out", help="directory of the overlay figures (default: the first "
@@ -219,7 +222,11 @@ def _run_command(args: argparse.Namespace, argv: list[str]) -> int:
     try:
         if args.command == "status":
             runs = expand_sweeps(args.runs)
-            if args.markdown:   # several tables: each under its run's name
+            if args.merge and not args.markdown:
+                raise ConfigError("--merge goes with --markdown")
+            if args.merge:
+                print(merged_markdown_status(runs))
+            elif args.markdown:   # several tables: each under its run's name
                 tables = [markdown_status(run) for run in runs]
                 print("\n\n".join(tables if len(runs) == 1 else
                                    (f"{run.path.name}:\n\n{table}"

@@ -18,7 +18,7 @@ from experiments.results import RunDir, load_npz, seconds_since
 from experiments.runner import wall_seconds
 from experiments.sweep import format_table
 
-__all__ = ["run_progress", "describe_status", "markdown_status"]
+__all__ = ["run_progress", "describe_status", "markdown_status", "merged_markdown_status"]
 
 
 def run_progress(run: RunDir) -> dict[str, Any]:
@@ -99,6 +99,55 @@ def markdown_status(run: RunDir) -> str:
         raise ConfigError(f"{run.path}: --markdown takes cart-pole runs; this is a "
                          f"{run.meta['experiment']} run (drop --markdown for its table)")
     return table(progress["config"], _finished_metrics(run, progress))
+
+
+def merged_markdown_status(runs: list[RunDir]) -> str:
+    """One Markdown table of the finished controllers of several cart-pole runs.
+
+    For a table whose rows come from separate runs of one grid (for example the H = 0
+    rows of one run and the rest of another): the rows of every controller that has
+    finished all its seeds, SafeMPC by (T, H) and then cautious MPC by horizon.
+
+    Parameters
+    ----------
+    runs : list of RunDir
+        Cart-pole runs with the same seeds, episodes and episode length.
+
+    Returns
+    -------
+    str
+
+    Raises
+    ------
+    ConfigError
+        If a run is not a cart-pole run, the runs differ in seeds, episodes or episode
+        length, or two runs hold the same controller.
+    """
+    rows: dict[tuple[str, int, int], tuple[RunDir, dict[str, Any]]] = {}
+    first = None
+    for run in runs:
+        progress = run_progress(run)
+        module, config = progress["experiment"], progress["config"]
+        if module.markdown_table is None:
+            raise ConfigError(f"{run.path}: --merge takes cart-pole runs; this is a "
+                             f"{run.meta['experiment']} run")
+        shape = (config.seeds, config.episodes, config.episode_length)
+        if first is None:
+            first = (module, config, shape)
+        elif shape != first[2]:
+            raise ConfigError(f"{run.path}: seeds, episodes or episode_length differ from "
+                             f"{runs[0].path.name}'s, so their rows do not share a table")
+        for row in module.controller_rows(config, _finished_metrics(run, progress)):
+            key = (row["controller"], row["horizon"], row["perf_horizon"])
+            if row["seeds"] != row["of_seeds"]:
+                continue
+            if key in rows:
+                raise ConfigError(f"{key[0]} T = {key[1]}, H = {key[2]} is finished in both "
+                                 f"{rows[key][0].path.name} and {run.path.name}")
+            rows[key] = (run, row)
+    assert first is not None   # argparse takes at least one run
+    ordered = [rows[key][1] for key in sorted(rows, key=lambda k: (k[0] != "safempc", k))]
+    return first[0].markdown_rows(first[1], ordered)
 
 
 def _finished_metrics(run: RunDir, progress: dict[str, Any]) -> Finished:

@@ -68,3 +68,33 @@ def test_a_unit_resumes_where_its_checkpoint_left_it(tmp_path: Path) -> None:
     np.testing.assert_array_equal(rng.random(3), expected)
     run.save_unit("u", m)   # a finished unit drops its checkpoint
     assert run.resume_unit("u", empty, [7, 1])[0] == 0
+
+
+
+def test_status_merges_the_markdown_rows_of_several_cartpole_runs(tmp_path, capsys, cli,
+                                                                  quick_run) -> None:
+    """One run with T = 2 and one with T = 1 and cautious MPC: the merged table holds each
+    run's own rows, SafeMPC by T first; the same controller in two runs, a run of another
+    experiment or --merge without --markdown are errors."""
+    from experiments.cli import main
+
+    first = cli(["cartpole", "--quick", "--set", "cautious_horizons="], tmp_path / "a")
+    second = cli(["cartpole", "--quick", "--set", "horizons=1"], tmp_path / "b")
+    capsys.readouterr()   # the runs' own output
+    tables = []
+    for run in (first, second):
+        assert main(["status", "--markdown", str(run)]) == 0
+        tables.append(capsys.readouterr().out.strip().splitlines())
+    assert main(["status", "--markdown", "--merge", str(first), str(second)]) == 0
+    merged = capsys.readouterr().out.strip().splitlines()
+    assert merged[:2] == tables[0][:2] and len(merged) == 2 + 3
+    assert merged[2:] == [tables[1][2], tables[0][2], tables[1][3]]
+    assert merged[2].startswith("| SafeMPC T = 1, H = 0 |")
+    assert merged[4].startswith("| cautious MPC, horizon 5 |")
+    for argv, message in ((["--markdown", "--merge", str(first), str(first)],
+                           "is finished in both"),
+                          (["--markdown", "--merge", str(first), str(quick_run("dynamic"))],
+                           "--merge takes cart-pole runs"),
+                          (["--merge", str(first)], "--merge goes with --markdown")):
+        assert main(["status", *argv]) == 2
+        assert message in capsys.readouterr().err
