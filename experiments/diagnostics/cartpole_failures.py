@@ -143,11 +143,9 @@ def explain_failure(plant: Any, backup: Callable[[Array], Array], safe_set: sm.P
 
 
 def _min_margin(polytope: sm.Polytope, points: Array) -> Array:
-    """Smallest normalised face margin of each point; shape ``points.shape[:-1]``."""
-    norms = np.linalg.norm(polytope.H, axis=1)
-    flat = points.reshape(-1, points.shape[-1])
-    margins = (polytope.h - flat @ polytope.H.T) / norms
-    return margins.min(axis=1).reshape(points.shape[:-1])
+    """Smallest face margin ``h - H x`` of each point of ``points`` (N, n): the distance
+    to the nearest face, since a Polytope keeps its rows normalised."""
+    return polytope.margins(points).min(axis=1)
 
 
 def _end_state(states: Array, failure: Failure, horizon: int) -> str:
