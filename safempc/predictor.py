@@ -376,14 +376,8 @@ class EllipsoidalPredictor(TubePredictorBase):
         centres : ndarray, shape (n_x, T)
         shapes : ndarray, shape (T, n_x, n_x)
         """
-        x0_ = as_vector(x0, "x0", self.n_x)
-        k_ = as_matrix(k, "k", self.n_u)
+        x0_, k_, K_ = self._rollout_arguments(x0, k, K)
         horizon = k_.shape[1]
-        K_ = as_array(K, "K")
-        if K_.ndim == 3:
-            K_ = as_array(K_, "K", shape=(horizon, self.n_u, self.n_x))
-            K_ = np.hstack(list(K_)) if horizon else K_
-        K_ = as_matrix(K_, "K", self.n_u, self.n_x * horizon)
         centres, shapes = self.rollout_function(horizon)(x0_, k_, K_, self._theta(theta))
         shapes_ = np.asarray(shapes).reshape(self.n_x, horizon, self.n_x).transpose(1, 0, 2)
         return np.asarray(centres), shapes_

@@ -30,6 +30,8 @@ __all__ = [
     "halfspace_margins",
     "input_margins",
     "point_input_margins",
+    "stage_columns",
+    "stage_blocks",
     "TubeConstraints",
 ]
 
@@ -62,8 +64,26 @@ def point_input_margins(H: ArrayLike | Expr, h: ArrayLike | Expr, u: Expr) -> Ex
         ca.mtimes(ca.DM(np.asarray(H, dtype=np.float64)), u)
 
 
-def _columns(value: Expr | Sequence[Expr] | ArrayLike, rows: int, name: str) -> list[Expr]:
-    """Split (rows, T) or a list of T columns into T casadi columns."""
+def stage_columns(value: Expr | Sequence[Expr] | ArrayLike, rows: int, name: str
+                  ) -> list[Expr]:
+    """Split a horizon of columns into its T steps.
+
+    Parameters
+    ----------
+    value : CasADi or array_like, shape (rows, T), or a list of T columns (rows, 1)
+    rows : int
+    name : str
+        The argument's name, for the error.
+
+    Returns
+    -------
+    list of T CasADi columns, shape (rows, 1)
+
+    Raises
+    ------
+    DimensionError
+        ``value`` does not have ``rows`` rows.
+    """
     if isinstance(value, (list, tuple)):
         return [ca.DM(np.reshape(v, (-1, 1))) if isinstance(v, np.ndarray) else v
                 for v in value]
@@ -74,13 +94,34 @@ def _columns(value: Expr | Sequence[Expr] | ArrayLike, rows: int, name: str) -> 
     return [value[:, t] for t in range(value.shape[1])]
 
 
-def _blocks(value: Expr | Sequence[Expr] | ArrayLike, rows: int, cols: int,
-            name: str) -> list[Expr]:
-    """Split (rows, cols T) horizontally stacked blocks or a list of T blocks."""
+def stage_blocks(value: Expr | Sequence[Expr] | ArrayLike, rows: int, cols: int,
+                 name: str) -> list[Expr]:
+    """Split a horizon of matrices (shapes, gains) into its T steps.
+
+    Parameters
+    ----------
+    value : CasADi or array_like, shape (rows, cols T) side by side, or array_like,
+        shape (T, rows, cols), or a list of T matrices (rows, cols)
+    rows, cols : int
+    name : str
+        The argument's name, for the error.
+
+    Returns
+    -------
+    list of T CasADi matrices, shape (rows, cols)
+
+    Raises
+    ------
+    DimensionError
+        A side-by-side ``value`` whose shape is not (rows, cols T).
+    """
     if isinstance(value, (list, tuple)):
         return [ca.DM(v) if isinstance(v, np.ndarray) else v for v in value]
     if not isinstance(value, (ca.SX, ca.MX, ca.DM)):
-        value = ca.DM(np.asarray(value, dtype=np.float64))
+        arr = np.asarray(value, dtype=np.float64)
+        if arr.ndim == 3:
+            return [ca.DM(a) for a in arr]
+        value = ca.DM(arr)
     if value.shape[0] != rows or value.shape[1] % cols:
         raise DimensionError(f"{name} must have shape ({rows}, {cols} T), got {value.shape}")
     return [value[:, t * cols:(t + 1) * cols] for t in range(value.shape[1] // cols)]
@@ -241,10 +282,10 @@ class TubeConstraints(TubePolytopes):
         dict
             ``"state"``, ``"input"`` and ``"terminal"``, each a list of CasADi columns.
         """
-        ps = _columns(centres, self.n_x, "centres")
-        Qs = _blocks(shapes, self.n_x, self.n_x, "shapes")
-        ks = _columns(k, self.n_u, "k")
-        Ks = _blocks(K, self.n_u, self.n_x, "K")
+        ps = stage_columns(centres, self.n_x, "centres")
+        Qs = stage_blocks(shapes, self.n_x, self.n_x, "shapes")
+        ks = stage_columns(k, self.n_u, "k")
+        Ks = stage_blocks(K, self.n_u, self.n_x, "K")
         horizon = len(ps)
         if not (len(Qs) == len(ks) == len(Ks) == horizon) or horizon < 1:
             raise DimensionError(f"centres, shapes, k and K must cover the same horizon, got "

@@ -13,7 +13,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from safempc.models._validation import as_matrix, as_vector, check_positive, \
+from safempc.models._validation import as_array, as_matrix, as_vector, check_positive, \
     check_symmetric_psd
 from safempc.models.dynamics import PriorModel
 from safempc.models.exceptions import DimensionError, ParameterError
@@ -123,3 +123,37 @@ class TubePredictorBase:
             theta = self._model.parameter_vector()
         return as_vector(np.ravel(np.asarray(theta, dtype=np.float64)), "theta",
                          self.n_parameters)
+
+    def _rollout_arguments(self, x0: ArrayLike, k: ArrayLike, K: ArrayLike
+                           ) -> tuple[NDArray[np.float64], NDArray[np.float64],
+                                      NDArray[np.float64]]:
+        """The checked numeric arguments of a whole-tube rollout.
+
+        Parameters
+        ----------
+        x0 : array_like, shape (n_x,)
+        k : array_like, shape (n_u, T)
+        K : array_like, shape (T, n_u, n_x) or (n_u, n_x T)
+
+        Returns
+        -------
+        x0 : ndarray, shape (n_x,)
+        k : ndarray, shape (n_u, T)
+        K : ndarray, shape (n_u, n_x T)
+            The gains side by side, as the rollout functions take them.
+
+        Raises
+        ------
+        DimensionError
+            A shape that does not match the others or the predictor.
+        NonFiniteError
+            A non-finite entry.
+        """
+        x0_ = as_vector(x0, "x0", self.n_x)
+        k_ = as_matrix(k, "k", self.n_u)
+        horizon = k_.shape[1]
+        K_ = as_array(K, "K")
+        if K_.ndim == 3:
+            K_ = as_array(K_, "K", shape=(horizon, self.n_u, self.n_x))
+            K_ = np.hstack(list(K_)) if horizon else K_
+        return x0_, k_, as_matrix(K_, "K", self.n_u, self.n_x * horizon)

@@ -398,14 +398,8 @@ class ZonotopePredictor(TubePredictorBase):
         centres : ndarray, shape (n_x, T)
         generators : list of T ndarrays, shape (n_x, m_t)
         """
-        x0_ = as_vector(x0, "x0", self.n_x)
-        k_ = as_matrix(k, "k", self.n_u)
+        x0_, k_, K_ = self._rollout_arguments(x0, k, K)
         horizon = k_.shape[1]
-        K_ = as_array(K, "K")
-        if K_.ndim == 3:
-            K_ = as_array(K_, "K", shape=(horizon, self.n_u, self.n_x))
-            K_ = np.hstack(list(K_)) if horizon else K_
-        K_ = as_matrix(K_, "K", self.n_u, self.n_x * horizon)
         centres, stacked = self.rollout_function(horizon)(x0_, k_, K_, self._theta(theta))
         stacked = np.asarray(stacked)
         edges = np.cumsum([0] + self.generator_counts(horizon))

@@ -37,7 +37,7 @@ from numpy.typing import ArrayLike, NDArray
 from safempc.models.exceptions import DimensionError, ParameterError
 from safempc.layout import BlockLayout
 from safempc.zonotope import EPS_ABS, exact_halfspace_margins, halfspace_margins
-from safempc.tightening import TubePolytopes
+from safempc.tightening import TubePolytopes, stage_blocks, stage_columns
 
 __all__ = ["ZonotopeTubeConstraints", "zonotope_input_margins", "split_generators",
            "MARGIN_FORMS"]
@@ -62,30 +62,6 @@ def split_generators(stacked: Expr | ArrayLike, counts: Sequence[int]) -> list:
         raise DimensionError(f"generators have {stacked.shape[1]} columns, counts sum to "
                              f"{edges[-1]}")
     return [stacked[:, int(edges[t]):int(edges[t + 1])] for t in range(len(counts))]
-
-
-def _columns(value: Expr | Sequence[Expr] | ArrayLike, rows: int, name: str) -> list[Expr]:
-    if isinstance(value, (list, tuple)):
-        return [ca.DM(np.reshape(v, (-1, 1))) if isinstance(v, np.ndarray) else v
-                for v in value]
-    if not isinstance(value, (ca.SX, ca.MX, ca.DM)):
-        value = ca.DM(np.asarray(value, dtype=np.float64))
-    if value.shape[0] != rows:
-        raise DimensionError(f"{name} must have {rows} rows, got shape {value.shape}")
-    return [value[:, t] for t in range(value.shape[1])]
-
-
-def _gains(value: Expr | Sequence[Expr] | ArrayLike, rows: int, cols: int) -> list[Expr]:
-    if isinstance(value, (list, tuple)):
-        return [ca.DM(v) if isinstance(v, np.ndarray) else v for v in value]
-    if not isinstance(value, (ca.SX, ca.MX, ca.DM)):
-        arr = np.asarray(value, dtype=np.float64)
-        if arr.ndim == 3:
-            return [ca.DM(a) for a in arr]
-        value = ca.DM(arr)
-    if value.shape[0] != rows or value.shape[1] % cols:
-        raise DimensionError(f"K must have shape ({rows}, {cols} T), got {value.shape}")
-    return [value[:, t * cols:(t + 1) * cols] for t in range(value.shape[1] // cols)]
 
 
 @dataclass(frozen=True)
@@ -210,10 +186,10 @@ class ZonotopeTubeConstraints(TubePolytopes):
             CasADi columns. "smooth": every margin is at most the exact one (by at most
             ``m eps``); "slack": at most the exact one wherever the slack rows hold.
         """
-        cs = _columns(centres, self.n_x, "centres")
+        cs = stage_columns(centres, self.n_x, "centres")
         Gs = list(generators)
-        ks = _columns(k, self.n_u, "k")
-        Ks = _gains(K, self.n_u, self.n_x)
+        ks = stage_columns(k, self.n_u, "k")
+        Ks = stage_blocks(K, self.n_u, self.n_x, "K")
         horizon = self._check(cs, Gs, ks, Ks)
         counts = [int(G.shape[1]) for G in Gs]
         if self.form == "slack":

@@ -10,7 +10,7 @@ from safempc.models.exceptions import DimensionError, ParameterError
 from safempc.ellipsoid import Ellipsoid
 from safempc.polytope import Polytope
 from safempc.tightening import TubeConstraints, halfspace_margins, input_margins, \
-    point_input_margins
+    point_input_margins, stage_blocks, stage_columns
 
 
 def test_ball_against_halfspace_closed_form() -> None:
@@ -128,6 +128,26 @@ def test_symbolic_accepts_lists_and_mx() -> None:
                                    ca.DM(kk), [ca.DM(G) for G in KK])
     np.testing.assert_allclose(np.asarray(f(centres, np.hstack(shapes), kk, np.hstack(KK))),
                                np.asarray(from_lists), rtol=1e-12)
+
+
+def test_stage_splits_take_side_by_side_stacked_and_listed_forms() -> None:
+    rng = np.random.default_rng(4)
+    blocks = rng.normal(size=(3, 2, 5))
+    side_by_side = np.hstack(list(blocks))
+    for form in (side_by_side, ca.DM(side_by_side), blocks, list(blocks)):
+        split = stage_blocks(form, 2, 5, "K")
+        assert len(split) == 3
+        for got, want in zip(split, blocks):
+            np.testing.assert_array_equal(np.asarray(ca.DM(got)), want)
+    columns = rng.normal(size=(2, 4))
+    for form in (columns, ca.DM(columns), list(columns.T)):
+        split = stage_columns(form, 2, "k")
+        np.testing.assert_array_equal(np.hstack([np.asarray(ca.DM(c)) for c in split]),
+                                      columns)
+    with pytest.raises(DimensionError, match="K must have shape \\(2, 5 T\\)"):
+        stage_blocks(side_by_side[:, :-1], 2, 5, "K")
+    with pytest.raises(DimensionError, match="k must have 3 rows"):
+        stage_columns(columns, 3, "k")
 
 
 def test_without_state_constraints_and_infeasible_terminal() -> None:
