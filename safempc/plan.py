@@ -123,8 +123,9 @@ class StepInfo:
     Attributes
     ----------
     feasible : bool
-        A new plan was found: the solver succeeded and every margin, re-evaluated
-        numerically, is >= 0.
+        A new plan was found: every margin of the solver's answer, re-evaluated
+        numerically, is >= 0, and the solver succeeded or (with
+        ``accept_feasible_iterates``) stopped at an iterate that passes that check.
     solver_success : bool
         The solver's own success flag.
     status : str

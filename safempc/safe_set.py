@@ -300,7 +300,7 @@ def noise_exit_shares(plant: Plant, backup: LQRBackup, state_constraints: Polyto
                       rng: np.random.Generator | None = None) -> NoiseExitReport:
     """How often the saturated backup leaves ``X`` under the plant's own process noise.
 
-    Where :func:`verify_safe_set` adds a worst-case box corner at every step, this is a
+    Where :func:`verify_safe_set` adds a random corner of a noise box at every step, this is a
     Monte-Carlo estimate under the plant's noise model (``plant.step(x, u, rng)``, for the
     shipped plants Gaussian with ``plant.noise_std``): from each initial state, ``runs``
     noisy closed-loop runs of ``steps`` steps, and the share that leaves ``X``. It is an
