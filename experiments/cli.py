@@ -26,7 +26,6 @@ import threading
 import time
 from contextlib import contextmanager, nullcontext
 from dataclasses import replace
-from pathlib import Path
 from typing import Any, Iterator, Sequence
 
 from experiments import plots

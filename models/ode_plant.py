@@ -12,7 +12,6 @@ the true ones).
 
 from __future__ import annotations
 
-import inspect
 import warnings
 from typing import Any, Callable, Sequence
 

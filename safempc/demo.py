@@ -96,7 +96,7 @@ def summary(result: DemoResult) -> str:
         f"{record.n_steps} steps, seed {record.metadata['seed']}, "
         f"solver {record.metadata.get('solver', 'ipopt')}",
         f"  new feasible plan      {np.mean(record.feasible):6.1%} of steps",
-        f"  inputs applied         " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())),
+        "  inputs applied         " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())),
         f"  solve time [ms]        median {np.median(times):.1f}, "
         f"p90 {np.percentile(times, 90):.1f}, max {np.max(times):.1f}",
         f"  solver iterations      median {np.median(record.iterations):.0f}",

@@ -11,7 +11,7 @@ import pytest
 
 import safempc as sm
 from experiments import cartpole_episodes, dynamic_exploration, static_exploration
-from experiments.config import LEGACY_DEFAULTS, resolve, to_toml
+from experiments.config import LEGACY_DEFAULTS, to_toml
 from experiments.learning import coverage_summary, initial_gp, true_residuals
 from experiments.registry import load_config
 from experiments.results import RunDir, load_npz

@@ -17,7 +17,7 @@ from gymnasium.utils.env_checker import check_env
 
 import safempc as sm
 from safempc.envs import ENV_IDS, PENDULUM_STATE_BOUNDS, PlantEnv, SafetyFilterWrapper
-from safempc.safety_filter import FilterInfo, FilterSource, SafetyFilter
+from safempc.safety_filter import FilterInfo, FilterSource
 from _residuals import ConstantResidual
 
 
