@@ -4,6 +4,7 @@ ordering, equality, smoothness."""
 from __future__ import annotations
 
 import casadi as ca
+import mpmath
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -178,8 +179,6 @@ def _eigenvalues_60_digits(Q: np.ndarray, K: np.ndarray, W: np.ndarray | None = 
     S``. ``Q_+ >= Q``, so for PSD ``W`` its largest is >= ``lambda_max(Q S^T W S)``: a
     stricter reference for a ``Q = fl(L L^T)`` that is indefinite by rounding. The matrix is
     symmetric, so ``eigsy`` applies (no non-symmetric eigensolver in the reference)."""
-    import mpmath
-
     n = Q.shape[0]
     with mpmath.workdps(60):
         w, V = mpmath.eigsy(mpmath.matrix(Q.tolist()))
