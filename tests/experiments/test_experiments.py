@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import signal
 from pathlib import Path
 
@@ -105,6 +106,9 @@ def test_resume_gives_the_uninterrupted_numbers(name, stop_after, quick_run, cli
               expect=EXIT_INTERRUPTED)
     assert not (run / "metrics.npz").exists()
     assert json.loads((run / "meta.json").read_text())["status"] == "stopped"
+    moved = tmp_path / "elsewhere" / run.name   # a run directory resumes wherever it lies
+    shutil.move(run, moved)
+    run = moved
     assert main([name, "--resume", str(run), "--quiet"]) == 0
     same_metrics(quick_run(name), run)
     invocations = json.loads((run / "meta.json").read_text())["invocations"]
