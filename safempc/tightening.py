@@ -113,13 +113,17 @@ def stage_blocks(value: Expr | Sequence[Expr] | ArrayLike, rows: int, cols: int,
     Raises
     ------
     DimensionError
-        A side-by-side ``value`` whose shape is not (rows, cols T).
+        A side-by-side ``value`` whose shape is not (rows, cols T), or a stacked one whose
+        blocks are not (rows, cols).
     """
     if isinstance(value, (list, tuple)):
         return [ca.DM(v) if isinstance(v, np.ndarray) else v for v in value]
     if not isinstance(value, (ca.SX, ca.MX, ca.DM)):
         arr = np.asarray(value, dtype=np.float64)
         if arr.ndim == 3:
+            if arr.shape[1:] != (rows, cols):
+                raise DimensionError(f"{name} blocks must have shape ({rows}, {cols}), "
+                                     f"got {arr.shape}")
             return [ca.DM(a) for a in arr]
         value = ca.DM(arr)
     if value.shape[0] != rows or value.shape[1] % cols:

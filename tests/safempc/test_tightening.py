@@ -146,6 +146,8 @@ def test_stage_splits_take_side_by_side_stacked_and_listed_forms() -> None:
                                       columns)
     with pytest.raises(DimensionError, match="K must have shape \\(2, 5 T\\)"):
         stage_blocks(side_by_side[:, :-1], 2, 5, "K")
+    with pytest.raises(DimensionError, match="K blocks must have shape \\(2, 5\\)"):
+        stage_blocks(blocks[:, :, :-1], 2, 5, "K")
     with pytest.raises(DimensionError, match="k must have 3 rows"):
         stage_columns(columns, 3, "k")
 
