@@ -119,6 +119,17 @@ class Config(CommonConfig):
         worst of 420 sampled states of the set scaled by 0.8, against 59 % from the worst
         of the shipped set (``safempc.noise_exit_shares``); 1.0 is the shipped set, as
         runs before this key used.
+    terminal_invariance_steps : int, default 20
+        With ``steps >= 1``, SafeMPC gets :class:`safempc.TerminalInvariance` rows along
+        the backup's linear closed loop (:func:`terminal_invariance`): the plan's last
+        set, moved ``steps`` steps along it, must stay in the terminal set, so that the
+        next step can plan again. 20 steps reach past the 15 after which the rows of
+        the terminal set's invariant subset repeat. 0: none, as runs before this key.
+    terminal_invariance_margin : float, default 0.03
+        The distance those moved sets keep from the terminal set's faces; it absorbs
+        that the next tube is not exactly the moved one (the model is not the backup's
+        linearisation). Measured on seed 0 (T = 3, H = 0, 8 episodes): without the rows
+        57 % of the steps plan, with them and margin 0, 0.03 and 0.1, 81, 95 and 93 %.
     """
 
     seeds: tuple[int, ...] = (0, 1, 2, 3, 4, 5)
@@ -142,9 +153,14 @@ class Config(CommonConfig):
     region: tuple[float, ...] = (3.0, 1.7, 0.5, 1.5, 4.0)
     initial_spread: tuple[float, ...] = (0.1, 0.1, 0.05, 0.1)
     safe_set_scale: float = 0.8
+    terminal_invariance_steps: int = 20
+    terminal_invariance_margin: float = 0.03
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if self.terminal_invariance_steps < 0 or self.terminal_invariance_margin < 0:
+            raise ConfigError("terminal_invariance_steps and terminal_invariance_margin "
+                              "must be >= 0")
         if not 0.0 < self.safe_set_scale <= 1.0:
             raise ConfigError(f"safe_set_scale must lie in (0, 1], got {self.safe_set_scale}")
         if self.episodes < 1 or self.episode_length < 1 or self.gain_design_iterations < 1:
@@ -210,6 +226,15 @@ def safe_set(config: Config) -> sm.Polytope:
     return sm.Polytope(H, config.safe_set_scale * h)   # the recorded runs' exact numbers
 
 
+def terminal_invariance(config: Config, backup: sm.LQRBackup) -> sm.TerminalInvariance | None:
+    """SafeMPC's :class:`safempc.TerminalInvariance` rows, along the backup's closed loop
+    (None with ``terminal_invariance_steps = 0``)."""
+    if config.terminal_invariance_steps == 0:
+        return None
+    return sm.TerminalInvariance(backup.closed_loop, steps=config.terminal_invariance_steps,
+                                 margin=config.terminal_invariance_margin)
+
+
 def noise_bound(config: Config, plant: Any) -> Any:
     """The tube's noise bound: all ``episode_length`` draws of an episode lie in it with
     probability ``noise_probability`` (None if that is 0)."""
@@ -246,6 +271,7 @@ def mpc_config(config: Config, unit: dict[str, Any], plant: sm.CartPole,
         bound = noise_bound(config, plant)
         return sm.SafeMPCConfig.for_plant(plant, horizon=T, lipschitz=lipschitz,
                                           safe_set=safe_set(config),
+                                          terminal_invariance=terminal_invariance(config, backup),
                                           noise_shape=None if bound is None else bound.shape,
                                           tube=config.tube, **settings)
     return sm.CautiousMPCConfig.for_plant(plant, horizon=T, **settings)

@@ -30,7 +30,8 @@ __all__ = ["CONSTANTS", "CommonConfig", "ConfigError", "resolve", "parse_assignm
 LEGACY_DEFAULTS: dict[str, Any] = {"lengthscale_floor": 0.0, "noise_probability": 0.0,
                                    "tube": "ellipsoid", "constants": "sampled",
                                    "gain_design": False, "accept_feasible_iterates": False,
-                                   "safe_set_scale": 1.0}
+                                   "safe_set_scale": 1.0, "terminal_invariance_steps": 0,
+                                   "terminal_invariance_margin": 0.0}
 
 C = TypeVar("C", bound="CommonConfig")
 

@@ -29,7 +29,7 @@ from safempc.cautious import CautiousMPC, CautiousPredictor
 from safempc.certificate import SafeSetCertificate, certify_safe_set, largest_level_inside
 from safempc.certificate_kstep import certify_recurrent_set
 from safempc.config import (TUBES, CautiousMPCConfig, MPCConfig, PerformanceTrajectory,
-                            SafeMPCConfig, TrackingCost)
+                            SafeMPCConfig, TerminalInvariance, TrackingCost)
 from safempc.controller import SafeMPC, TubeMPC, default_gain
 from safempc.gains import GainDesign, design_tube_gains, tube_usage
 from safempc.eigen_bounds import EIGENVALUE_BOUNDS, lambda_max_upper_bound
@@ -76,7 +76,7 @@ __all__ = [
     "SetupRecipe", "LearnedSetup",
     # controllers
     "MPCConfig", "SafeMPCConfig", "CautiousMPCConfig", "TrackingCost", "PerformanceTrajectory",
-    "TUBES",
+    "TerminalInvariance", "TUBES",
     "TubeMPC", "SafeMPC", "CautiousMPC", "CautiousPredictor", "LQRBackup", "default_gain",
     "design_tube_gains", "GainDesign", "tube_usage",
     "IpoptOptions", "SQPOptions", "TrajectorySymbols",

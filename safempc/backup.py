@@ -141,6 +141,12 @@ class LQRBackup:
         return self._cost_to_go
 
     @property
+    def closed_loop(self) -> Array:
+        """The unsaturated closed loop ``A + B K`` of the backup's linear model, shape
+        (n_x, n_x)."""
+        return _frozen(self._A + self._B @ self._gain)
+
+    @property
     def closed_loop_eigenvalues(self) -> NDArray[np.complex128]:
         """Eigenvalues of ``A + B K``, shape (n_x,)."""
         return self._eigenvalues

@@ -23,7 +23,7 @@ from safempc.polytope import Polytope
 from safempc.solvers import IpoptOptions, SolverInputError, SolverSpec, backend_name, \
     solver_options
 
-__all__ = ["check_gains", "PerformanceTrajectory", "TrackingCost", "MPCConfig", "SafeMPCConfig",
+__all__ = ["check_gains", "PerformanceTrajectory", "TerminalInvariance", "TrackingCost", "MPCConfig", "SafeMPCConfig",
            "CautiousMPCConfig", "Objective", "OBJECTIVES", "TUBES"]
 
 #: An objective: a name (one of :data:`OBJECTIVES`) or a
@@ -105,6 +105,77 @@ class PerformanceTrajectory:
         if self.deviation_weight is not None:
             object.__setattr__(self, "deviation_weight",
                                as_matrix(self.deviation_weight, "deviation_weight"))
+
+
+@dataclass(frozen=True)
+class TerminalInvariance:
+    """Rows that keep a plan's end where the backup's next steps would fit: a sound tube
+    that ends in X_safe once can usually end in it again one step later.
+
+    With the last tube set ``R_T = c_T + Z_T`` and the safe set ``{x : H x <= h}``, the
+    NLP gets, for ``j = 1..steps``, the rows
+
+    ``h - H A^j c_T - spread(Z_T) >= margin``,
+
+    where ``A`` is ``closed_loop`` and ``spread`` is the terminal constraint's own term
+    (``sum_i |H g_i|`` for a zonotope, ``sqrt(diag(H Q H^T))`` for an ellipsoid). They
+    ask that the last set, moved along the backup's linear closed loop for ``steps``
+    steps without shrinking, stays in X_safe with ``margin`` to spare. That is what the
+    next step's plan needs: a tube from the state one step on, with the shifted inputs
+    and the backup's input appended, ends about ``A c_T`` plus a set of about the size of
+    ``Z_T``. The terminal constraint alone does not ask it, since X_safe is where the
+    backup is safe, not a set it keeps the state in, so plans that end at its edge
+    moving outwards cannot be continued and the controller falls back.
+
+    These rows only restrict plans: the guarantee still rests on the tube constraints,
+    and a plan is accepted on their exact margins alone. ``steps`` should reach the step
+    count after which the rows of ``X_safe`` repeat themselves (its maximal invariant
+    subset under ``A`` is finitely determined there); ``margin`` absorbs where the real
+    next tube differs from the moved one (the model is not ``A``).
+
+    Parameters
+    ----------
+    closed_loop : array_like, shape (n_x, n_x)
+        The backup's linear closed loop, e.g. :attr:`safempc.LQRBackup.closed_loop`; it
+        must be Schur stable (spectral radius < 1).
+    steps : int, default 20
+        The number of moved copies, >= 1.
+    margin : float, default 0.0
+        The distance (the safe set's rows are unit length) each copy keeps from X_safe's
+        faces, >= 0.
+    """
+
+    closed_loop: NDArray[np.float64]
+    steps: int = 20
+    margin: float = 0.0
+
+    def __post_init__(self) -> None:
+        A = as_matrix(self.closed_loop, "closed_loop")
+        if A.shape[0] != A.shape[1]:
+            raise DimensionError(f"closed_loop must be square, got shape {A.shape}")
+        if np.max(np.abs(np.linalg.eigvals(A))) >= 1.0:
+            raise ParameterError("closed_loop must be Schur stable (spectral radius < 1): "
+                                 "the backup's closed loop keeps no set otherwise")
+        _check_count(self.steps, "steps")
+        if isinstance(self.margin, (bool, np.bool_)) or not np.isfinite(self.margin) \
+                or self.margin < 0:
+            raise ParameterError(f"margin must be finite and >= 0, got {self.margin!r}")
+        A.setflags(write=False)
+        object.__setattr__(self, "closed_loop", A)
+        object.__setattr__(self, "steps", int(self.steps))
+        object.__setattr__(self, "margin", float(self.margin))
+
+    def row_matrices(self, H: ArrayLike) -> NDArray[np.float64]:
+        """``H (A^j - I)`` for ``j = 1..steps``, shape (steps, n_rows, n_x): row ``j-1``
+        takes the terminal margin ``h - H c_T - spread`` to ``h - H A^j c_T - spread``
+        (subtracted times ``c_T``)."""
+        A = self.closed_loop
+        H_ = as_matrix(H, "H", None, A.shape[0])
+        power, eye, out = np.eye(A.shape[0]), np.eye(A.shape[0]), []
+        for _ in range(self.steps):
+            power = A @ power
+            out.append(H_ @ (power - eye))
+        return np.array(out)
 
 
 @dataclass(frozen=True)
@@ -353,6 +424,10 @@ class SafeMPCConfig(MPCConfig):
     noise_shape : array_like, shape (n_x, n_x), optional
         Ellipsoid bounding additive process noise at the confidence the user wants (a
         zonotope tube adds its bounding box ``+- sqrt(W_ii)``).
+    terminal_invariance : TerminalInvariance, optional
+        Extra NLP rows that keep a plan's last set where the backup's next steps would
+        still fit in X_safe, so that the next step can plan again; they restrict plans
+        only and are not part of the guarantee. Default: none (the method's source).
     """
 
     safe_set: Polytope
@@ -361,6 +436,7 @@ class SafeMPCConfig(MPCConfig):
     zonotope_margins: str = "smooth"
     eigenvalue_bound: str | None = None
     noise_shape: NDArray[np.float64] | None = None
+    terminal_invariance: TerminalInvariance | None = None
 
     def __post_init__(self) -> None:
         self._check_shared_types()
@@ -386,6 +462,15 @@ class SafeMPCConfig(MPCConfig):
         if self.noise_shape is not None:
             object.__setattr__(self, "noise_shape",
                                as_matrix(self.noise_shape, "noise_shape", n_x, n_x))
+        if self.terminal_invariance is not None:
+            if not isinstance(self.terminal_invariance, TerminalInvariance):
+                raise ParameterError("terminal_invariance must be a TerminalInvariance, got "
+                                     f"{type(self.terminal_invariance).__name__}")
+            if self.terminal_invariance.closed_loop.shape != (n_x, n_x):
+                raise DimensionError(
+                    f"terminal_invariance.closed_loop has shape "
+                    f"{self.terminal_invariance.closed_loop.shape}, the state has {n_x} "
+                    f"entries")
 
     @classmethod
     def for_plant(cls, plant: Any, horizon: int,

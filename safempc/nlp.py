@@ -12,8 +12,10 @@ Its layout is owned by three :class:`safempc.layout.BlockLayout` objects:
 - constraint rows ``g`` (:attr:`SafeMPCProblem.rows`): the tube's ``"state"``,
   ``"input"`` and ``"terminal"`` blocks (:meth:`TubeConstraints.add_rows`, or
   :meth:`ZonotopeTubeConstraints.add_rows` for a zonotope tube: the same blocks, then
-  its ``"slack"`` rows, empty in the default "smooth" form), then ``"perf_input"`` and
-  ``"initial_state"``;
+  its ``"slack"`` rows, empty in the default "smooth" form), then
+  ``"terminal_invariance"`` (the rows of a :class:`safempc.TerminalInvariance`, ``steps``
+  copies of the terminal rows, ``j = 1..steps`` in order; empty without one; they restrict
+  plans and are not re-checked), ``"perf_input"`` and ``"initial_state"``;
 - parameters ``p`` (:attr:`SafeMPCProblem.parameter_layout`): ``"x0"`` (empty when it is
   optimised), the residual model's parameter vector ``"theta"``, the feedback gains
   ``"K"``, the tracking ``"target"``, the predictor's remainder ``"constants"``, and an
@@ -264,12 +266,23 @@ class SafeMPCProblem:
         else:
             rows = self.tube.add_rows(BlockLayout(), T, lower=config.margin_tolerance)
             tube_parts = self.tube.symbolic_parts(centres, shapes, k, gains)
+        invariance = getattr(config, "terminal_invariance", None)
+        invariance_rows: list[ca.MX] = []
+        if invariance is not None and tube_parts["terminal"]:
+            terminal_margin = tube_parts["terminal"][0]
+            invariance_rows = [terminal_margin - ca.mtimes(ca.DM(M), centres[-1])
+                               for M in invariance.row_matrices(config.terminal_set.H)]
+        # not stepped in time: its multipliers are kept on a shift
+        rows.add("terminal_invariance",
+                 config.terminal_set.n_rows * len(invariance_rows) if invariance_rows else 0,
+                 lower=invariance.margin if invariance_rows else 0.0)
         rows.add("perf_input", U.n_rows, steps=self.n_free_perf, lower=0.0)
         rows.add("initial_state", X0.n_rows if X0 is not None else 0,
                  lower=config.margin_tolerance)
         self.rows = rows
         g = rows.vertcat({
             **tube_parts,
+            "terminal_invariance": invariance_rows,
             "perf_input": perf_rows,
             "initial_state": [] if X0 is None else [ca.DM(X0.h) - ca.mtimes(ca.DM(X0.H),
                                                                              x0)]})

@@ -38,7 +38,10 @@ def test_readme_commands_match_ci() -> None:
 
 
 def _section_block(title: str) -> str:
-    section = README.read_text().split(f"## {title}", 1)[1].split("\n## ", 1)[0]
+    # up to the next heading (## or deeper: a subsection is a section of its own; a
+    # comment in a code block has one #)
+    section = README.read_text().split(f"## {title}\n", 1)[1]
+    section = re.split(r"\n#{2,6} ", section, maxsplit=1)[0]
     blocks = re.findall(r"```python\n(.*?)```", section, flags=re.DOTALL)
     assert len(blocks) == 1, f"the {title} section must hold one python block"
     return blocks[0]
@@ -97,3 +100,18 @@ def test_safety_filter_example_runs(capsys) -> None:
     printed = capsys.readouterr().out.split()
     assert printed[0] == "0" and printed[1] == "violations;"
     assert printed[2] in ("passed", "projected", "previous", "backup")
+
+
+def test_terminal_invariance_block_runs_after_the_quickstart(capsys) -> None:
+    """The "Plans that can be continued" block: a controller with the rows, built once,
+    that plans from the origin."""
+    namespace: dict = {}
+    exec(compile(_quickstart(), "README.md:quickstart", "exec"), namespace)
+    exec(compile(_section_block("Plans that can be continued"), "README.md:invariance",
+                 "exec"), namespace)
+    controller = namespace["controller"]
+    assert controller.config.terminal_invariance.steps == 20
+    assert controller.problem.rows["terminal_invariance"].size == 20 * \
+        controller.config.safe_set.n_rows
+    controller.step(np.zeros(2))
+    assert controller.info.source.value == "plan"

@@ -210,16 +210,46 @@ def test_the_cartpole_safe_set_scale_reaches_safempc_and_the_diagnostics() -> No
     for bad in (0.0, 1.2, -0.5):
         with pytest.raises(ConfigError, match="safe_set_scale"):
             cartpole_episodes.Config(safe_set_scale=bad)
+    assert _resumed_without("safe_set_scale").safe_set_scale == 1.0
+    assert _resumed_without().safe_set_scale == 0.8
+
+
+def _resumed_without(prefix: str | None = None) -> cartpole_episodes.Config:
+    """The config a cart-pole run directory resumes with when its ``config.toml`` (the
+    defaults') lacks the keys starting with ``prefix`` (None: lacks none)."""
     from experiments.registry import load_config
     from experiments.results import RunDir
 
     with tempfile.TemporaryDirectory() as folder:
         run = RunDir(Path(folder))
         run.write_json("meta.json", {"experiment": "cartpole"})
-        text = to_toml(cartpole_episodes.Config())
-        old = "\n".join(line for line in text.splitlines()
-                        if not line.startswith("safe_set_scale"))
-        run.file("config.toml").write_text(old + "\n")
-        assert load_config(run)[1].safe_set_scale == 1.0
-        run.file("config.toml").write_text(text)
-        assert load_config(run)[1].safe_set_scale == 0.8
+        lines = to_toml(cartpole_episodes.Config()).splitlines()
+        kept = [line for line in lines if prefix is None or not line.startswith(prefix)]
+        run.file("config.toml").write_text("\n".join(kept) + "\n")
+        return load_config(run)[1]
+
+
+def test_the_cartpole_terminal_invariance_reaches_safempc() -> None:
+    """The default SafeMPC config carries TerminalInvariance rows along the backup's
+    closed loop (20 steps, margin 0.03); 0 steps gives none, cautious MPC never has them,
+    bad values raise, and a run recorded before the keys resumes without them."""
+    plant = sm.CartPole()
+    lipschitz = sm.LipschitzConstants(np.ones(4), np.ones(4))
+    unit = {"controller": "safempc", "horizon": 3, "perf_horizon": 0, "seed": 0}
+    invariance = cartpole_episodes.mpc_config(cartpole_episodes.Config(), unit, plant,
+                                              lipschitz).terminal_invariance
+    assert (invariance.steps, invariance.margin) == (20, 0.03)
+    np.testing.assert_array_equal(invariance.closed_loop,
+                                  sm.LQRBackup.for_plant(plant).closed_loop)
+    off = cartpole_episodes.Config(terminal_invariance_steps=0)
+    assert cartpole_episodes.mpc_config(off, unit, plant, lipschitz).terminal_invariance \
+        is None
+    cautious = cartpole_episodes.mpc_config(cartpole_episodes.Config(),
+                                            {**unit, "controller": "cautious"}, plant, None)
+    assert not hasattr(cautious, "terminal_invariance")
+    for bad in ({"terminal_invariance_steps": -1}, {"terminal_invariance_margin": -0.1}):
+        with pytest.raises(ConfigError, match="terminal_invariance"):
+            cartpole_episodes.Config(**bad)
+    legacy = _resumed_without("terminal_invariance")
+    assert (legacy.terminal_invariance_steps, legacy.terminal_invariance_margin) == (0, 0.0)
+    assert _resumed_without().terminal_invariance_steps == 20

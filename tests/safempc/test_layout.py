@@ -73,7 +73,8 @@ def test_bad_blocks_and_parts_are_refused() -> None:
         layout.vertcat({"a": x, "b": ca.MX.sym("y", 2), "c": ca.MX.sym("z", 1)})
 
 
-def _problem(horizon: int, perf_horizon: int | None = 4) -> SafeMPCProblem:
+def _problem(horizon: int, perf_horizon: int | None = 4,
+             invariance: sm.TerminalInvariance | None = None) -> SafeMPCProblem:
     """T steps, 4 state rows, 2 input rows, 4 terminal rows, optionally a performance
     trajectory of H = 4 (r = 1: 3 free inputs), and a free initial state in a box (4 rows)."""
     box = sm.Polytope.from_box([-1.0, -1.0], [1.0, 1.0])
@@ -84,7 +85,7 @@ def _problem(horizon: int, perf_horizon: int | None = 4) -> SafeMPCProblem:
         input_constraints=sm.Polytope.from_box([-3.0], [3.0]),
         lipschitz=LipschitzConstants.zeros(2), objective="tracking",
         tracking=sm.TrackingCost(np.eye(2), np.eye(1)), performance=perf,
-        initial_state_set=box)
+        initial_state_set=box, terminal_invariance=invariance)
     prior, model = LinearModel(A, B), ConstantResidual(2, 1, std=1e-3)
     predictor = EllipsoidalPredictor(prior, model, config.lipschitz, config.beta)
     return SafeMPCProblem(config, prior, model, predictor)
@@ -98,8 +99,8 @@ def test_problem_shifts_w_and_multipliers_by_known_answer() -> None:
     assert [(b.name, b.width, b.steps) for b in problem.variables] == \
         [("k", 1, 3), ("u_perf", 1, 3), ("x0", 2, 1)]
     assert [(b.name, b.width, b.steps) for b in problem.rows] == \
-        [("state", 4, 2), ("input", 2, 3), ("terminal", 4, 1), ("perf_input", 2, 3),
-         ("initial_state", 4, 1)]
+        [("state", 4, 2), ("input", 2, 3), ("terminal", 4, 1), ("terminal_invariance", 0, 1),
+         ("perf_input", 2, 3), ("initial_state", 4, 1)]
     assert problem.nlp.n_x == 8 and problem.nlp.n_g == 28
     w = np.arange(1.0, 9.0)
     np.testing.assert_array_equal(problem.shift(w, np.array([9.0])),
@@ -115,13 +116,29 @@ def test_problem_shifts_w_and_multipliers_by_known_answer() -> None:
     np.testing.assert_array_equal(problem.shift_constraint_multipliers(lam_g), expected)
 
 
+def test_terminal_invariance_rows_follow_the_terminal_rows_and_keep_their_multipliers(
+        ) -> None:
+    """With 2 moved copies of the 4 terminal rows: 8 rows after the terminal block, lower
+    bound the margin, and (not stepped in time) multipliers kept on a shift."""
+    invariance = sm.TerminalInvariance(0.5 * np.eye(2), steps=2, margin=0.1)
+    problem = _problem(3, invariance=invariance)
+    assert [(b.name, b.width, b.steps) for b in problem.rows][2:5] == \
+        [("terminal", 4, 1), ("terminal_invariance", 8, 1), ("perf_input", 2, 3)]
+    assert problem.nlp.n_g == 36
+    np.testing.assert_array_equal(problem.rows.split(problem.lbg)["terminal_invariance"],
+                                  0.1)
+    lam_g = np.arange(1.0, 37.0)
+    shifted = problem.rows.split(problem.shift_constraint_multipliers(lam_g))
+    np.testing.assert_array_equal(shifted["terminal_invariance"], np.arange(19.0, 27.0))
+
+
 def test_single_step_blocks_shift_primal_but_keep_their_multipliers() -> None:
     """T = 1 without a performance trajectory: k_0 becomes the tail; the input rows'
     multipliers (one step) and the terminal's stay."""
     problem = _problem(1, perf_horizon=None)
     assert [(b.name, b.width, b.steps) for b in problem.rows] == \
-        [("state", 4, 0), ("input", 2, 1), ("terminal", 4, 1), ("perf_input", 2, 0),
-         ("initial_state", 4, 1)]
+        [("state", 4, 0), ("input", 2, 1), ("terminal", 4, 1), ("terminal_invariance", 0, 1),
+         ("perf_input", 2, 0), ("initial_state", 4, 1)]
     np.testing.assert_array_equal(problem.shift(np.array([1.0, 2.0, 3.0]), np.array([9.0])),
                                   [9, 2, 3])
     lam_g = np.arange(1.0, 11.0)
