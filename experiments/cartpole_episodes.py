@@ -129,7 +129,7 @@ class Config(CommonConfig):
         The distance those moved sets keep from the terminal set's faces; it absorbs
         that the next tube is not exactly the moved one (the model is not the backup's
         linearisation). Measured on seed 0 (T = 3, H = 0, 8 episodes): without the rows
-        57 % of the steps plan, with them and margin 0, 0.03 and 0.1, 81, 95 and 93 %.
+        57 % of the steps plan, with them and margin 0, 0.03 and 0.1, 81, 96 and 88 %.
     """
 
     seeds: tuple[int, ...] = (0, 1, 2, 3, 4, 5)
