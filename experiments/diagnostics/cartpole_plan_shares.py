@@ -7,11 +7,14 @@ set of it). Without a performance trajectory (H = 0) the short-horizon tracking 
 cart away from its target, out of X_safe in x (a nominal MPC on the true plant with a
 perfect model does the same), and from there few tubes fit. This prints, per SafeMPC
 (T, H) of the finished units of a run: the share of steps that start in X_safe, the plan
-share of those steps and of the others, and the plan share over all steps.
+share of those steps and of the others, and the plan share over all steps. With
+``--per-seed`` it prints, per finished unit, how many steps of each episode applied a new
+plan.
 
 Run from the repository root::
 
     python -m experiments.diagnostics.cartpole_plan_shares RUN_DIR [RUN_DIR ...]
+    python -m experiments.diagnostics.cartpole_plan_shares --per-seed RUN_DIR
 
 ``RUN_DIR`` is a cart-pole run or a sweep of them; unfinished units are left out.
 """
@@ -63,10 +66,26 @@ def finished_safempc_units(runs: Sequence[Path]
                 yield safe_set, unit, run.load_unit(unit["key"])
 
 
+def print_per_seed(runs: Sequence[Path]) -> None:
+    """One line per finished SafeMPC unit: T, H, seed and the number of steps of each
+    episode that applied a new verified plan (of the episode's length)."""
+    print("T  H  seed  steps with a new plan, per episode (of L)")
+    for _, unit, metrics in finished_safempc_units(runs):
+        feasible = np.asarray(metrics["feasible"], dtype=bool)     # (episodes, L)
+        per_episode = " ".join(f"{n:>3}" for n in feasible.sum(axis=1))
+        print(f"{unit['horizon']:<2} {unit['perf_horizon']:<2} {unit['seed']:>4}  "
+              f"{per_episode}  (L = {feasible.shape[1]})")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("runs", nargs="+", type=Path)
+    parser.add_argument("--per-seed", action="store_true",
+                        help="per unit, the steps of each episode with a new plan")
     args = parser.parse_args(argv)
+    if args.per_seed:
+        print_per_seed(args.runs)
+        return 0
     counts: dict[tuple[int, int], NDArray[np.int64]] = defaultdict(lambda: np.zeros(4, int))
     seeds: dict[tuple[int, int], int] = defaultdict(int)
     for safe_set, unit, metrics in finished_safempc_units(args.runs):

@@ -125,6 +125,25 @@ def test_plan_shares_print_one_row_per_safempc_controller(quick_run, capsys) -> 
         np.testing.assert_allclose(terminal.h, 0.8 * shipped.h, rtol=1e-12)
 
 
+def test_plan_shares_per_seed_count_each_episode(quick_run, capsys) -> None:
+    """One line per finished SafeMPC unit, its per-episode counts those of the unit's own
+    ``feasible`` flags (and of its ``n_plan``: a new plan is what a step applied)."""
+    run = quick_run("cartpole")
+    capsys.readouterr()
+    assert plan_shares.main(["--per-seed", str(run)]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    units = list(plan_shares.finished_safempc_units([run]))
+    assert len(lines) == 1 + len(units)
+    for line, (_, unit, metrics) in zip(lines[1:], units):
+        fields = line.split()
+        assert [int(v) for v in fields[:3]] == [unit["horizon"], unit["perf_horizon"],
+                                                unit["seed"]]
+        counts = [int(v) for v in fields[3:-3]]
+        assert counts == metrics["feasible"].sum(axis=1).tolist()
+        assert counts == metrics["n_plan"].tolist()
+        assert fields[-1] == f"{metrics['feasible'].shape[1]})"
+
+
 def _line(rate: float, noise: float) -> sm.Plant:
     """``dx/dt = rate``: ``x+ = x + rate / 10`` per step, plus ``noise`` std."""
     return sm.Plant.from_ode(lambda x, u: [rate + 0.0 * u[0]], n_x=1, n_u=1, dt=0.1,

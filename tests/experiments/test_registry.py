@@ -147,23 +147,58 @@ def test_the_readme_pendulum_table_is_the_recorded_pendulum_runs() -> None:
 def test_the_readme_h0_table_is_the_recorded_h0_run() -> None:
     """The README's second cart-pole table is what the kept summary of the H = 0 run
     with the tube that fits prints, and that run is every SafeMPC unit with H = 0 under
-    the default terminal set; the comparison with the shipped set is read from that
-    set's kept run."""
-    recorded, summary, table = _recorded_cartpole_table("cartpole-h0-scale08")
+    the defaults (the scaled terminal set and the invariance rows); the shares it is
+    compared with, before the invariance rows, are read from that run's kept summary."""
+    recorded, summary, table = _recorded_cartpole_table("cartpole-h0-invariance")
     config = cartpole_episodes.Config()
     assert len(table) == 2 + 5
     assert sorted((r["horizon"], r["seed"]) for r in summary["rows"]) == sorted(
         (T, seed) for T in config.horizons for seed in config.seeds)
     assert {r["perf_horizon"] for r in summary["rows"]} == {0}
-    assert "safe_set_scale = 0.8" in (recorded / "config.toml").read_text()
-    assert config.safe_set_scale == 0.8
-    shipped = json.loads((recorded.parent / "cartpole-h0" / "summary.json").read_text())
-    rows = sorted(shipped["controllers"], key=lambda row: row["horizon"])
-    shares = ", ".join(f"{100 * row['plan_share']:.0f}" for row in rows[:-1])
+    kept = (recorded / "config.toml").read_text()
+    assert "safe_set_scale = 0.8" in kept and config.safe_set_scale == 0.8
+    assert "terminal_invariance_steps = 20" in kept and config.terminal_invariance_steps == 20
+    assert ("terminal_invariance_margin = 0.03" in kept
+            and config.terminal_invariance_margin == 0.03)
+
+    def shares(name: str) -> str:
+        rows = json.loads((recorded.parent / name / "summary.json").read_text())
+        rows = sorted(rows["controllers"], key=lambda row: row["horizon"])
+        head = ", ".join(f"{100 * row['plan_share']:.0f}" for row in rows[:-1])
+        return f"{head} and {100 * rows[-1]['plan_share']:.0f} %"
+
     readme = " ".join((Path(__file__).parents[2] / "README.md").read_text().split())
-    assert f"more steps plan, {shares} and {100 * rows[-1]['plan_share']:.0f} % for" in readme
-    costs = ", ".join(f"{row['final_cost']:,.0f}" for row in rows[:-1])
-    assert f"(episode 8: {costs} and {rows[-1]['final_cost']:,.0f})" in readme
+    assert (f"a new plan in {shares('cartpole-h0-invariance')} of all steps for T = 1..5, "
+            f"against {shares('cartpole-h0-scale08')} before the invariance rows") in readme
+
+
+def test_the_readme_per_seed_plan_shares_are_the_recorded_counts() -> None:
+    """The README's per-seed shares of the H = 0 run (episode 1, episodes 5-8, for T = 3
+    and 5) are the kept per-episode plan counts, and those counts add up to the kept
+    summary's new plans per controller."""
+    recorded = Path(__file__).parents[2] / "experiments" / "recorded" / "cartpole-h0-invariance"
+    lines = (recorded / "plan_shares.txt").read_text().splitlines()
+    header = lines.index("T  H  seed  steps with a new plan, per episode (of L)")
+    counts = {}
+    for line in lines[header + 1:]:
+        fields = line.split()
+        assert fields[-3:] == ["(L", "=", "50)"]
+        counts[int(fields[0]), int(fields[2])] = [int(v) for v in fields[3:-3]]
+    summary = json.loads((recorded / "summary.json").read_text())
+    for row in summary["controllers"]:
+        T = row["horizon"]
+        assert sum(sum(counts[T, seed]) for seed in range(6)) == round(
+            row["plan_share"] * 2400)
+
+    def shares(T: int, first: int, last: int) -> str:
+        values = [f"{100 * sum(counts[T, seed][first:last]) / (50 * (last - first)):.0f}"
+                  for seed in range(6)]
+        return f"{', '.join(values[:-1])} and {values[-1]} %"
+
+    readme = " ".join((Path(__file__).parents[2] / "README.md").read_text().split())
+    assert (f"In episode 1, T = 3 plans in {shares(3, 0, 1)} of the steps (seeds 0-5), "
+            f"T = 5 in {shares(5, 0, 1)}. Over episodes 5-8, T = 3 plans in "
+            f"{shares(3, 4, 8)}, T = 5 in {shares(5, 4, 8)}.") in readme
 
 
 def test_the_readme_noise_margin_figures_are_the_recorded_runs() -> None:
