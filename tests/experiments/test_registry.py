@@ -144,6 +144,27 @@ def test_the_readme_pendulum_table_is_the_recorded_pendulum_runs() -> None:
             in readme)
 
 
+def test_the_pendulum_reruns_with_the_current_defaults_equal_the_recorded_runs() -> None:
+    """The README's claim that both pendulum sweeps, rerun from commit 406d2e5 with
+    ``accept_feasible_iterates``, give the kept tables' numbers: every column but the
+    run names and the timings is equal, as text, row by row."""
+    recorded = Path(__file__).parents[2] / "experiments" / "recorded" / "pendulum-floor"
+    for name in ("static", "dynamic"):
+        tables = []
+        for path in (f"{name}_table.csv", f"{name}_table_406d2e5.csv"):
+            with open(recorded / path) as handle:
+                tables.append(list(csv.DictReader(handle)))
+        old, new = tables
+        assert len(old) == len(new) == (5 if name == "static" else 10)
+        compared = [k for k in old[0] if k != "run" and "_ms" not in k and "_time" not in k]
+        assert "final_information_gain" in compared and "coverage_share" in compared
+        for a, b in zip(old, new):
+            assert {k: a[k] for k in compared} == {k: b[k] for k in compared}
+    readme = " ".join((Path(__file__).parents[2] / "README.md").read_text().split())
+    assert ("Both sweeps, rerun from commit 406d2e5 with the current defaults (the key "
+            "included), give the same information gains, plans and coverage") in readme
+
+
 def test_the_readme_h0_table_is_the_recorded_h0_run() -> None:
     """The README's second cart-pole table is what the kept summary of the H = 0 run
     with the tube that fits prints, and that run is every SafeMPC unit with H = 0 under
