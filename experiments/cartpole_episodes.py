@@ -24,6 +24,8 @@ output, i.e. whether the premise of the tube's guarantee held on the visited tra
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 from typing import Any, Mapping
 
@@ -158,9 +160,14 @@ class Config(CommonConfig):
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if self.terminal_invariance_steps < 0 or self.terminal_invariance_margin < 0:
-            raise ConfigError("terminal_invariance_steps and terminal_invariance_margin "
-                              "must be >= 0")
+        steps, margin = self.terminal_invariance_steps, self.terminal_invariance_margin
+        if isinstance(steps, bool) or not isinstance(steps, int) or steps < 0:
+            raise ConfigError(f"terminal_invariance_steps must be an integer >= 0 "
+                              f"(0: no rows), got {steps!r}")
+        if isinstance(margin, bool) or not isinstance(margin, (int, float)) \
+                or not math.isfinite(margin) or margin < 0:
+            raise ConfigError(f"terminal_invariance_margin must be a finite number >= 0, "
+                              f"got {margin!r}")
         if not 0.0 < self.safe_set_scale <= 1.0:
             raise ConfigError(f"safe_set_scale must lie in (0, 1], got {self.safe_set_scale}")
         if self.episodes < 1 or self.episode_length < 1 or self.gain_design_iterations < 1:

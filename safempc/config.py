@@ -23,8 +23,9 @@ from safempc.polytope import Polytope
 from safempc.solvers import IpoptOptions, SolverInputError, SolverSpec, backend_name, \
     solver_options
 
-__all__ = ["check_gains", "PerformanceTrajectory", "TerminalInvariance", "TrackingCost", "MPCConfig", "SafeMPCConfig",
-           "CautiousMPCConfig", "Objective", "OBJECTIVES", "TUBES"]
+__all__ = ["check_gains", "PerformanceTrajectory", "TerminalInvariance", "TrackingCost",
+           "MPCConfig", "SafeMPCConfig", "CautiousMPCConfig", "Objective", "OBJECTIVES",
+           "TUBES"]
 
 #: An objective: a name (one of :data:`OBJECTIVES`) or a
 #: callable receiving :class:`safempc.objectives.TrajectorySymbols` and returning a CasADi
@@ -150,16 +151,18 @@ class TerminalInvariance:
     margin: float = 0.0
 
     def __post_init__(self) -> None:
-        A = as_matrix(self.closed_loop, "closed_loop")
-        if A.shape[0] != A.shape[1]:
-            raise DimensionError(f"closed_loop must be square, got shape {A.shape}")
+        A = np.array(as_matrix(self.closed_loop, "closed_loop"))  # a copy: frozen below
+        if A.shape[0] != A.shape[1] or A.size == 0:
+            raise DimensionError(f"closed_loop must be square and non-empty, "
+                                 f"got shape {A.shape}")
         if np.max(np.abs(np.linalg.eigvals(A))) >= 1.0:
             raise ParameterError("closed_loop must be Schur stable (spectral radius < 1): "
                                  "the backup's closed loop keeps no set otherwise")
         _check_count(self.steps, "steps")
-        if isinstance(self.margin, (bool, np.bool_)) or not np.isfinite(self.margin) \
-                or self.margin < 0:
-            raise ParameterError(f"margin must be finite and >= 0, got {self.margin!r}")
+        if isinstance(self.margin, (bool, np.bool_)) \
+                or not isinstance(self.margin, (int, float, np.integer, np.floating)) \
+                or not np.isfinite(self.margin) or self.margin < 0:
+            raise ParameterError(f"margin must be a finite number >= 0, got {self.margin!r}")
         A.setflags(write=False)
         object.__setattr__(self, "closed_loop", A)
         object.__setattr__(self, "steps", int(self.steps))

@@ -247,7 +247,11 @@ def test_the_cartpole_terminal_invariance_reaches_safempc() -> None:
     cautious = cartpole_episodes.mpc_config(cartpole_episodes.Config(),
                                             {**unit, "controller": "cautious"}, plant, None)
     assert not hasattr(cautious, "terminal_invariance")
-    for bad in ({"terminal_invariance_steps": -1}, {"terminal_invariance_margin": -0.1}):
+    for bad in ({"terminal_invariance_steps": -1}, {"terminal_invariance_steps": True},
+                {"terminal_invariance_steps": 2.5}, {"terminal_invariance_margin": -0.1},
+                {"terminal_invariance_margin": float("nan")},
+                {"terminal_invariance_margin": float("inf")},
+                {"terminal_invariance_margin": True}):
         with pytest.raises(ConfigError, match="terminal_invariance"):
             cartpole_episodes.Config(**bad)
     legacy = _resumed_without("terminal_invariance")

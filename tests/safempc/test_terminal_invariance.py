@@ -15,7 +15,7 @@ import pytest
 import safempc as sm
 from safempc.controller import SafeMPC
 from safempc.models.dynamics import LinearModel
-from safempc.models.exceptions import DimensionError, ParameterError
+from safempc.models.exceptions import DimensionError, NonFiniteError, ParameterError
 from safempc.models.residual import LipschitzConstants
 from safempc.plan import InputSource
 from safempc.solvers import IpoptOptions
@@ -145,20 +145,35 @@ def test_the_rows_restrict_plans_but_not_the_safety_check() -> None:
 
 
 # ---- bad input ----------------------------------------------------------------------------
-@pytest.mark.parametrize("kwargs, error", [
-    (dict(closed_loop=np.ones((2, 3))), DimensionError),
-    (dict(closed_loop=np.diag([0.5, 1.0])), ParameterError),        # not Schur stable
-    (dict(closed_loop=np.diag([0.5, np.nan])), Exception),
-    (dict(closed_loop=np.eye(2) * 0.5, steps=0), ParameterError),
-    (dict(closed_loop=np.eye(2) * 0.5, steps=2.5), ParameterError),
-    (dict(closed_loop=np.eye(2) * 0.5, steps=True), ParameterError),
-    (dict(closed_loop=np.eye(2) * 0.5, margin=-0.1), ParameterError),
-    (dict(closed_loop=np.eye(2) * 0.5, margin=np.inf), ParameterError),
-    (dict(closed_loop=np.eye(2) * 0.5, margin=True), ParameterError),
+@pytest.mark.parametrize("kwargs, error, name", [
+    (dict(closed_loop=np.ones((2, 3))), DimensionError, "closed_loop"),
+    (dict(closed_loop=np.zeros((0, 0))), DimensionError, "closed_loop"),
+    (dict(closed_loop=np.diag([0.5, 1.0])), ParameterError, "Schur"),   # not Schur stable
+    (dict(closed_loop=np.diag([0.5, np.nan])), NonFiniteError, "closed_loop"),
+    (dict(closed_loop=np.eye(2) * 0.5, steps=0), ParameterError, "steps"),
+    (dict(closed_loop=np.eye(2) * 0.5, steps=2.5), ParameterError, "steps"),
+    (dict(closed_loop=np.eye(2) * 0.5, steps=True), ParameterError, "steps"),
+    (dict(closed_loop=np.eye(2) * 0.5, margin=-0.1), ParameterError, "margin"),
+    (dict(closed_loop=np.eye(2) * 0.5, margin=np.inf), ParameterError, "margin"),
+    (dict(closed_loop=np.eye(2) * 0.5, margin=np.nan), ParameterError, "margin"),
+    (dict(closed_loop=np.eye(2) * 0.5, margin=True), ParameterError, "margin"),
+    (dict(closed_loop=np.eye(2) * 0.5, margin="0.1"), ParameterError, "margin"),
+    (dict(closed_loop=np.eye(2) * 0.5, margin=None), ParameterError, "margin"),
+    (dict(closed_loop=np.eye(2) * 0.5, margin=np.array([0.1, 0.2])), ParameterError,
+     "margin"),
 ])
-def test_bad_terminal_invariance_raises(kwargs, error) -> None:
-    with pytest.raises(error):
+def test_bad_terminal_invariance_raises(kwargs, error, name) -> None:
+    with pytest.raises(error, match=name):
         sm.TerminalInvariance(**kwargs)
+
+
+def test_the_rows_keep_their_own_copy_of_the_closed_loop() -> None:
+    """The caller's array stays writable, and writing to it does not move the rows."""
+    A = np.diag([0.5, 0.9])
+    invariance = sm.TerminalInvariance(A, steps=2)
+    assert A.flags.writeable and not invariance.closed_loop.flags.writeable
+    A[0, 0] = 0.1
+    np.testing.assert_array_equal(invariance.closed_loop, np.diag([0.5, 0.9]))
 
 
 def test_the_config_checks_the_closed_loop_against_the_state() -> None:
