@@ -124,13 +124,15 @@ def test_with_the_rows_the_shifted_plan_fits_one_step_later() -> None:
 
 def test_the_rows_restrict_plans_but_not_the_safety_check() -> None:
     """With a margin, every moved copy of the plan's last set keeps it (exact margins);
-    ``min_margin`` is the tube's own smallest exact margin either way, and the rows
+    ``min_margin`` is the tube's own smallest exact margin either way, also where the
+    rows are tighter than every tube margin (margin 0: they are active), and the rows
     cost tracking performance (the plan ends further from the face)."""
     margin = 0.05
     with_rows = _controller(3, sm.TerminalInvariance(BACKUP.closed_loop, steps=30,
                                                      margin=margin))
     without = _controller(3)
-    for controller in (with_rows, without):
+    active = _controller(3, sm.TerminalInvariance(BACKUP.closed_loop, steps=30))
+    for controller in (with_rows, without, active):
         controller.step(START)
         assert controller.info.source is InputSource.PLAN
         plan, problem = controller.plan, controller.problem
@@ -141,6 +143,7 @@ def test_the_rows_restrict_plans_but_not_the_safety_check() -> None:
         assert "terminal_invariance" not in exact
     assert np.min(_moved_margins(with_rows, 30)) >= margin - 1e-6
     assert np.min(_moved_margins(without, 30)) < 0.0
+    assert abs(np.min(_moved_margins(active, 30))) < 1e-6 < active.plan.min_margin - 1e-3
     assert with_rows.plan.centres[-1][0] < without.plan.centres[-1][0]
 
 
