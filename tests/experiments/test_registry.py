@@ -191,6 +191,20 @@ def test_the_readme_h0_table_is_the_recorded_h0_run() -> None:
     readme = " ".join((Path(__file__).parents[2] / "README.md").read_text().split())
     assert (f"a new plan in {shares('cartpole-h0-invariance')} of all steps for T = 1..5, "
             f"against {shares('cartpole-h0-scale08')} before the invariance rows") in readme
+    # the premise: the coverage range, the outputs below 95 % and the worst ratio
+    rows = sorted(summary["controllers"], key=lambda row: row["horizon"])
+    coverage = np.array([row["coverage_share"] for row in rows])       # (T, outputs)
+    assert (f"held in {100 * coverage.min():.1f}-{100 * coverage.max():.0f} % of the steps "
+            f"per output") in readme
+    below = [(T, j) for T, j in zip(*np.nonzero(coverage < 0.95))]
+    assert below == [(0, 0), (4, 2)]     # T = 1's x and T = 5's theta, as the README says
+    assert (f"T = 1's first output (x, {100 * coverage[0, 0]:.1f} %) and T = 5's third "
+            f"(theta, {100 * coverage[4, 2]:.1f} %") in readme
+    seed_3 = next(r for r in summary["rows"] if (r["horizon"], r["seed"]) == (5, 3))
+    assert f"and {100 * seed_3['coverage_share'][2]:.0f} % in seed 3 alone" in readme
+    worst = np.array([row["coverage_worst_ratio"] for row in rows])
+    assert np.unravel_index(worst.argmax(), worst.shape) == (4, 2)
+    assert f"|g - mu| / sigma is {worst.max():.1f} (T = 5, theta)" in readme
 
 
 def test_the_readme_per_seed_plan_shares_are_the_recorded_counts() -> None:
