@@ -17,6 +17,7 @@ __all__ = [
     "as_array",
     "as_vector",
     "as_matrix",
+    "check_count",
     "check_positive",
     "check_nonnegative",
     "check_symmetric_psd",
@@ -91,6 +92,15 @@ def as_matrix(value: ArrayLike, name: str, rows: int | None = None,
               cols: int | None = None, *, finite: bool = True) -> NDArray[np.float64]:
     """Convert ``value`` to a 2-D float64 array with the given number of rows and columns."""
     return as_array(value, name, shape=(rows, cols), finite=finite)
+
+
+def check_count(value: Any, name: str) -> int:
+    """Return ``value`` as an int, raising :class:`ParameterError` unless it is an integer
+    >= 1 (a bool is not one, and ``2.5`` is not truncated)."""
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) \
+            or value < 1:
+        raise ParameterError(f"{name} must be an integer >= 1, got {value!r}")
+    return int(value)
 
 
 def check_positive(value: Any, name: str) -> float:

@@ -19,7 +19,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ._validation import as_array, as_vector
+from ._validation import as_array, as_vector, check_count
 from .dynamics import Symbolic
 from .exceptions import DimensionError, ParameterError
 from .plant import Operations, Plant, frozen_array
@@ -28,11 +28,6 @@ __all__ = ["ODEPlant"]
 
 Array = NDArray[np.float64]
 
-
-def _count(value: Any, name: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise ParameterError(f"{name} must be an integer >= 1, got {value!r}")
-    return int(value)
 
 
 def _names(value: Sequence[str] | None, name: str, length: int, prefix: str
@@ -115,7 +110,7 @@ class ODEPlant(Plant[Any]):
         if not callable(vector_field):
             raise ParameterError(f"vector_field must be callable, got "
                                  f"{type(vector_field).__name__}")
-        n_x, n_u = _count(n_x, "n_x"), _count(n_u, "n_u")
+        n_x, n_u = check_count(n_x, "n_x"), check_count(n_u, "n_u")
         self._f = vector_field
         self._takes_parameters = parameters is not None
         self.state_names = _names(state_names, "state_names", n_x, "x")

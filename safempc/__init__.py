@@ -29,7 +29,7 @@ from safempc.cautious import CautiousMPC, CautiousPredictor
 from safempc.certificate import SafeSetCertificate, certify_safe_set, largest_level_inside
 from safempc.certificate_kstep import certify_recurrent_set
 from safempc.config import (TUBES, CautiousMPCConfig, MPCConfig, PerformanceTrajectory,
-                            SafeMPCConfig, TerminalInvariance, TrackingCost)
+                            SafeMPCConfig, TrackingCost)
 from safempc.controller import SafeMPC, TubeMPC, default_gain
 from safempc.gains import GainDesign, design_tube_gains, tube_usage
 from safempc.eigen_bounds import EIGENVALUE_BOUNDS, lambda_max_upper_bound
@@ -52,6 +52,7 @@ from safempc.safety_filter import FilterInfo, FilterSource, SafetyFilter
 from safempc.safe_set import (NoiseExitReport, SafeSetReport, largest_noise_robust_scale,
                               largest_verified_scale, noise_exit_shares, verify_safe_set)
 from safempc.simulation import SimulationRecord, simulate
+from safempc.terminal_invariance import TerminalInvariance
 from safempc.tightening import TubeConstraints
 from safempc.zonotope import Zonotope
 from safempc.zonotope_predictor import ZonotopePredictor

@@ -86,6 +86,7 @@ class LQRBackup:
                                  "loop is not stable")
         self._A, self._B = _frozen(A_), _frozen(B_)
         self._gain = _frozen(-np.asarray(K_dlqr, dtype=np.float64))
+        self._closed_loop = _frozen(self._A + self._B @ self._gain)
         self._cost_to_go = _frozen(np.asarray(P, dtype=np.float64))
         self._eigenvalues = eigenvalues
         self._eigenvalues.setflags(write=False)
@@ -144,7 +145,7 @@ class LQRBackup:
     def closed_loop(self) -> Array:
         """The unsaturated closed loop ``A + B K`` of the backup's linear model, shape
         (n_x, n_x)."""
-        return _frozen(self._A + self._B @ self._gain)
+        return self._closed_loop
 
     @property
     def closed_loop_eigenvalues(self) -> NDArray[np.complex128]:

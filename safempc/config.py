@@ -14,18 +14,18 @@ from typing import Any, Callable, Union
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from safempc.models._validation import as_array, as_matrix, as_vector, check_positive, \
-    check_symmetric_psd
+from safempc.models._validation import as_array, as_matrix, as_vector, check_count, \
+    check_positive, check_symmetric_psd
 from safempc.models.exceptions import DimensionError, ParameterError
 from safempc.models.guaranteed_residual import GuaranteedTerms
 from safempc.models.residual import LipschitzConstants
 from safempc.polytope import Polytope
 from safempc.solvers import IpoptOptions, SolverInputError, SolverSpec, backend_name, \
     solver_options
+from safempc.terminal_invariance import TerminalInvariance
 
-__all__ = ["check_gains", "PerformanceTrajectory", "TerminalInvariance", "TrackingCost",
-           "MPCConfig", "SafeMPCConfig", "CautiousMPCConfig", "Objective", "OBJECTIVES",
-           "TUBES"]
+__all__ = ["check_gains", "PerformanceTrajectory", "TrackingCost", "MPCConfig",
+           "SafeMPCConfig", "CautiousMPCConfig", "Objective", "OBJECTIVES", "TUBES"]
 
 #: An objective: a name (one of :data:`OBJECTIVES`) or a
 #: callable receiving :class:`safempc.objectives.TrajectorySymbols` and returning a CasADi
@@ -62,13 +62,6 @@ def check_gains(gains: ArrayLike, horizon: int, n_u: int, n_x: int,
     return array
 
 
-def _check_count(value: Any, name: str) -> None:
-    """Raise ParameterError unless ``value`` is an integer >= 1 (``2.5`` is not truncated)."""
-    if isinstance(value, (bool, np.bool_)) or not isinstance(value, (int, np.integer)) \
-            or value < 1:
-        raise ParameterError(f"{name} must be an integer >= 1, got {value!r}")
-
-
 @dataclass(frozen=True)
 class PerformanceTrajectory:
     """A performance trajectory planned beside the safety trajectory (5.12).
@@ -96,8 +89,8 @@ class PerformanceTrajectory:
     feedback: bool = False
 
     def __post_init__(self) -> None:
-        _check_count(self.horizon, "horizon")
-        _check_count(self.shared_inputs, "shared_inputs")
+        check_count(self.horizon, "horizon")
+        check_count(self.shared_inputs, "shared_inputs")
         if not 1 <= int(self.shared_inputs) <= int(self.horizon):
             raise ParameterError(f"shared_inputs must be in [1, horizon], got "
                                  f"{self.shared_inputs}")
@@ -106,79 +99,6 @@ class PerformanceTrajectory:
         if self.deviation_weight is not None:
             object.__setattr__(self, "deviation_weight",
                                as_matrix(self.deviation_weight, "deviation_weight"))
-
-
-@dataclass(frozen=True)
-class TerminalInvariance:
-    """Rows that keep a plan's end where the backup's next steps would fit: a sound tube
-    that ends in X_safe once can usually end in it again one step later.
-
-    With the last tube set ``R_T = c_T + Z_T`` and the safe set ``{x : H x <= h}``, the
-    NLP gets, for ``j = 1..steps``, the rows
-
-    ``h - H A^j c_T - spread(Z_T) >= margin``,
-
-    where ``A`` is ``closed_loop`` and ``spread`` is the terminal constraint's own term
-    (``sum_i |H g_i|`` for a zonotope, ``sqrt(diag(H Q H^T))`` for an ellipsoid). They
-    ask that the last set, moved along the backup's linear closed loop for ``steps``
-    steps without shrinking, stays in X_safe with ``margin`` to spare. That is what the
-    next step's plan needs: a tube from the state one step on, with the shifted inputs
-    and the backup's input appended, ends about ``A c_T`` plus a set of about the size of
-    ``Z_T``. The terminal constraint alone does not ask it, since X_safe is where the
-    backup is safe, not a set it keeps the state in, so plans that end at its edge
-    moving outwards cannot be continued and the controller falls back.
-
-    These rows only restrict plans: the guarantee still rests on the tube constraints,
-    and a plan is accepted on their exact margins alone. ``steps`` should reach the step
-    count after which the rows of ``X_safe`` repeat themselves (its maximal invariant
-    subset under ``A`` is finitely determined there); ``margin`` absorbs where the real
-    next tube differs from the moved one (the model is not ``A``).
-
-    Parameters
-    ----------
-    closed_loop : array_like, shape (n_x, n_x)
-        The backup's linear closed loop, e.g. :attr:`safempc.LQRBackup.closed_loop`; it
-        must be Schur stable (spectral radius < 1).
-    steps : int, default 20
-        The number of moved copies, >= 1.
-    margin : float, default 0.0
-        The distance (the safe set's rows are unit length) each copy keeps from X_safe's
-        faces, >= 0.
-    """
-
-    closed_loop: NDArray[np.float64]
-    steps: int = 20
-    margin: float = 0.0
-
-    def __post_init__(self) -> None:
-        A = np.array(as_matrix(self.closed_loop, "closed_loop"))  # a copy: frozen below
-        if A.shape[0] != A.shape[1] or A.size == 0:
-            raise DimensionError(f"closed_loop must be square and non-empty, "
-                                 f"got shape {A.shape}")
-        if np.max(np.abs(np.linalg.eigvals(A))) >= 1.0:
-            raise ParameterError("closed_loop must be Schur stable (spectral radius < 1): "
-                                 "the backup's closed loop keeps no set otherwise")
-        _check_count(self.steps, "steps")
-        if isinstance(self.margin, (bool, np.bool_)) \
-                or not isinstance(self.margin, (int, float, np.integer, np.floating)) \
-                or not np.isfinite(self.margin) or self.margin < 0:
-            raise ParameterError(f"margin must be a finite number >= 0, got {self.margin!r}")
-        A.setflags(write=False)
-        object.__setattr__(self, "closed_loop", A)
-        object.__setattr__(self, "steps", int(self.steps))
-        object.__setattr__(self, "margin", float(self.margin))
-
-    def row_matrices(self, H: ArrayLike) -> NDArray[np.float64]:
-        """``H (A^j - I)`` for ``j = 1..steps``, shape (steps, n_rows, n_x): row ``j-1``
-        takes the terminal margin ``h - H c_T - spread`` to ``h - H A^j c_T - spread``
-        (subtracted times ``c_T``)."""
-        A = self.closed_loop
-        H_ = as_matrix(H, "H", None, A.shape[0])
-        power, eye, out = np.eye(A.shape[0]), np.eye(A.shape[0]), []
-        for _ in range(self.steps):
-            power = A @ power
-            out.append(H_ @ (power - eye))
-        return np.array(out)
 
 
 @dataclass(frozen=True)
@@ -311,8 +231,8 @@ class MPCConfig(ABC):
 
     def _check_shared_types(self) -> None:
         """Checks that need no state dimension."""
-        _check_count(self.horizon, "horizon")
-        _check_count(self.failures_before_warning, "failures_before_warning")
+        check_count(self.horizon, "horizon")
+        check_count(self.failures_before_warning, "failures_before_warning")
         object.__setattr__(self, "horizon", int(self.horizon))
         check_positive(self.beta, "beta")
         check_positive(self.margin_tolerance, "margin_tolerance")

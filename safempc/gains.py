@@ -47,7 +47,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import minimize
 
-from safempc.models._validation import as_array, as_vector
+from safempc.models._validation import as_array, as_vector, check_count
 from safempc.models.exceptions import DimensionError, ParameterError
 from safempc.config import check_gains
 from safempc.nlp import tube_kind
@@ -205,8 +205,7 @@ def _problem(predictor: Any, horizon: int, terminal_set: Polytope, state: ArrayL
              inputs: ArrayLike | None, state_constraints: Polytope | None,
              input_constraints: Polytope | None, theta: ArrayLike | None) -> _UsageProblem:
     n_x, n_u = predictor.n_x, predictor.n_u
-    if not isinstance(horizon, (int, np.integer)) or isinstance(horizon, bool) or horizon < 1:
-        raise ParameterError(f"horizon must be an integer >= 1, got {horizon!r}")
+    check_count(horizon, "horizon")
     for poly, name, dim in ((terminal_set, "terminal_set", n_x),
                             (state_constraints, "state_constraints", n_x),
                             (input_constraints, "input_constraints", n_u)):
@@ -281,8 +280,7 @@ def design_tube_gains(predictor: Any, horizon: int, terminal_set: Polytope,
     start = time.perf_counter()
     if not (isinstance(sharpness, (int, float)) and np.isfinite(sharpness) and sharpness > 0):
         raise ParameterError(f"sharpness must be a positive number, got {sharpness!r}")
-    if not isinstance(max_iter, (int, np.integer)) or isinstance(max_iter, bool) or max_iter < 1:
-        raise ParameterError(f"max_iter must be an integer >= 1, got {max_iter!r}")
+    check_count(max_iter, "max_iter")
     # Ctrl-C inside any CasADi call of the design (building the tube too) is not lost.
     with signals_reraised():
         problem = _problem(predictor, horizon, terminal_set, state, inputs,

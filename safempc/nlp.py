@@ -266,16 +266,17 @@ class SafeMPCProblem:
         else:
             rows = self.tube.add_rows(BlockLayout(), T, lower=config.margin_tolerance)
             tube_parts = self.tube.symbolic_parts(centres, shapes, k, gains)
-        invariance = getattr(config, "terminal_invariance", None)
+        invariance = getattr(config, "terminal_invariance", None)  # SafeMPC's only
         invariance_rows: list[ca.MX] = []
+        invariance_margin = 0.0
         if invariance is not None and tube_parts["terminal"]:
             terminal_margin = tube_parts["terminal"][0]
             invariance_rows = [terminal_margin - ca.mtimes(ca.DM(M), centres[-1])
                                for M in invariance.row_matrices(config.terminal_set.H)]
+            invariance_margin = invariance.margin
         # not stepped in time: its multipliers are kept on a shift
-        rows.add("terminal_invariance",
-                 config.terminal_set.n_rows * len(invariance_rows) if invariance_rows else 0,
-                 lower=invariance.margin if invariance_rows else 0.0)
+        rows.add("terminal_invariance", sum(row.shape[0] for row in invariance_rows),
+                 lower=invariance_margin)
         rows.add("perf_input", U.n_rows, steps=self.n_free_perf, lower=0.0)
         rows.add("initial_state", X0.n_rows if X0 is not None else 0,
                  lower=config.margin_tolerance)
