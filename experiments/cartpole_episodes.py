@@ -14,9 +14,11 @@ horizon. Units are (controller, horizons, seed); each checkpoints after every ep
 (the batches added so far, the generator state, the metrics), and a resumed unit replays
 the batches to rebuild the GP exactly.
 
-The SafeMPC tubes bound the plant's process noise (``noise_shape``: the ellipsoid that
-holds all ``episode_length`` noise draws of an episode with probability
-``noise_probability``, :func:`noise_bound`). Every unit records, per step, how far the
+With ``noise_probability`` p > 0 the SafeMPC tubes bound the plant's process noise
+(``noise_shape``: the ellipsoid that holds all ``episode_length`` noise draws of an
+episode with probability p, :func:`noise_bound`); the default p = 0 leaves the noise out
+of the tube, and the terminal set's ``safe_set_scale`` is a margin against it, not a
+bound (``experiments/README.md`` says why). Every unit records, per step, how far the
 true (noise-free) residual lay from the GP's mean in units of its std, scored by the GP of
 that episode (``coverage_ratio``); the summary states the share within ``beta`` per
 output, i.e. whether the premise of the tube's guarantee held on the visited transitions.

@@ -11,8 +11,10 @@ controller's warm start and fallback state live inside it, so a unit is checkpoi
 whole: a killed run resumes by skipping finished units and rerunning the interrupted one
 from its start, which gives exactly the numbers of an uninterrupted run.
 
-The tubes bound the plant's process noise (``noise_shape``, :func:`noise_bound`: all
-``iterations`` draws of a unit with probability ``noise_probability``). Every step records
+With ``noise_probability`` p > 0 the tubes bound the plant's process noise
+(``noise_shape``, :func:`noise_bound`: all ``iterations`` draws of a unit with
+probability p); the default p = 0 leaves it out (``experiments/README.md`` says why).
+Every step records
 ``|g - mean| / std`` of the true (noise-free) residual under the GP of that step, before
 the step's transition was added (``coverage_ratio``); the summary states the share within
 ``beta`` per output.

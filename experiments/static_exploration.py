@@ -14,8 +14,10 @@ with the fixed hyperparameters, after every iteration. Units are
 (horizon, seed); each checkpoints after every iteration (the transitions added so far and
 the generator state), and a resumed unit replays the additions to rebuild the GP exactly.
 
-The tubes bound the plant's process noise (``noise_shape``, :func:`noise_bound`: all
-``iterations`` draws of a unit with probability ``noise_probability``). Every sample
+With ``noise_probability`` p > 0 the tubes bound the plant's process noise
+(``noise_shape``, :func:`noise_bound`: all ``iterations`` draws of a unit with
+probability p); the default p = 0 leaves it out (``experiments/README.md`` says why).
+Every sample
 records ``|g - mean| / std`` of the true (noise-free) residual under the GP before it was
 added (``coverage_ratio``); the summary states the share within ``beta`` per output.
 """

@@ -19,10 +19,16 @@ remainder box has the half-width::
 with the reaches ``r_j = max ||D_j S (x - p)||``, ``s_j = max ||R_s,j S (x - p)||`` and
 ``t_j = max ||R_l,j S (x - p)||`` over ``R`` (each a sound upper bound supplied by the tube:
 an eigenvalue bound for an ellipsoid, the interval hull for a zonotope). Any ``w_j`` in
-``[0, 1]`` is sound. ``weights="auto"`` takes ``w_j = R0 / (R0 + R1)`` of the zeroth- and
-first-order terms at the same reach: a smooth blend whose remainder
-``2 R0 R1 / (R0 + R1)`` is at most twice the smaller one (and the linear map follows the
-same weight, which keeps the step sound at every iterate of the solver).
+``[0, 1]`` that depends on the set and not on the point in it is sound.
+``weights="auto"`` takes ``w_j = R0 / (R0 + R1)`` of the zeroth- and first-order terms at
+the same reach: a smooth blend whose remainder ``2 R0 R1 / (R0 + R1)`` is at most twice
+the smaller one (and the linear map follows the same weight, which keeps the step sound at
+every iterate of the solver). ``weights="min"`` takes the smaller term exactly per output
+(``w_j = 1`` where ``R1 <= R0``, else 0); the linear map then jumps where the two terms
+cross, so the NLP is not smooth there. On the cart-pole's first-episode GPs (six seeds,
+from the origin, ``k = 0``, LQR gains) the exact minimum makes the zonotope's largest
+half-width 0.8 % smaller at T = 3 and 2.8 % at T = 5 (medians 0.262 and 1.057 against
+0.264 and 1.087), so ``"auto"`` is the default.
 """
 
 from __future__ import annotations
@@ -40,7 +46,7 @@ __all__ = ["GuaranteedRemainder", "WEIGHTINGS"]
 Expr = Union[ca.SX, ca.MX, ca.DM]
 
 #: How the first- and zeroth-order mean terms are weighted per output.
-WEIGHTINGS = ("auto", "first", "zeroth")
+WEIGHTINGS = ("auto", "first", "zeroth", "min")
 
 #: Keeps ``R0 + R1`` away from zero in the automatic weight (the weight stays in [0, 1]).
 _WEIGHT_FLOOR = 1e-30
@@ -59,7 +65,7 @@ class GuaranteedRemainder:
         ``L_dh``, the Lipschitz constants of the prior's gradient.
     beta : float
         Confidence scaling.
-    weights : {"auto", "first", "zeroth"}, default "auto"
+    weights : {"auto", "first", "zeroth", "min"}, default "auto"
         See the module docstring.
     """
 
@@ -115,6 +121,8 @@ class GuaranteedRemainder:
                 w = 1.0
             elif self.weights == "zeroth":
                 w = 0.0
+            elif self.weights == "min":
+                w = ca.if_else(first <= zeroth, 1.0, 0.0)
             else:
                 w = zeroth / (zeroth + first + _WEIGHT_FLOOR)
             linear = ca.transpose(c["linear_gradient"])

@@ -15,7 +15,7 @@ from typing import Any, Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from safempc.models.exceptions import DimensionError
+from safempc.models.exceptions import DimensionError, NonFiniteError
 from safempc.polytope import Polytope
 
 __all__ = ["plot_tube", "plot_polytope", "ellipse_outline", "zonotope_outline",
@@ -57,13 +57,21 @@ def zonotope_outline(center: ArrayLike, generators: ArrayLike,
     Returns
     -------
     ndarray, shape (2 p, 2), or (1, 2) for a point
+
+    Raises
+    ------
+    DimensionError
+        ``generators`` is not of shape (2, m).
+    NonFiniteError
+        ``center`` or ``generators`` holds a NaN or an infinity, naming which.
     """
     c = np.asarray(center, dtype=np.float64).reshape(2)
     G = np.asarray(generators, dtype=np.float64)
     if G.ndim != 2 or G.shape[0] != 2:
         raise DimensionError(f"generators must have shape (2, m), got {G.shape}")
-    if not (np.all(np.isfinite(G)) and np.all(np.isfinite(c))):
-        raise DimensionError("center and generators must be finite")
+    for name, value in (("center", c), ("generators", G)):
+        if not np.all(np.isfinite(value)):
+            raise NonFiniteError(f"{name} must be finite")
     lengths = np.linalg.norm(G, axis=0)
     G = G[:, lengths > rtol * (lengths.max() if lengths.size else 0.0)]
     if G.shape[1] == 0:

@@ -154,7 +154,7 @@ class EllipsoidalPredictor(TubePredictorBase):
     noise_shape : array_like, shape (n_x, n_x), optional
         Shape of an ellipsoid ``E(0, W)`` bounding additive process noise, added to every
         step by the outer Minkowski sum.
-    weights : {"auto", "first", "zeroth"}, default "auto"
+    weights : {"auto", "first", "zeroth", "min"}, default "auto"
         With guaranteed constants: how the first- and zeroth-order mean terms combine.
 
     Raises

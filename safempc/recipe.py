@@ -191,8 +191,8 @@ class SetupRecipe:
           theta', u), ``initial_spread = (0.3, 0.3, 0.05, 0.2)``, the input map drops the
           cart position (the dynamics do not depend on it), ``min_lengthscale = 1.0``.
           The episodic cart-pole experiment (``experiments/cartpole_episodes.py``) states
-          its own narrower region, spread, the kernel metric and no floor in its
-          configuration.
+          its own narrower region, spread and the kernel metric in its configuration,
+          and fits with ``lengthscale_floor`` alone (``min_lengthscale = 0``).
 
         Parameters
         ----------

@@ -164,7 +164,7 @@ class ZonotopePredictor(TubePredictorBase):
         The reach radius bound (module docstring); ``"box"`` is never larger.
     abs_eps : float, default EPS_ABS
         Smoothing of ``|.|`` in the reach radius (safe side).
-    weights : {"auto", "first", "zeroth"}, default "auto"
+    weights : {"auto", "first", "zeroth", "min"}, default "auto"
         With guaranteed constants: how the first- and zeroth-order mean terms combine
         (:mod:`safempc.guaranteed_remainder`).
 

@@ -33,7 +33,7 @@ from safempc.predictor import EPS_RADIUS
 from safempc.solvers import IpoptOptions, IpoptSolver, SolveResult
 from safempc.zonotope_predictor import ZonotopePredictor
 
-WEIGHTS = ("first", "zeroth", "auto")
+WEIGHTS = ("first", "zeroth", "auto", "min")
 
 
 def _bands():
@@ -84,7 +84,8 @@ def _reference_parts(band, weights: str, p, k, reach):
         r = reach(constants.curvature_metric[j])
         first = 0.5 * constants.mean_curvature[j] * r ** 2
         zeroth = constants.stationary_norm[j] * float(increment_factor(gp.kernel, r))
-        w = {"first": 1.0, "zeroth": 0.0}.get(weights, zeroth / (zeroth + first + 1e-30))
+        w = {"first": 1.0, "zeroth": 0.0, "min": float(first <= zeroth)}.get(
+            weights, zeroth / (zeroth + first + 1e-30))
         lin = constants.linear_gradient[j]
         rows.append(lin + w * (J[j] - lin))
         increase = reach(constants.std_stationary[j]) + reach(constants.std_linear[j])

@@ -93,7 +93,7 @@ CASES = [(kernel, linear) for kernel in ("matern52", "rbf") for linear in (True,
 
 
 @pytest.mark.parametrize("kernel, linear", CASES)
-@pytest.mark.parametrize("weights", ["first", "zeroth", "auto"])
+@pytest.mark.parametrize("weights", ["first", "zeroth", "auto", "min"])
 def test_pendulum_tubes_with_guaranteed_constants_hold(kernel, linear, weights) -> None:
     plant = sm.InvertedPendulum()
     model = fitted_gp(plant, kernel, linear, seed=3)

@@ -12,7 +12,7 @@ interior points. Families:
   with Matern-5/2 plus linear kernel and with a pure RBF kernel;
 - cart-pole: its linear prior, Matern-5/2 plus linear kernel (four outputs);
 
-each with every weighting (``"first"``, ``"zeroth"``, ``"auto"``), small to large sets, and
+each with every weighting (``"first"``, ``"zeroth"``, ``"auto"``, ``"min"``), small to large sets, and
 random, LQR and zero gains; and whole trajectories, T = 1..10, under per-step gains.
 Images must have gauge <= 1 + 1e-9; NaN is an escape. ``--run-slow`` gives the full
 form (>= 1e5 samples per family); counts print with ``pytest -s``.
@@ -33,7 +33,7 @@ from safempc.zonotope import Zonotope
 from safempc.zonotope_predictor import ZonotopePredictor
 
 RTOL = 1e-9
-WEIGHTS = ("first", "zeroth", "auto")
+WEIGHTS = ("first", "zeroth", "auto", "min")
 
 
 def bands(system: str) -> list[Band]:

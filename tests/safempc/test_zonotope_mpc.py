@@ -340,6 +340,18 @@ def test_zonotope_outline_known_answers() -> None:
     assert _same_points(zonotope_outline([1.0, 1.0], np.zeros((2, 3))), np.array([[1.0, 1.0]]))
 
 
+@pytest.mark.parametrize("bad", [np.nan, np.inf])
+def test_zonotope_outline_names_a_non_finite_argument(bad: float) -> None:
+    """A NaN or infinity in the centre or a generator is a typed error naming which; a
+    generator matrix of the wrong shape is a dimension error."""
+    with pytest.raises(sm.NonFiniteError, match="generators"):
+        zonotope_outline([0.0, 0.0], np.array([[1.0, bad], [0.0, 1.0]]))
+    with pytest.raises(sm.NonFiniteError, match="center"):
+        zonotope_outline([bad, 0.0], np.eye(2))
+    with pytest.raises(sm.DimensionError, match="generators"):
+        zonotope_outline([0.0, 0.0], np.ones((3, 2)))
+
+
 @pytest.mark.parametrize("seed", range(5))
 def test_zonotope_outline_is_the_hull_of_the_projected_vertices(seed: int) -> None:
     """Random 4-D zonotopes projected to 2-D: the outline's vertices are exactly the
