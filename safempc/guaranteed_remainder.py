@@ -26,9 +26,10 @@ the smaller one (and the linear map follows the same weight, which keeps the ste
 every iterate of the solver). ``weights="min"`` takes the smaller term exactly per output
 (``w_j = 1`` where ``R1 <= R0``, else 0); the linear map then jumps where the two terms
 cross, so the NLP is not smooth there. On the cart-pole's first-episode GPs (six seeds,
-from the origin, ``k = 0``, LQR gains) the exact minimum makes the zonotope's largest
-half-width 0.8 % smaller at T = 3 and 2.8 % at T = 5 (medians 0.262 and 1.057 against
-0.264 and 1.087), so ``"auto"`` is the default.
+from the origin, ``k = 0``, LQR gains) the exact minimum makes the zonotope 0.6 % smaller
+at T = 3 and 2.7 % at T = 5 and the ellipsoid 2.4 % and 6.4 % (medians of the largest
+half-width or semi-axis, ``python -m experiments.diagnostics.cartpole_tube_sizes``), so
+``"auto"`` is the default.
 """
 
 from __future__ import annotations

@@ -217,3 +217,57 @@ def test_failures_count_and_list_a_failed_episode(monkeypatch, capsys) -> None:
                              "violation at state 6, last plan at step 0")
     assert header.startswith("T  H") and row.split()[:7] == ["1", "0", "1/2", "0", "0",
                                                             "0", "1"]
+
+
+def test_tube_sizes_match_an_independent_evaluation(quick_run) -> None:
+    """Against predictors built here from the run's setup (the GP wrapped with its
+    guaranteed constants, the run's beta and noise bound, the LQR gain at every step): the
+    zonotope's largest interval-hull half-width and the ellipsoid's largest semi-axis per
+    step, for both weightings; from a point both weightings agree after step 1 (no reach,
+    so no mean remainder), and the exact minimum is never larger there."""
+    from experiments.diagnostics import cartpole_tube_sizes as sizes
+
+    run = RunDir(quick_run("cartpole"))
+    horizon, state = 3, np.array([0.1, 0.0, 0.02, 0.0])
+    _, config = load_config(run)
+    setup = load_npz(run.setup_path(0))
+    plant = sm.CartPole()
+    model = sm.GuaranteedResidual(initial_gp(setup, config,
+                                             input_map=cartpole_episodes.INPUT_MAP))
+    bound = cartpole_episodes.noise_bound(config, plant)
+    gain = sm.default_gain(plant.prior(), sm.LQRBackup.for_plant(plant))
+    gains = np.repeat(gain[None], horizon, 0)
+    found = {}
+    for tube, cls in (("zonotope", sm.ZonotopePredictor),
+                      ("ellipsoid", sm.EllipsoidalPredictor)):
+        for weights in ("auto", "min"):
+            predictor = cls(plant.prior(), model, model.terms(), config.beta,
+                            noise_shape=None if bound is None else bound.shape,
+                            weights=weights)
+            _, sets = predictor.predict(state, np.zeros((1, horizon)), gains)
+            expected = [float(np.max(np.sum(np.abs(s), axis=1))) if tube == "zonotope"
+                        else float(np.sqrt(np.linalg.eigvalsh(s).max())) for s in sets]
+            found[tube, weights] = sizes.tube_sizes(run, 0, horizon, tube, weights, state)
+            np.testing.assert_allclose(found[tube, weights], expected, rtol=1e-9)
+        assert found[tube, "auto"][0] == pytest.approx(found[tube, "min"][0], rel=1e-12)
+        assert found[tube, "min"][1] <= found[tube, "auto"][1] * (1 + 1e-12)
+        assert all(np.diff(found[tube, "auto"]) > 0)   # the tube grows from a point
+
+
+def test_tube_sizes_print_a_row_per_seed_and_reject_bad_input(quick_run, capsys) -> None:
+    from experiments.diagnostics import cartpole_tube_sizes as sizes
+
+    run = str(quick_run("cartpole"))
+    assert sizes.main([run, "--seeds", "0", "--horizon", "2", "--tubes", "zonotope",
+                       "--weights", "auto,min"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    rows = [line.split() for line in lines if line.split()[:1] in (["0"], ["median"])]
+    assert len(rows) == 4 and all(len(row) == 3 for row in rows)
+    assert "zonotope, weights=min" in lines
+    for argv, message in (([run, "--tubes", "box"], "--tubes takes values"),
+                          ([run, "--weights", "best"], "--weights takes values"),
+                          ([run, "--state", "0,0"], "--state needs 4 values"),
+                          ([str(quick_run("dynamic"))], "is not a cart-pole run")):
+        with pytest.raises(SystemExit) as stop:
+            sizes.main(argv)
+        assert stop.value.code == 2 and message in capsys.readouterr().err

@@ -275,3 +275,36 @@ def test_the_readme_noise_margin_figures_are_the_recorded_runs() -> None:
     assert f"past x = 3 in {100 * low:.1f}-{100 * high:.1f} % of 1,000" in readme
     low, high = span(r"end state \[([-.0-9]+)")
     assert f"at x = {low:.1f}-{high:.1f} and moving towards the wall" in readme
+
+
+def test_the_readme_tube_sizes_are_the_recorded_setups() -> None:
+    """The README's cart-pole tube sizes (the zonotope's and the ellipsoid's medians over
+    the six seeds per step, their ranges at steps 3 and 5) and the exact minimum's gain
+    over the blend, from ``cartpole_tube_sizes`` on the kept grid's setups: the first
+    episode's GP of each seed, from the origin, ``k = 0``, the LQR gains."""
+    from experiments.diagnostics.cartpole_tube_sizes import tube_sizes
+
+    root = Path(__file__).parents[2]
+    run = RunDir(next((root / "experiments" / "recorded").glob("in-progress/cartpole-*")))
+    readme = " ".join((root / "README.md").read_text().split())
+    sizes = {(tube, weights): np.array([tube_sizes(run, seed, 5, tube, weights, np.zeros(4))
+                                        for seed in range(6)])
+             for tube in ("zonotope", "ellipsoid") for weights in ("auto", "min")}
+    medians = {key: np.median(value, axis=0) for key, value in sizes.items()}
+    zonotope, ellipsoid = medians["zonotope", "auto"], medians["ellipsoid", "auto"]
+    assert ("the largest half-width of the zonotope is "
+            f"{zonotope[0]:.3f}, {zonotope[1]:.3f}, {zonotope[2]:.3f}, {zonotope[3]:.3f} "
+            f"and {zonotope[4]:.2f} after steps 1 to 5") in readme
+    z = sizes["zonotope", "auto"]
+    assert (f"seeds; {z[:, 2].min():.3f}-{z[:, 2].max():.3f} at step 3 and "
+            f"{z[:, 4].min():.2f}-{z[:, 4].max():.2f} at step 5)") in readme
+    e = sizes["ellipsoid", "auto"]
+    assert (f"reaches {ellipsoid[0]:.3f}, {ellipsoid[1]:.3f}, {ellipsoid[2]:.3f}, "
+            f"{ellipsoid[3]:.2f} and {ellipsoid[4]:.2f} ({e[:, 2].min():.2f}-"
+            f"{e[:, 2].max():.2f} at step 3, {e[:, 4].min():.1f}-{e[:, 4].max():.1f} at "
+            "step 5)") in readme
+    gain = {tube: [100 * (1 - medians[tube, "min"][t] / medians[tube, "auto"][t])
+                   for t in (2, 4)] for tube in ("zonotope", "ellipsoid")}
+    assert (f"the zonotope {gain['zonotope'][0]:.1f} % smaller at T = 3 and "
+            f"{gain['zonotope'][1]:.1f} % at T = 5, and the ellipsoid "
+            f"{gain['ellipsoid'][0]:.1f} % and {gain['ellipsoid'][1]:.1f} %") in readme
