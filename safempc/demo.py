@@ -3,7 +3,9 @@
 Run it as ``python -m safempc`` (``--help`` lists the options). It starts the true
 pendulum (with process noise) at rest inside the safe set, learns the model error with a
 GP from 25 transitions of the backup controller, then lets SafeMPC explore for
-``--steps`` steps with the exploration objective, updating the GP after every step.
+``--steps`` steps with the exploration objective, updating the GP after every step. Its
+tube takes the GP's guaranteed constants (:class:`safempc.GuaranteedResidual`), so the
+only premise it adds to the safe set's is that the GP's confidence intervals hold.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from typing import Sequence
 
 import numpy as np
 
+from safempc.models.guaranteed_residual import GuaranteedResidual
 from safempc.models.pendulum import InvertedPendulum
 from safempc.backup import LQRBackup
 from safempc.config import SafeMPCConfig
@@ -69,15 +72,18 @@ def run_demo(horizon: int = 3, n_steps: int = 100, seed: int = 0, n_initial: int
     # once on random transitions of the region the tubes can reach and then kept fixed
     # (as in the method's experiments); the backup's transitions from small random states
     # near the origin, its inputs dithered by +-30 % of the input range (without the
-    # dither no T = 5 tube fits into the safe set); Lipschitz constants sampled on the
-    # region, with a safety factor of 2. All drawn from ``rng``, in that order.
+    # dither no T = 5 tube fits into the safe set). All drawn from ``rng``, in that
+    # order. The tube's constants are the GP's guaranteed ones, from the kernel and the
+    # data (no sampling; recomputed as data arrive), not the recipe's sampled estimate
+    # (``learned.lipschitz``).
     recipe = SetupRecipe.for_plant(plant, n_hyper=n_hyper, n_initial=n_initial)
     learned = recipe.prepare(plant, rng, backup=backup)
-    gp, lipschitz = learned.gp, learned.lipschitz
+    gp = learned.gp
+    model = GuaranteedResidual(gp)
     gain_before = gp.information_gain()
-    config = SafeMPCConfig.for_plant(plant, horizon=horizon, lipschitz=lipschitz, beta=beta,
-                                     objective="exploration", solver=solver)
-    controller = SafeMPC(config, prior, gp, backup)
+    config = SafeMPCConfig.for_plant(plant, horizon=horizon, lipschitz=model.terms(),
+                                     beta=beta, objective="exploration", solver=solver)
+    controller = SafeMPC(config, prior, model, backup)
     record = simulate(plant, controller, np.zeros(plant.n_x), n_steps, learn=True, rng=rng,
                       metadata={"horizon": horizon, "seed": seed, "beta": beta,
                                 "solver": config.backend})
