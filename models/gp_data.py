@@ -16,13 +16,13 @@ __all__ = ["LENGTHSCALE_FLOOR", "data_spacing", "residual_data"]
 LENGTHSCALE_FLOOR = 2.0
 """Default of :attr:`safempc.SetupRecipe.lengthscale_floor` (the experiments' and the
 demo's hyperparameter fit): every fitted lengthscale is at least twice the data's
-spacing along its input (:func:`data_spacing`). Chosen by held-out
-log likelihood (``experiments/diagnostics/gp_calibration.py``: the experiments' pendulum
-and cart-pole setups, their held-out transitions near the initial data and over the safe
-set), the best of no bound and floors of 1, 2 and 4 spacings over both plants; a floor
-of 4 had a higher noisy held-out likelihood on the pendulum alone but zero coverage of its
-latent intervals on both (the noisy likelihood does not see an over-confident latent
-std)."""
+spacing along its input (:func:`data_spacing`). Chosen by held-out log likelihood
+(``experiments/diagnostics/gp_calibration.py`` on the experiments' pendulum and cart-pole
+setups, six seeds, held-out transitions near the initial data and over the safe set; the
+rows are kept in ``experiments/recorded/gp-calibration/``): the best mean over both plants
+of no bound, floors of 0.25, 0.5, 1, 2 and 4 spacings and a Gamma prior, and better than
+the cart-pole's old clamp at 1 on every seed. A floor of 4 is ahead on the pendulum alone
+(11.869 against 11.852) and behind on the cart-pole (14.514 against 14.875)."""
 
 
 def data_spacing(inputs: ArrayLike) -> NDArray[np.float64]:

@@ -109,14 +109,15 @@ class SetupRecipe:
     input_map : array_like, shape (d, n_x + n_u), optional
         The GP's input map (e.g. dropping the cart position); default the identity.
     min_lengthscale : float, default 0.0
-        Floor applied to the FITTED lengthscales (0: none), a smoothness prior. A
-        marginal-likelihood fit on noisy data can explain an output that is mostly noise
-        with very short lengthscales; the GP mean then wiggles, the sampled Lipschitz
-        constant of its gradient is large and the tube explodes within a few steps. The
-        cart-pole's default is 1.0 for that reason: its fit on 200 noisy random
-        transitions returns lengthscales of a few hundredths of a radian on theta for
-        outputs that are mostly noise, and without the floor its T >= 2 tubes blow up
-        within three steps.
+        Floor applied to the FITTED lengthscales (0: none), a smoothness prior the user
+        states. Off by default for both plants: ``lengthscale_floor`` keeps noise-dominated
+        outputs from fitting lengthscales far below the data's spacing, and on the
+        cart-pole it beat a clamp at 1 in held-out log likelihood on every seed, near the
+        initial data and over the safe set (``experiments/recorded/gp-calibration/``). The
+        cart-pole's recipe clamped at 1.0 before, because without any bound its fit
+        returned lengthscales of a few hundredths of a radian on theta and the tube with
+        sampled constants blew up; that was a choice by the tube's feasibility, which
+        the calibration replaces.
     lengthscale_floor : float, default ``safempc.models.gp.LENGTHSCALE_FLOOR``
         The hyperparameter fit's ``GPResidualModel.lengthscale_floor``: each lengthscale
         is constrained DURING the fit to at least this multiple of the fit data's spacing
@@ -189,7 +190,7 @@ class SetupRecipe:
           ``initial_spread = (0.1, 0.3)``.
         - :class:`CartPole`: ``region = (3.0, 2.0, 0.5, 2.5, u_max)`` (x, x', theta,
           theta', u), ``initial_spread = (0.3, 0.3, 0.05, 0.2)``, the input map drops the
-          cart position (the dynamics do not depend on it), ``min_lengthscale = 1.0``.
+          cart position (the dynamics do not depend on it).
           The episodic cart-pole experiment (``experiments/cartpole_episodes.py``) states
           its own narrower region, spread and the kernel metric in its configuration,
           and fits with ``lengthscale_floor`` alone (``min_lengthscale = 0``).
@@ -212,7 +213,7 @@ class SetupRecipe:
         elif isinstance(plant, CartPole):
             defaults = dict(region=(3.0, 2.0, 0.5, 2.5, u_max),
                             initial_spread=(0.3, 0.3, 0.05, 0.2),
-                            input_map=np.eye(5)[1:], min_lengthscale=1.0)
+                            input_map=np.eye(5)[1:])
         else:
             raise ParameterError(f"plant must be an InvertedPendulum or a CartPole for the "
                                  f"default recipe, got {type(plant).__name__}; build a "

@@ -26,14 +26,15 @@ by the mean held-out log predictive density of the noisy observations
 (``log N(y; mean, std^2 + noise)``, summed over outputs), by the coverage of the
 ``beta``-std intervals of the noise-free residual ``g`` per output (the premise of the
 tube), and (``latent_ll_*``, in runs after it was added) the log density of ``g`` under
-the latent posterior ``N(mean, std^2)``. The noisy log density does not see a latent std
-that is over-confident below the noise level: a floor of 4 spacings had the best noisy
-log density on the pendulum and a coverage of 0 on both plants (seeds 0-2). ``region``: the same log density of the GP on the ``n_hyper`` fit data themselves
-on fresh transitions of the region (the textbook held-out score of the fit).
+the latent posterior ``N(mean, std^2)`` (the noisy log density does not see a latent std
+that is over-confident below the noise level; on the kept rows both scores pick the same
+rule per plant). ``region``: the same log density of the GP on the ``n_hyper`` fit data
+themselves on fresh transitions of the region (the textbook held-out score of the fit).
 
 The rule with the best mean of ``near + safe`` log density over both plants and all seeds
-is the default (:data:`safempc.models.gp.LENGTHSCALE_FLOOR`). Run from the repository
-root::
+is the default (:data:`safempc.models.gp.LENGTHSCALE_FLOOR`): floor 2, in the rows of six
+seeds kept in ``experiments/recorded/gp-calibration/`` (``--from-json`` prints their
+table). Run from the repository root::
 
     python -m experiments.diagnostics.gp_calibration [--seeds 0,1,2,3,4,5]
         [--n-test 400] [--json PATH]

@@ -308,3 +308,34 @@ def test_the_readme_tube_sizes_are_the_recorded_setups() -> None:
     assert (f"the zonotope {gain['zonotope'][0]:.1f} % smaller at T = 3 and "
             f"{gain['zonotope'][1]:.1f} % at T = 5, and the ellipsoid "
             f"{gain['ellipsoid'][0]:.1f} % and {gain['ellipsoid'][1]:.1f} %") in readme
+
+
+def test_the_readme_calibration_table_is_the_recorded_calibration() -> None:
+    """The README's held-out log densities per rule are the kept rows' means over six
+    seeds; the rule they pick is the default floor; the clamp loses to it on every seed,
+    near the data and over the safe set; the kept table is what ``--from-json`` prints."""
+    from experiments.diagnostics import gp_calibration as calibration
+    from safempc.models.gp_data import LENGTHSCALE_FLOOR
+
+    root = Path(__file__).parents[2]
+    recorded = root / "experiments" / "recorded" / "gp-calibration"
+    rows = json.loads((recorded / "calibration.json").read_text())
+    assert calibration.best_rule(rows) == f"floor {LENGTHSCALE_FLOOR:g}"
+
+    def mean(plant: str, rule: str) -> str:
+        chosen = [r for r in rows if (r["plant"], r["rule"]) == (plant, rule)]
+        assert sorted(r["seed"] for r in chosen) == list(range(6))
+        return f"{np.mean([r['ll_near'] + r['ll_safe'] for r in chosen]):.3f}"
+
+    readme = (root / "README.md").read_text()
+    for label, rule in (("no bound", "none"), ("floor 1", "floor 1"), ("floor 2", "floor 2"),
+                        ("floor 4", "floor 4")):
+        assert f"| {label} | {mean('pendulum', rule)} | {mean('cartpole', rule)} |" in readme
+    assert f"| clamp at 1 after the fit | - | {mean('cartpole', 'clamp 1')} |" in readme
+    by = {(r["plant"], r["rule"], r["seed"]): r for r in rows}
+    for seed in range(6):
+        floor, clamp = by["cartpole", "floor 2", seed], by["cartpole", "clamp 1", seed]
+        assert floor["ll_near"] > clamp["ll_near"] and floor["ll_safe"] > clamp["ll_safe"]
+    kept = (recorded / "table.md").read_text().strip()
+    assert kept == (calibration.table(rows).strip()
+                    + "\nbest held-out log likelihood (near + safe): floor 2")

@@ -1,8 +1,8 @@
 """Closed-loop setups shared by the closed-loop tests.
 
 A setup is :class:`safempc.SetupRecipe` with the plant's defaults
-(:meth:`SetupRecipe.for_plant`; on the cart-pole these include the lengthscale floor
-``min_lengthscale = 1.0``) and a :class:`SafeMPC` on the plant's safe set, input box and
+(:meth:`SetupRecipe.for_plant`; on the cart-pole with the clamp ``min_lengthscale = 1.0``
+on top, below) and a :class:`SafeMPC` on the plant's safe set, input box and
 state constraints. The seeds: the hyperparameters are fitted ONCE per plant from
 ``default_rng(1234)`` (independent of the run seeds), then per seed ``default_rng(seed)``
 draws the initial data and the Lipschitz samples, and afterwards the seed of the run's
@@ -46,11 +46,14 @@ CARTPOLE_TARGET = np.array([2.5, 0.0, 0.0, 0.0])
 EXCITATION = 0.3
 #: Seed of the one hyperparameter fit per plant.
 HYPER_SEED = 1234
-# The cart-pole's lengthscale floor (the recipe's default min_lengthscale = 1.0), measured
-# with HYPER_SEED: without it the fit on 200 noisy transitions returns lengthscales down to
-# 0.04 rad on theta for outputs whose residual is mostly noise (noise variance 0.75 on the
-# standardised scale); the sampled Lipschitz constant of the mean's gradient is then 23
-# and the T >= 2 tube explodes (semi-axes 1e3 at step 3).
+#: The cart-pole setups' clamp of the fitted lengthscales (``min_lengthscale``; the
+#: recipe's default until the calibration replaced it by the fit's floor alone). These
+#: tests plan with the ellipsoid and sampled constants, and were written with it: measured
+#: with HYPER_SEED before the floor existed, the fit on 200 noisy transitions returned
+#: lengthscales down to 0.04 rad on theta for outputs whose residual is mostly noise; the
+#: sampled Lipschitz constant of the mean's gradient was then 23 and the T >= 2 tube
+#: exploded (semi-axes 1e3 at step 3).
+CARTPOLE_CLAMP = {"min_lengthscale": 1.0}
 
 
 @dataclass
@@ -80,7 +83,8 @@ class Setup:
 
 def _recipe(name: str, excitation: float = EXCITATION) -> tuple[Plant, SetupRecipe]:
     plant = _PLANTS[name]()
-    return plant, SetupRecipe.for_plant(plant, excitation=excitation)
+    clamp = CARTPOLE_CLAMP if name == "cartpole" else {}
+    return plant, SetupRecipe.for_plant(plant, excitation=excitation, **clamp)
 
 
 @functools.lru_cache(maxsize=None)

@@ -137,7 +137,7 @@ def test_for_plant_defaults_and_overrides() -> None:
     assert pendulum.lengthscale_floor == LENGTHSCALE_FLOOR
     cartpole = sm.SetupRecipe.for_plant(sm.CartPole(), n_initial=10)
     assert cartpole.region == (3.0, 2.0, 0.5, 2.5, 4.0) and cartpole.n_initial == 10
-    assert cartpole.min_lengthscale == 1.0
+    assert cartpole.min_lengthscale == 0.0 and cartpole.lengthscale_floor == LENGTHSCALE_FLOOR
     np.testing.assert_array_equal(np.array(cartpole.input_map), np.eye(5)[1:])
 
 
