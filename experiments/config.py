@@ -88,11 +88,11 @@ class CommonConfig:
         for real-time use.
     tube : {"ellipsoid", "zonotope"}, default "ellipsoid"
         The SafeMPC tube (``SafeMPCConfig.tube``).
-    constants : {"sampled", "guaranteed"}, default "sampled"
-        The remainder constants of the tube: the sampled Lipschitz estimate of the setup
-        (``lipschitz_*`` above; an estimate, not a bound), or the GP's guaranteed,
-        data-dependent constants (``safempc.GuaranteedResidual``), recomputed from the
-        data at every solve.
+    constants : {"sampled", "guaranteed"}, default "guaranteed"
+        The remainder constants of the tube: the GP's guaranteed, data-dependent
+        constants (``safempc.GuaranteedResidual``), recomputed from the data at every
+        solve, or the sampled Lipschitz estimate of the setup (``lipschitz_*`` above; an
+        estimate, not a bound, as in the method's source).
     lengthscale_floor : float, default ``safempc.models.gp.LENGTHSCALE_FLOOR``
         The hyperparameter fit constrains each lengthscale to at least this multiple of
         the fit data's spacing (``SetupRecipe.lengthscale_floor``; 0: unconstrained).
@@ -125,7 +125,7 @@ class CommonConfig:
     solver_max_iter: int = 100
     solver_max_cpu_time: float = math.inf
     tube: str = "ellipsoid"
-    constants: str = "sampled"
+    constants: str = "guaranteed"
     lengthscale_floor: float = LENGTHSCALE_FLOOR
     noise_probability: float = 0.0
     accept_feasible_iterates: bool = True

@@ -141,12 +141,15 @@ def test_tube_and_constants_are_checked(key, value) -> None:
         resolve(cartpole_episodes.Config, assignments=[(key, value)])
 
 
-def test_the_cartpole_runs_the_tube_that_fits_and_the_pendulum_keeps_its_own() -> None:
+def test_the_cartpole_runs_the_tube_that_fits_and_the_pendulum_its_own_tube() -> None:
+    """Every experiment plans with the guaranteed constants; the pendulum keeps the
+    ellipsoid."""
     cartpole = resolve(cartpole_episodes.Config)
     assert (cartpole.tube, cartpole.constants, cartpole.gain_design) == (
         "zonotope", "guaranteed", True)
-    dynamic = resolve(dynamic_exploration.Config)
-    assert (dynamic.tube, dynamic.constants) == ("ellipsoid", "sampled")
+    for module in (dynamic_exploration, static_exploration):
+        pendulum = resolve(module.Config)
+        assert (pendulum.tube, pendulum.constants) == ("ellipsoid", "guaranteed")
 
 
 def test_a_run_recorded_before_the_tube_keys_loads_as_it_ran(quick_run, tmp_path) -> None:

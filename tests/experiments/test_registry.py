@@ -124,24 +124,42 @@ def test_the_readme_table_is_the_recorded_grid_summary() -> None:
             summary["rows"][5]["final_cost"])
 
 
+def _pendulum_gains(recorded: Path, name: str, setting: str | None = None) -> list[float]:
+    """Final information gains of a kept pendulum table, T = 1..5."""
+    with open(recorded / f"{name}_table.csv") as handle:
+        rows = [r for r in csv.DictReader(handle) if setting is None or r["setting"] == setting]
+    assert [int(r["horizon"]) for r in rows] == [1, 2, 3, 4, 5]
+    return [float(r["final_information_gain"]) for r in rows]
+
+
 def test_the_readme_pendulum_table_is_the_recorded_pendulum_runs() -> None:
     """The top-level README's information-gain table (after 200) is the kept static and
-    dynamic tables, rounded to 0.1, and those tables are of the default horizons."""
+    dynamic tables with the guaranteed constants, rounded to 0.1, and its line for the
+    sampled estimate is the older kept tables; every run of the table planned at every
+    step (dynamic) or iteration (static) and violated nothing."""
     root = Path(__file__).parents[2]
-    recorded = root / "experiments" / "recorded" / "pendulum-floor"
-
-    def gains(name: str, setting: str | None = None) -> str:
-        with open(recorded / f"{name}_table.csv") as handle:
-            rows = [r for r in csv.DictReader(handle)
-                    if setting is None or r["setting"] == setting]
-        assert [int(r["horizon"]) for r in rows] == [1, 2, 3, 4, 5]
-        return " | ".join(f"{float(r['final_information_gain']):.1f}" for r in rows)
-
+    guaranteed = root / "experiments" / "recorded" / "pendulum-guaranteed"
+    sampled = root / "experiments" / "recorded" / "pendulum-floor"
     readme = (root / "README.md").read_text()
-    assert f"| static | {gains('static')} |" in readme
-    assert f"| dynamic, exploration only | {gains('dynamic', 'exploration')} |" in readme
-    assert (f"| dynamic, with performance trajectory | {gains('dynamic', 'performance')} |"
-            in readme)
+    flat = " ".join(readme.split())
+    for label, setting, name in (("static", None, "static"),
+                                 ("dynamic, exploration only", "exploration", "dynamic"),
+                                 ("dynamic, with performance trajectory", "performance",
+                                  "dynamic")):
+        row = " | ".join(f"{v:.1f}" for v in _pendulum_gains(guaranteed, name, setting))
+        assert f"| {label} | {row} |" in readme
+        old = ", ".join(f"{v:.1f}" for v in _pendulum_gains(sampled, name, setting))
+        assert f"{label}: {old}" in flat
+    for name in ("static", "dynamic"):
+        config = (guaranteed / f"{name}_config.toml").read_text().splitlines()
+        assert 'constants = "guaranteed"' in config and 'tube = "ellipsoid"' in config
+        with open(guaranteed / f"{name}_table.csv") as handle:
+            rows = list(csv.DictReader(handle))
+        for r in rows:
+            if name == "dynamic":
+                assert (r["violations"], r["n_plan"]) == ("0", "200")
+            else:
+                assert r["infeasible_iterations"] == "0"
 
 
 def test_the_pendulum_reruns_with_the_current_defaults_equal_the_recorded_runs() -> None:
@@ -161,8 +179,9 @@ def test_the_pendulum_reruns_with_the_current_defaults_equal_the_recorded_runs()
         for a, b in zip(old, new):
             assert {k: a[k] for k in compared} == {k: b[k] for k in compared}
     readme = " ".join((Path(__file__).parents[2] / "README.md").read_text().split())
-    assert ("Both sweeps, rerun from commit 406d2e5 with the current defaults (the key "
-            "included), give the same information gains, plans and coverage") in readme
+    assert ("Both sampled sweeps, rerun from commit 406d2e5 with `accept_feasible_iterates` "
+            "(on by default since), give the same information gains, plans and coverage"
+            ) in readme
 
 
 def test_the_readme_h0_table_is_the_recorded_h0_run() -> None:
