@@ -1,6 +1,9 @@
-"""The cart-pole tube-growth diagnostic on a quick run."""
+"""The diagnostics on quick runs: the cart-pole's tube growth and sizes, plan shares,
+the calibration's rule, the pendulum's tube with the noise inside."""
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 import pytest
@@ -270,4 +273,46 @@ def test_tube_sizes_print_a_row_per_seed_and_reject_bad_input(quick_run, capsys)
                           ([str(quick_run("dynamic"))], "is not a cart-pole run")):
         with pytest.raises(SystemExit) as stop:
             sizes.main(argv)
+        assert stop.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_pendulum_noise_tube_matches_an_independent_evaluation(quick_run, capsys) -> None:
+    """Without noise the tube is the run's own predictor's; with it, the predictor built
+    here with the config's noise bound; the noise only widens the tube and narrows the
+    margins; bad input is named."""
+    from experiments.diagnostics import pendulum_noise_tube as noise_tube
+    from experiments.learning import tube_model
+
+    run = RunDir(quick_run("dynamic"))
+    _, config = load_config(run)
+    setup = load_npz(run.setup_path(config.seeds[0]))
+    plant = sm.InvertedPendulum()
+    gain = sm.default_gain(plant.prior(), sm.LQRBackup.for_plant(plant))
+    safe_set = sm.Polytope(*plant.safe_set)
+    found = {}
+    for p in (0.0, 0.99):
+        model, constants = tube_model(config, initial_gp(setup, config), setup)
+        bound = dataclasses.replace(config, noise_probability=p).noise_bound(
+            plant, config.iterations)
+        predictor = sm.EllipsoidalPredictor(plant.prior(), model, constants, config.beta,
+                                            noise_shape=None if bound is None else bound.shape)
+        centres, shapes = predictor.predict(np.zeros(2), np.zeros((1, 3)),
+                                            np.repeat(gain[None], 3, 0))
+        found[p] = noise_tube.noisy_tube(run, p, 3, np.zeros(2))
+        semi_axes, margins, noise = found[p]
+        np.testing.assert_allclose(semi_axes, [np.sqrt(np.linalg.eigvalsh(Q).max())
+                                               for Q in shapes], rtol=1e-9)
+        np.testing.assert_allclose(margins, [safe_set.ellipsoid_margins(
+            centres[:, t], shapes[t]).min() for t in range(3)], rtol=1e-9, atol=1e-12)
+        assert (noise == 0.0) == (p == 0.0)
+    assert all(a > b for a, b in zip(found[0.99][0], found[0.0][0]))
+    assert all(a < b for a, b in zip(found[0.99][1], found[0.0][1]))
+    capsys.readouterr()
+    assert noise_tube.main([str(run.path), "--horizon", "2"]) == 0
+    assert len(capsys.readouterr().out.strip().splitlines()) == 2 + 2
+    for argv, message in (([str(run.path), "--probabilities", "1"], "must lie in [0, 1)"),
+                          ([str(run.path), "--state", "0"], "--state needs 2 values"),
+                          ([str(quick_run("cartpole"))], "is not a dynamic-exploration run")):
+        with pytest.raises(SystemExit) as stop:
+            noise_tube.main(argv)
         assert stop.value.code == 2 and message in capsys.readouterr().err
