@@ -351,6 +351,9 @@ def test_the_readme_calibration_table_is_the_recorded_calibration() -> None:
                         ("floor 4", "floor 4")):
         assert f"| {label} | {mean('pendulum', rule)} | {mean('cartpole', rule)} |" in readme
     assert f"| clamp at 1 after the fit | - | {mean('cartpole', 'clamp 1')} |" in readme
+    cartpole_means = {r["rule"]: float(mean("cartpole", r["rule"])) for r in rows
+                      if r["plant"] == "cartpole"}
+    assert min(cartpole_means, key=cartpole_means.get) == "clamp 1"   # below every rule
     by = {(r["plant"], r["rule"], r["seed"]): r for r in rows}
     for seed in range(6):
         floor, clamp = by["cartpole", "floor 2", seed], by["cartpole", "clamp 1", seed]
