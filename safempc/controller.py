@@ -42,7 +42,8 @@ from safempc.safe_set import check_safe_set_inside
 from safempc.solvers import NLPProblem, NLPSolver, SolveResult, make_solver
 from safempc.solvers.interrupts import signals_reraised
 
-__all__ = ["TubeMPC", "SafeMPC", "BackupController", "SolverFactory", "default_gain"]
+__all__ = ["TubeMPC", "SafeMPC", "BackupController", "SolverFactory", "default_gain",
+           "planning_gains"]
 
 
 class BackupController(Protocol):
@@ -117,8 +118,7 @@ class TubeMPC:
         self.prior = prior
         self.model = model
         self.backup = backup
-        self.gains = (config.feedback_gains if config.feedback_gains is not None
-                      else np.repeat(default_gain(prior, backup)[None], config.horizon, 0))
+        self.gains = planning_gains(config, prior, backup)
         self.predictor = predictor
         self.problem = SafeMPCProblem(config, prior, model, predictor)
         factory = solver or (lambda nlp: make_solver(nlp, config.solver))
@@ -458,6 +458,16 @@ class SafeMPC(TubeMPC):
         predictor = predictor_type(prior, model, config.lipschitz, config.beta,
                                    noise_shape=config.noise_shape, **options)
         super().__init__(config, prior, model, backup, predictor, solver)
+
+
+def planning_gains(config: MPCConfig, prior: PriorModel, backup: BackupController
+                   ) -> NDArray[np.float64]:
+    """The gains a controller of ``config`` starts with, shape (T, n_u, n_x):
+    ``config.feedback_gains``, or else the prior's LQR gain with the backup's weights
+    (:func:`default_gain`) at every step."""
+    if config.feedback_gains is not None:
+        return config.feedback_gains
+    return np.repeat(default_gain(prior, backup)[None], config.horizon, 0)
 
 
 def check_models(config: MPCConfig, prior: PriorModel, model: ResidualModel) -> None:

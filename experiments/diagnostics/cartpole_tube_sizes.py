@@ -32,9 +32,10 @@ from numpy.typing import NDArray  # noqa: E402
 
 import safempc as sm  # noqa: E402
 from experiments import cartpole_episodes  # noqa: E402
-from experiments.learning import initial_gp  # noqa: E402
+from experiments.learning import initial_gp, tube_model  # noqa: E402
 from experiments.registry import load_config  # noqa: E402
 from experiments.results import RunDir, load_npz  # noqa: E402
+from safempc.controller import planning_gains  # noqa: E402
 from safempc.guaranteed_remainder import WEIGHTINGS  # noqa: E402
 
 TUBES = {"zonotope": sm.ZonotopePredictor, "ellipsoid": sm.EllipsoidalPredictor}
@@ -60,11 +61,13 @@ def tube_sizes(run: RunDir, seed: int, horizon: int, tube: str, weights: str,
     plant = sm.CartPole()
     gp = initial_gp(setup, config, input_map=cartpole_episodes.INPUT_MAP)
     unit = {"controller": "safempc", "horizon": horizon, "perf_horizon": 0, "seed": seed}
-    controller = cartpole_episodes.make_controller(config, unit, plant, gp, setup)
-    mpc = controller.config
-    predictor = TUBES[tube](controller.prior, controller.model, mpc.lipschitz, mpc.beta,
+    model, constants = tube_model(config, gp, setup)   # the run's SafeMPC, without its NLP
+    mpc = cartpole_episodes.mpc_config(config, unit, plant, constants)
+    prior = plant.prior()
+    predictor = TUBES[tube](prior, model, mpc.lipschitz, mpc.beta,
                             noise_shape=mpc.noise_shape, weights=weights)
-    _, sets = predictor.predict(state, np.zeros((plant.n_u, horizon)), controller.gains)
+    gains = planning_gains(mpc, prior, sm.LQRBackup.for_plant(plant))
+    _, sets = predictor.predict(state, np.zeros((plant.n_u, horizon)), gains)
     return [set_size(np.asarray(s), tube) for s in sets]
 
 
