@@ -33,6 +33,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 import safempc as sm  # noqa: E402
+from experiments.diagnostics._arguments import state_of  # noqa: E402
 from experiments import cartpole_episodes  # noqa: E402
 from experiments.learning import initial_gp  # noqa: E402
 from experiments.registry import load_config  # noqa: E402
@@ -99,9 +100,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"{args.run} is not a run or sweep directory ({error})")
     if not runs:
         parser.error(f"{args.run} holds no cart-pole run")
-    state = np.array([float(v) for v in args.state.split(",")])
-    if state.shape != (4,):
-        parser.error(f"--state needs 4 values, got {args.state!r}")
+    state = state_of(parser, args.state, 4)
     for run in runs:
         print(f"{run.path.name}, seed {args.seed}, from x0 = {state}, k = 0. Per step: "
               "the tube's largest semi-axis, the largest remainder term over the outputs, "

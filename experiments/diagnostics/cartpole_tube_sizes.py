@@ -31,6 +31,7 @@ import numpy as np  # noqa: E402
 from numpy.typing import NDArray  # noqa: E402
 
 import safempc as sm  # noqa: E402
+from experiments.diagnostics._arguments import horizon_of, run_of, state_of  # noqa: E402
 from experiments import cartpole_episodes  # noqa: E402
 from experiments.learning import initial_gp, tube_model  # noqa: E402
 from experiments.registry import load_config  # noqa: E402
@@ -90,18 +91,9 @@ def main(argv: list[str] | None = None) -> int:
                         type=lambda s: _values(s, "weights", WEIGHTINGS))
     parser.add_argument("--state", default="0,0,0,0")
     args = parser.parse_args(argv)
-    try:
-        run = RunDir(args.run)
-        _, config = load_config(run)
-    except FileNotFoundError as error:
-        parser.error(f"{args.run} is not a run directory ({error})")
-    if run.meta.get("experiment") != "cartpole":
-        parser.error(f"{args.run} is not a cart-pole run")
-    if args.horizon < 1:
-        parser.error("--horizon must be >= 1")
-    state = np.array([float(v) for v in args.state.split(",")])
-    if state.shape != (4,):
-        parser.error(f"--state needs 4 values, got {args.state!r}")
+    run, config = run_of(parser, args.run, "cartpole", "a cart-pole run")
+    horizon_of(parser, args.horizon)
+    state = state_of(parser, args.state, 4)
     seeds = list(config.seeds) if args.seeds is None else [
         int(v) for v in args.seeds.split(",")]
     print(f"{run.path.name}: the k = 0 tube from x0 = {state} with the LQR gains and the "

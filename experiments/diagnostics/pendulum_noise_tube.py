@@ -31,6 +31,7 @@ import numpy as np  # noqa: E402
 from numpy.typing import NDArray  # noqa: E402
 
 import safempc as sm  # noqa: E402
+from experiments.diagnostics._arguments import horizon_of, run_of, state_of  # noqa: E402
 from experiments import dynamic_exploration  # noqa: E402
 from experiments.learning import initial_gp, tube_model  # noqa: E402
 from experiments.registry import load_config  # noqa: E402
@@ -77,18 +78,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--horizon", type=int, default=5)
     parser.add_argument("--state", default="0,0")
     args = parser.parse_args(argv)
-    try:
-        run = RunDir(args.run)
-        load_config(run)
-    except FileNotFoundError as error:
-        parser.error(f"{args.run} is not a run directory ({error})")
-    if run.meta.get("experiment") != "dynamic":
-        parser.error(f"{args.run} is not a dynamic-exploration run")
-    if args.horizon < 1:
-        parser.error("--horizon must be >= 1")
-    state = np.array([float(v) for v in args.state.split(",")])
-    if state.shape != (2,):
-        parser.error(f"--state needs 2 values, got {args.state!r}")
+    run, _ = run_of(parser, args.run, "dynamic", "a dynamic-exploration run")
+    horizon_of(parser, args.horizon)
+    state = state_of(parser, args.state, 2)
     probabilities = [float(v) for v in args.probabilities.split(",")]
     if any(not 0.0 <= p < 1.0 for p in probabilities):
         parser.error("--probabilities must lie in [0, 1)")
