@@ -26,7 +26,7 @@ from safempc.models.exceptions import DimensionError, ParameterError
 from safempc.models.residual import ResidualModel
 from safempc.config import CautiousMPCConfig
 from safempc.controller import BackupController, SolverFactory, TubeMPC, check_models
-from safempc.predictor import call_inline, rollout_function
+from safempc.tube_predictor import call_inline, rollout_function
 
 __all__ = ["CautiousPredictor", "CautiousMPC"]
 

@@ -56,7 +56,7 @@ from safempc.models.residual import ResidualModel
 from safempc.config import MPCConfig
 from safempc.layout import BlockLayout
 from safempc.objectives import TrajectorySymbols, build_objective
-from safempc.predictor import call_inline
+from safempc.tube_predictor import call_inline
 from safempc.tightening import TubeConstraints
 from safempc.zonotope_predictor import ZonotopePredictor
 from safempc.zonotope_tightening import ZonotopeTubeConstraints, split_generators

@@ -25,25 +25,23 @@ with ``(+)`` the trace-optimal outer Minkowski sum. The pieces are module-level 
 
 from __future__ import annotations
 
-from typing import Any, Sequence, Union
+from typing import Sequence
 
 import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from safempc.models._validation import as_array, as_matrix, as_vector, check_symmetric_psd
+from safempc.models._validation import as_matrix, as_vector, check_symmetric_psd
 from safempc.models.dynamics import PriorModel
-from safempc.models.exceptions import DimensionError, NonFiniteError, ParameterError
 from safempc.models.guaranteed_residual import GuaranteedTerms
 from safempc.models.residual import LipschitzConstants, ResidualModel
 from safempc.eigen_bounds import DEFAULT_EIGENVALUE_BOUND, factor_lambda_max_bound, \
     lambda_max_upper_bound
 from safempc.ellipsoid import box_to_ellipsoid_shape, minkowski_shape
-from safempc.tube_predictor import TubePredictorBase
+from safempc.tube_predictor import Expr, TubePredictorBase, call_inline, casadi_matrix, \
+    is_numeric
 
 __all__ = ["EllipsoidalPredictor", "remainder_half_widths", "EPS_RADIUS"]
-
-Expr = Union[ca.SX, ca.MX, ca.DM]
 
 #: Added to the eigenvalue bound under the square root of the reach radius: keeps the
 #: square root differentiable at ``Q = 0`` (safe side). Rounding needs no absolute term:
@@ -74,64 +72,6 @@ def remainder_half_widths(radius: Expr, sigma: Expr, curvature: Expr, std_lipsch
     shape (n_x, 1)
     """
     return 0.5 * curvature * radius ** 2 + beta * (sigma + std_lipschitz * radius)
-
-
-def call_inline(function: ca.Function, *args: Expr) -> list[Expr]:
-    """Evaluate ``function`` with its graph inlined into symbolic arguments.
-
-    An MX call node is differentiated through derivative functions generated per call,
-    which makes the exact Hessian of the SafeMPC Lagrangian markedly slower than
-    differentiating the inlined expressions. Numeric arguments are evaluated directly.
-    """
-    if all(_is_numeric(arg) for arg in args):
-        return function(*args) if function.n_out() > 1 else [function(*args)]
-    return function.call(list(args), True, False)
-
-
-def rollout_function(predictor: Any, horizon: int, name: str) -> ca.Function:
-    """A CasADi function of ``predictor.rollout`` over ``horizon`` steps.
-
-    ``(x0 (n_x, 1), k (n_u, T), K (n_u, n_x T), theta (n_p, 1)) -> (centres (n_x, T),
-    shapes (n_x, n_x T))``, gains and shapes stacked horizontally. Works for any object
-    with ``n_x``, ``n_u``, ``n_parameters`` and ``rollout(x0, k, gains, theta)``.
-    """
-    n_x, n_u = predictor.n_x, predictor.n_u
-    x0 = ca.MX.sym("x0", n_x)
-    k = ca.MX.sym("k", n_u, horizon)
-    K = ca.MX.sym("K", n_u, n_x * horizon)
-    theta = ca.MX.sym("theta", predictor.n_parameters)
-    gains = [K[:, t * n_x:(t + 1) * n_x] for t in range(horizon)]
-    centres, shapes = predictor.rollout(x0, k, gains, theta)
-    return ca.Function(name, [x0, k, K, theta], [ca.hcat(centres), ca.hcat(shapes)],
-                       ["x0", "k", "K", "theta"], ["centres", "shapes"])
-
-
-def _is_numeric(value: object) -> bool:
-    return not isinstance(value, (ca.SX, ca.MX))
-
-
-def _column(value: ArrayLike | Expr, name: str, rows: int) -> Expr:
-    """A casadi column (rows, 1); NumPy 1-D/2-D becomes DM. Raises DimensionError."""
-    if not isinstance(value, (ca.SX, ca.MX, ca.DM)):
-        arr = as_array(value, name)
-        if arr.ndim == 1:
-            arr = arr[:, None]
-        value = ca.DM(arr)
-    if value.shape != (rows, 1):
-        raise DimensionError(f"{name} must have shape ({rows}, 1), got {value.shape}")
-    if isinstance(value, ca.DM) and not np.all(np.isfinite(np.asarray(value))):
-        raise NonFiniteError(f"{name} must be finite")
-    return value
-
-
-def _matrix(value: ArrayLike | Expr, name: str, rows: int, cols: int) -> Expr:
-    if not isinstance(value, (ca.SX, ca.MX, ca.DM)):
-        value = ca.DM(as_matrix(value, name))
-    if value.shape != (rows, cols):
-        raise DimensionError(f"{name} must have shape ({rows}, {cols}), got {value.shape}")
-    if isinstance(value, ca.DM) and not np.all(np.isfinite(np.asarray(value))):
-        raise NonFiniteError(f"{name} must be finite")
-    return value
 
 
 class EllipsoidalPredictor(TubePredictorBase):
@@ -186,7 +126,9 @@ class EllipsoidalPredictor(TubePredictorBase):
             self._prior_curvature = ca.DM(prior_curvature) if np.any(prior_curvature > 0) \
                 else None
         self._std_lipschitz = ca.DM(np.asarray(lipschitz.std))
-        self._term_constants = (prior_curvature, mean_curvature)   # for remainder_terms
+        self._term_constants = {"prior_curvature": prior_curvature,   # for remainder_terms
+                                "mean_curvature": mean_curvature,
+                                "std_lipschitz": np.asarray(lipschitz.std, dtype=float)}
 
     # graph building --------------------------------------------------------------------------
     def _add_noise(self, Q: Expr) -> Expr:
@@ -212,9 +154,9 @@ class EllipsoidalPredictor(TubePredictorBase):
         return self._from_point(x, u, theta)[:2]
 
     def _from_point(self, x: Expr, u: Expr, theta: Expr) -> tuple[Expr, Expr, Expr]:
-        x = _column(x, "x", self.n_x)
-        u = _column(u, "u", self.n_u)
-        theta = _column(theta, "theta", self.n_parameters)
+        x = casadi_matrix(x, "x", self.n_x, 1)
+        u = casadi_matrix(u, "u", self.n_u, 1)
+        theta = casadi_matrix(theta, "theta", self.n_parameters, 1)
         h, _, _ = call_inline(self._h, x, u)
         mean, std, _ = call_inline(self._residual, ca.vertcat(x, u), theta)
         return h + mean, self._add_noise(box_to_ellipsoid_shape(self._beta * std)), std
@@ -240,13 +182,13 @@ class EllipsoidalPredictor(TubePredictorBase):
 
     def _step(self, p: Expr, Q: Expr, K: Expr, k: Expr, theta: Expr
               ) -> tuple[Expr, Expr, Expr]:
-        p = _column(p, "p", self.n_x)
-        Q = _matrix(Q, "Q", self.n_x, self.n_x)
-        if _is_numeric(Q):
+        p = casadi_matrix(p, "p", self.n_x, 1)
+        Q = casadi_matrix(Q, "Q", self.n_x, self.n_x)
+        if is_numeric(Q):
             Q = ca.DM(check_symmetric_psd(np.asarray(Q), "Q"))
-        K = _matrix(K, "K", self.n_u, self.n_x)
-        k = _column(k, "k", self.n_u)
-        theta = _column(theta, "theta", self.n_parameters)
+        K = casadi_matrix(K, "K", self.n_u, self.n_x)
+        k = casadi_matrix(k, "k", self.n_u, 1)
+        theta = casadi_matrix(theta, "theta", self.n_parameters, 1)
         n_x = self.n_x
         h, A_h, B_h = call_inline(self._h, p, k)
         mean, std, jac = call_inline(self._residual, ca.vertcat(p, k), theta)
@@ -325,37 +267,8 @@ class EllipsoidalPredictor(TubePredictorBase):
             ``sigma(p_t, k_t)`` for t = 0..T-1 (``p_0 = x0``), the very expressions the
             tube uses (objectives built on them add no second evaluation of the model).
         """
-        if not isinstance(k, (ca.SX, ca.MX, ca.DM)):
-            k = ca.DM(as_matrix(k, "k", self.n_u))
-        if k.shape[0] != self.n_u or k.shape[1] < 1:
-            raise DimensionError(f"k must have shape ({self.n_u}, T) with T >= 1, "
-                                 f"got {k.shape}")
-        horizon = k.shape[1]
-        if len(K) != horizon:
-            raise DimensionError(f"K must hold T = {horizon} gains, got {len(K)}")
-        p, Q, std = self._from_point(x0, k[:, 0], theta)
-        centres, shapes, stds = [p], [Q], [std]
-        for t in range(1, horizon):
-            p, Q, std = self._step(p, Q, K[t], k[:, t], theta)
-            centres.append(p)
-            shapes.append(Q)
-            stds.append(std)
-        return centres, shapes, stds
-
-    def rollout_function(self, horizon: int) -> ca.Function:
-        """A cached CasADi function of the tube over ``horizon`` steps.
-
-        Signature ``(x0 (n_x, 1), k (n_u, T), K (n_u, n_x T), theta (n_p, 1)) ->
-        (centres (n_x, T), shapes (n_x, n_x T))``, gains and shapes stacked horizontally.
-        Evaluate it with DM/NumPy or call it on MX symbols; :meth:`predict` is the validated
-        numeric wrapper.
-        """
-        horizon = int(horizon)
-        if horizon < 1:
-            raise ParameterError(f"horizon must be >= 1, got {horizon}")
-        if horizon not in self._rollouts:
-            self._rollouts[horizon] = rollout_function(self, horizon, f"tube_{horizon}")
-        return self._rollouts[horizon]
+        return self._rollout_loop(x0, k, K, theta,
+                                  lambda p, Q, K_t, k_t: self._step(p, Q, K_t, k_t, theta))
 
     # numeric wrappers ------------------------------------------------------------------------
     def predict(self, x0: ArrayLike, k: ArrayLike, K: ArrayLike,
@@ -390,57 +303,17 @@ class EllipsoidalPredictor(TubePredictorBase):
                 check_symmetric_psd(as_matrix(Q, "Q", self.n_x, self.n_x), "Q"),
                 as_matrix(K, "K", self.n_u, self.n_x), as_vector(k, "k", self.n_u))
 
-    def propagate(self, p: ArrayLike, Q: ArrayLike, K: ArrayLike, k: ArrayLike,
-                  theta: ArrayLike | None = None) -> tuple[NDArray[np.float64],
-                                                           NDArray[np.float64]]:
-        """Validated numeric one step, shapes (n_x,) and (n_x, n_x); see :meth:`one_step`."""
-        p_, Q_, K_, k_ = self._numeric_step(p, Q, K, k)
-        p_next, Q_next = self.one_step(p_, Q_, K_, k_, self._theta(theta))
-        return np.asarray(p_next).ravel(), np.asarray(Q_next)
+    def _numeric_reach(self, S: NDArray[np.float64], K: NDArray[np.float64]
+                       ) -> tuple[NDArray[np.float64], float]:
+        Q, K_ = ca.DM(S), ca.DM(K)
+        euclidean = float(self._radius(Q, K_))
+        if self._metric is None:
+            return np.full(self.n_x, euclidean), euclidean
+        return np.array([0.0 if metric is None else float(self._radius(Q, K_, metric))
+                         for metric in self._metric]), euclidean
 
-    def remainder_terms(self, p: ArrayLike, Q: ArrayLike, K: ArrayLike, k: ArrayLike,
-                        theta: ArrayLike | None = None) -> dict[str, NDArray[np.float64]]:
-        """The half-widths of one step's remainder box, split by where they come from.
-
-        For diagnosis: which term makes a tube grow (and a problem infeasible). The terms
-        add up to the box :meth:`propagate` uses (to rounding); with a metric the model
-        terms use each output's reach ``l_j`` and the prior's term the Euclidean ``l``.
-
-        Parameters
-        ----------
-        p : array_like, shape (n_x,)
-        Q : array_like, shape (n_x, n_x)
-            Symmetric PSD shape of the step's ellipsoid.
-        K : array_like, shape (n_u, n_x)
-        k : array_like, shape (n_u,)
-        theta : array_like, shape (n_parameters,), optional
-            Default: ``model.parameter_vector()``.
-
-        Returns
-        -------
-        dict of str to ndarray, each shape (n_x,)
-            ``"confidence"`` ``beta sigma(a)`` at ``a = (p, k)``; ``"std_lipschitz"``
-            ``beta L_sigma l_j``; ``"mean_curvature"`` ``L_dmu / 2 l_j^2``;
-            ``"prior_curvature"`` ``L_dh / 2 l^2``; ``"reach"`` the reach radii ``l_j``:
-            the Euclidean ``l`` for every output when the constants are Euclidean, and
-            with a metric 0 for an output whose constants are both zero.
-        """
-        if self._guaranteed is not None:
-            raise ParameterError("remainder_terms splits the Lipschitz-constant remainder; "
-                                 "with guaranteed constants use propagate")
-        p_, Q_, K_, k_ = self._numeric_step(p, Q, K, k)
-        Q_, K_ = ca.DM(Q_), ca.DM(K_)
-        _, std, _ = self._residual(np.concatenate([p_, k_]), self._theta(theta))
-        prior_curvature, mean_curvature = self._term_constants
-        euclidean = float(self._radius(Q_, K_))
-        reach = np.full(self.n_x, euclidean) if self._metric is None else np.array(
-            [0.0 if metric is None else float(self._radius(Q_, K_, metric))
-             for metric in self._metric])
-        return {"confidence": self._beta * np.asarray(std).ravel(),
-                "std_lipschitz": self._beta * np.asarray(self._std_lipschitz).ravel() * reach,
-                "mean_curvature": 0.5 * mean_curvature * reach ** 2,
-                "prior_curvature": 0.5 * prior_curvature * euclidean ** 2,
-                "reach": reach}
+    def _remainder_constants(self) -> dict[str, NDArray[np.float64]]:
+        return dict(self._term_constants)
 
     def __repr__(self) -> str:
         return (f"EllipsoidalPredictor(n_x={self.n_x}, n_u={self.n_u}, beta={self.beta}, "

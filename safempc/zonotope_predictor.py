@@ -46,26 +46,24 @@ n_x``); no order reduction is applied. The pieces (:func:`reach_radius`,
 
 from __future__ import annotations
 
-from typing import Any, Mapping, Sequence, Union
+from typing import Any, Mapping, Sequence
 
 import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from safempc.models._validation import as_array, as_matrix, as_vector, check_positive
+from safempc.models._validation import as_matrix, as_vector, check_positive
 from safempc.models.dynamics import PriorModel
-from safempc.models.exceptions import DimensionError, NonFiniteError, ParameterError
+from safempc.models.exceptions import ParameterError
 from safempc.models.guaranteed_residual import GuaranteedTerms
 from safempc.models.residual import LipschitzConstants, ResidualModel
 from safempc.eigen_bounds import DEFAULT_EIGENVALUE_BOUND
-from safempc.tube_predictor import TubePredictorBase
-from safempc.predictor import EPS_RADIUS, call_inline
+from safempc.tube_predictor import Expr, TubePredictorBase, call_inline, casadi_matrix
+from safempc.predictor import EPS_RADIUS
 from safempc.zonotope import EPS_ABS, box_generators, linear_generators, smooth_abs
 
 __all__ = ["ZonotopePredictor", "reach_radius", "triangle_reach_radius",
            "zonotope_remainder", "REACH_BOUNDS"]
-
-Expr = Union[ca.SX, ca.MX, ca.DM]
 
 
 def reach_radius(Y: Expr, eps: float = EPS_ABS) -> Expr:
@@ -124,25 +122,6 @@ def zonotope_remainder(reach: Expr, reach_euclidean: Expr, sigma: Expr,
             + beta * (sigma + std_lipschitz * reach))
 
 
-def _is_numeric(value: object) -> bool:
-    return not isinstance(value, (ca.SX, ca.MX))
-
-
-def _cas(value: ArrayLike | Expr, name: str, rows: int, cols: int | None) -> Expr:
-    """A casadi matrix of shape (rows, cols) (``cols=None``: any); 1-D -> column."""
-    if not isinstance(value, (ca.SX, ca.MX, ca.DM)):
-        arr = as_array(value, name)
-        if arr.ndim == 1:
-            arr = arr[:, None]
-        value = ca.DM(arr)
-    if value.shape[0] != rows or (cols is not None and value.shape[1] != cols):
-        want = f"({rows}, {'m' if cols is None else cols})"
-        raise DimensionError(f"{name} must have shape {want}, got {value.shape}")
-    if isinstance(value, ca.DM) and not np.all(np.isfinite(np.asarray(value))):
-        raise NonFiniteError(f"{name} must be finite")
-    return value
-
-
 def _psd_root(matrix: NDArray[np.float64]) -> NDArray[np.float64]:
     values, vectors = np.linalg.eigh(matrix)
     return (vectors * np.sqrt(np.maximum(values, 0.0))) @ vectors.T
@@ -173,6 +152,9 @@ class ZonotopePredictor(TubePredictorBase):
     DimensionError, ParameterError
         As for the ellipsoidal predictor; an unknown ``reach_bound``.
     """
+
+    _rollout_name = "zonotope_tube"
+    _set_name = "generators"
 
     def __init__(self, prior: PriorModel, model: ResidualModel,
                  lipschitz: LipschitzConstants | GuaranteedTerms,
@@ -232,7 +214,7 @@ class ZonotopePredictor(TubePredictorBase):
             if name not in merged:
                 raise ParameterError(f"constants has an unknown entry {name!r}; expected "
                                      f"{sorted(merged)}")
-            merged[name] = _cas(value, f"constants[{name!r}]", self.n_x, 1)
+            merged[name] = casadi_matrix(value, f"constants[{name!r}]", self.n_x, 1)
         return merged
 
     def one_step_from_point(self, x: Expr, u: Expr, theta: Expr) -> tuple[Expr, Expr]:
@@ -246,9 +228,9 @@ class ZonotopePredictor(TubePredictorBase):
         return self._from_point(x, u, theta)[:2]
 
     def _from_point(self, x: Expr, u: Expr, theta: Expr) -> tuple[Expr, Expr, Expr]:
-        x = _cas(x, "x", self.n_x, 1)
-        u = _cas(u, "u", self.n_u, 1)
-        theta = _cas(theta, "theta", self.n_parameters, 1)
+        x = casadi_matrix(x, "x", self.n_x, 1)
+        u = casadi_matrix(u, "u", self.n_u, 1)
+        theta = casadi_matrix(theta, "theta", self.n_parameters, 1)
         h, _, _ = call_inline(self._h, x, u)
         mean, std, _ = call_inline(self._residual, ca.vertcat(x, u), theta)
         return h + mean, self._add_noise(box_generators(self._beta * std)), std
@@ -276,11 +258,11 @@ class ZonotopePredictor(TubePredictorBase):
 
     def _step(self, p: Expr, G: Expr, K: Expr, k: Expr, theta: Expr,
               constants: Mapping[str, Expr]) -> tuple[Expr, Expr, Expr]:
-        p = _cas(p, "p", self.n_x, 1)
-        G = _cas(G, "G", self.n_x, None)
-        K = _cas(K, "K", self.n_u, self.n_x)
-        k = _cas(k, "k", self.n_u, 1)
-        theta = _cas(theta, "theta", self.n_parameters, 1)
+        p = casadi_matrix(p, "p", self.n_x, 1)
+        G = casadi_matrix(G, "G", self.n_x, None)
+        K = casadi_matrix(K, "K", self.n_u, self.n_x)
+        k = casadi_matrix(k, "k", self.n_u, 1)
+        theta = casadi_matrix(theta, "theta", self.n_parameters, 1)
         n_x = self.n_x
         h, A_h, B_h = call_inline(self._h, p, k)
         mean, std, jac = call_inline(self._residual, ca.vertcat(p, k), theta)
@@ -338,47 +320,9 @@ class ZonotopePredictor(TubePredictorBase):
                          constants: Mapping[str, Any] | None = None
                          ) -> tuple[list[Expr], list[Expr], list[Expr]]:
         """As :meth:`rollout`, plus the std at the linearisation points, (n_x, 1) each."""
-        if not isinstance(k, (ca.SX, ca.MX, ca.DM)):
-            k = ca.DM(as_matrix(k, "k", self.n_u))
-        if k.shape[0] != self.n_u or k.shape[1] < 1:
-            raise DimensionError(f"k must have shape ({self.n_u}, T) with T >= 1, "
-                                 f"got {k.shape}")
-        horizon = k.shape[1]
-        if len(K) != horizon:
-            raise DimensionError(f"K must hold T = {horizon} gains, got {len(K)}")
         merged = self._constants_of(constants)
-        c, G, std = self._from_point(x0, k[:, 0], theta)
-        centres, generators, stds = [c], [G], [std]
-        for t in range(1, horizon):
-            c, G, std = self._step(c, G, K[t], k[:, t], theta, merged)
-            centres.append(c)
-            generators.append(G)
-            stds.append(std)
-        return centres, generators, stds
-
-    def rollout_function(self, horizon: int) -> ca.Function:
-        """A cached CasADi function of the tube over ``horizon`` steps.
-
-        ``(x0 (n_x, 1), k (n_u, T), K (n_u, n_x T), theta (n_p, 1)) -> (centres (n_x, T),
-        generators (n_x, sum_t m_t))``, gains and generator blocks stacked horizontally
-        (block widths :meth:`generator_counts`).
-        """
-        horizon = int(horizon)
-        if horizon < 1:
-            raise ParameterError(f"horizon must be >= 1, got {horizon}")
-        if horizon not in self._rollouts:
-            n_x, n_u = self.n_x, self.n_u
-            x0 = ca.MX.sym("x0", n_x)
-            k = ca.MX.sym("k", n_u, horizon)
-            K = ca.MX.sym("K", n_u, n_x * horizon)
-            theta = ca.MX.sym("theta", self.n_parameters)
-            gains = [K[:, t * n_x:(t + 1) * n_x] for t in range(horizon)]
-            centres, generators = self.rollout(x0, k, gains, theta)
-            self._rollouts[horizon] = ca.Function(
-                f"zonotope_tube_{horizon}", [x0, k, K, theta],
-                [ca.hcat(centres), ca.hcat(generators)], ["x0", "k", "K", "theta"],
-                ["centres", "generators"])
-        return self._rollouts[horizon]
+        return self._rollout_loop(
+            x0, k, K, theta, lambda p, G, K_t, k_t: self._step(p, G, K_t, k_t, theta, merged))
 
     # numeric wrappers ------------------------------------------------------------------------
     def predict(self, x0: ArrayLike, k: ArrayLike, K: ArrayLike,
@@ -411,42 +355,16 @@ class ZonotopePredictor(TubePredictorBase):
         return (as_vector(p, "p", self.n_x), as_matrix(G, "G", self.n_x),
                 as_matrix(K, "K", self.n_u, self.n_x), as_vector(k, "k", self.n_u))
 
-    def propagate(self, p: ArrayLike, G: ArrayLike, K: ArrayLike, k: ArrayLike,
-                  theta: ArrayLike | None = None) -> tuple[NDArray[np.float64],
-                                                           NDArray[np.float64]]:
-        """Validated numeric one step: ``(c_next (n_x,), G_next (n_x, m + m_step))``."""
-        p_, G_, K_, k_ = self._numeric_step(p, G, K, k)
-        c, G_next = self.one_step(p_, G_, K_, k_, self._theta(theta))
-        return np.asarray(c).ravel(), np.asarray(G_next)
-
-    def remainder_terms(self, p: ArrayLike, G: ArrayLike, K: ArrayLike, k: ArrayLike,
-                        theta: ArrayLike | None = None) -> dict[str, NDArray[np.float64]]:
-        """The remainder box's half-widths split by origin, each shape (n_x,).
-
-        Keys as for the ellipsoidal predictor: ``"confidence"``, ``"std_lipschitz"``,
-        ``"mean_curvature"``, ``"prior_curvature"``, ``"reach"`` (the ``l_j``); they add up
-        to the box of :meth:`propagate` (its last ``n_x`` columns before any noise).
-
-        Raises
-        ------
-        ParameterError
-            With guaranteed constants (their remainder is not split this way).
-        """
-        if self._guaranteed is not None:
-            raise ParameterError("remainder_terms splits the Lipschitz-constant remainder; "
-                                 "with guaranteed constants use propagate")
-        p_, G_, K_, k_ = self._numeric_step(p, G, K, k)
-        _, std, _ = self._residual(np.concatenate([p_, k_]), self._theta(theta))
-        radii, euclidean = self._reach(ca.DM(G_), ca.DM(K_))
-        reach, l = np.asarray(radii).ravel(), float(euclidean)
+    def _numeric_reach(self, S: NDArray[np.float64], K: NDArray[np.float64]
+                       ) -> tuple[NDArray[np.float64], float]:
+        radii, euclidean = self._reach(ca.DM(S), ca.DM(K))
+        reach = np.asarray(radii).ravel()
         if self._roots is not None:
             reach = np.where([root is None for root in self._roots], 0.0, reach)
-        const = {name: np.asarray(value).ravel() for name, value in self._constants.items()}
-        return {"confidence": self._beta * np.asarray(std).ravel(),
-                "std_lipschitz": self._beta * const["std_lipschitz"] * reach,
-                "mean_curvature": 0.5 * const["mean_curvature"] * reach ** 2,
-                "prior_curvature": 0.5 * const["prior_curvature"] * l ** 2,
-                "reach": reach}
+        return reach, float(euclidean)
+
+    def _remainder_constants(self) -> dict[str, NDArray[np.float64]]:
+        return {name: np.asarray(value).ravel() for name, value in self._constants.items()}
 
     def __repr__(self) -> str:
         return (f"ZonotopePredictor(n_x={self.n_x}, n_u={self.n_u}, beta={self.beta}, "
