@@ -312,3 +312,21 @@ def aiming_factors(model) -> list[NDArray]:
     for name in ("curvature_metric", "std_stationary", "std_linear"):
         factors += [F for F in getattr(constants, name) if np.abs(F).max() > 0]
     return factors
+
+
+def step_escapes(band: Band, tube, p: NDArray, S: NDArray, K: NDArray,  # type: ignore[no-untyped-def]
+                 k: NDArray, factors: list[NDArray], n_samples: int,
+                 rng: np.random.Generator, rtol: float) -> tuple[int, int, float]:
+    """Escapes, samples and the largest gauge of one step of ``tube`` (either predictor)
+    from ``(p, S)`` (S: the ellipsoid's Q or the zonotope's G) under ``u = K (x - p) + k``:
+    start points aimed along ``factors`` (see the point samplers), each image the worst
+    corner of the band; an image with gauge above ``1 + rtol`` or NaN is an escape."""
+    c_next, S_next = tube.propagate(p, S, K, k)
+    zonotope = isinstance(tube, sm.ZonotopePredictor)
+    points = zonotope_points if zonotope else ellipsoid_points
+    X = points(p, S, K, factors, n_samples, rng)
+    U = (X - p) @ K.T + k
+    nominal, half = band.nominal(X, U)
+    worst = worst_in_zonotope if zonotope else worst_in_ellipsoid
+    _, gauge = worst(nominal, half, c_next, S_next)
+    return int(np.sum(~(gauge <= 1.0 + rtol))), X.shape[0], float(np.nanmax(gauge))

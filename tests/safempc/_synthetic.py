@@ -28,6 +28,7 @@ from typing import Callable
 
 import casadi as ca
 import numpy as np
+import scipy.linalg
 from numpy.typing import NDArray
 
 from safempc.models.dynamics import LinearModel, NonlinearModel, PriorModel
@@ -140,6 +141,11 @@ class System:
     def n_u(self) -> int:
         return self.prior.n_u
 
+    @property
+    def model(self) -> SyntheticResidual:
+        """The residual model (the name :class:`_guaranteed.Band` uses)."""
+        return self.residual
+
     def nominal(self, X: NDArray, U: NDArray) -> tuple[NDArray, NDArray]:
         """``h + mean`` and the error half-widths ``beta std``, each (N, n_x)."""
         Z = np.hstack([X, U])
@@ -214,3 +220,54 @@ def sine_system(n_x: int, n_u: int, rng: np.random.Generator, beta: float = 2.0,
 
     prior = NonlinearModel(symbolic, n_x, n_u, np.abs(b) * np.sum(R ** 2, axis=1))
     return System(prior, numeric, SyntheticResidual(n_x, n_u, rng, **residual_options), beta)
+
+
+#: The one-step families of the soundness suites (both tubes), built from a seeded rng.
+SYSTEMS: dict[str, Callable[[np.random.Generator], System]] = {
+    "linear-2x1": lambda rng: linear_system(2, 1, rng),
+    "linear-3x2": lambda rng: linear_system(3, 2, rng, curvature=0.5, s1=0.05),
+    "sine-2x1": lambda rng: sine_system(2, 1, rng, prior_amplitude=0.5),
+    "sine-3x1": lambda rng: sine_system(3, 1, rng, amplitude=0.6, frequency=2.0),
+    "sine-4x2": lambda rng: sine_system(4, 2, rng, curvature=0.4, std_frequency=3.0),
+}
+
+#: Long tubes: stable, nearly normal state matrices and the origin an equilibrium of
+#: h + mean (quadratic centred at 0). The remainder grows with l^2, so a nominal that
+#: drifts away or a strongly non-normal closed loop makes tubes explode doubly
+#: exponentially within ten steps and the containment check vacuous.
+TRAJECTORY_SYSTEMS: dict[str, Callable[[np.random.Generator], System]] = {
+    "linear-2x1": lambda rng: linear_system(2, 1, rng, stable=True, centre=np.zeros(3)),
+    "linear-3x2": lambda rng: linear_system(3, 2, rng, stable=True, s1=0.05,
+                                            centre=np.zeros(5)),
+    "sine-2x1": lambda rng: sine_system(2, 1, rng, stable=True, centre=np.zeros(3)),
+    "sine-3x1": lambda rng: sine_system(3, 1, rng, stable=True, prior_amplitude=0.15,
+                                        amplitude=0.15, curvature=0.1, centre=np.zeros(4)),
+    "sine-4x2": lambda rng: sine_system(4, 2, rng, stable=True, prior_amplitude=0.15,
+                                        amplitude=0.15, curvature=0.1, std_frequency=3.0,
+                                        centre=np.zeros(6)),
+}
+
+
+def anisotropic_metrics(system: System, rng: np.random.Generator) -> NDArray:
+    """Per output a random positive definite metric with eigenvalues spread over 1e-2..1e2,
+    shape (n_x, n_x + n_u, n_x + n_u)."""
+    n_z = system.n_x + system.n_u
+    metrics = []
+    for _ in range(system.n_x):
+        basis = np.linalg.qr(rng.standard_normal((n_z, n_z)))[0]
+        metrics.append(basis @ np.diag(10.0 ** rng.uniform(-2, 2, n_z)) @ basis.T)
+    return np.array(metrics)
+
+
+def linearised_lqr_gain(system, p: NDArray, k: NDArray) -> NDArray:  # type: ignore[no-untyped-def]
+    """LQR gain (Q = I, R = I) of the linearisation of ``h + mean`` at ``(p, k)``, shape
+    (n_u, n_x), for a :class:`System` or any object with ``prior`` and ``model`` (a
+    residual model with ``casadi_function`` and ``parameter_vector``)."""
+    prior, model = system.prior, system.model
+    A, B = prior.jacobians(p, k)
+    J = np.asarray(model.casadi_function()(np.concatenate([p, k]),
+                                           model.parameter_vector())[2])
+    n_x, n_u = prior.n_x, prior.n_u
+    A, B = A + J[:, :n_x], B + J[:, n_x:]
+    P = scipy.linalg.solve_discrete_are(A, B, np.eye(n_x), np.eye(n_u))
+    return -np.linalg.solve(np.eye(n_u) + B.T @ P @ B, B.T @ P @ A)

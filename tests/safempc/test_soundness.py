@@ -15,9 +15,8 @@ import zlib
 import casadi as ca
 import numpy as np
 import pytest
-import scipy.linalg
-from _synthetic import SyntheticResidual, System, linear_system, normalized_distance, \
-    sine_system
+from _synthetic import SYSTEMS, TRAJECTORY_SYSTEMS, SyntheticResidual, System, \
+    anisotropic_metrics, linearised_lqr_gain, normalized_distance
 
 import safempc.predictor as predictor_module
 from safempc.models.dynamics import LinearModel
@@ -27,45 +26,11 @@ from safempc.predictor import EllipsoidalPredictor
 
 RTOL = 1e-9
 
-SYSTEMS = {
-    "linear-2x1": lambda rng: linear_system(2, 1, rng),
-    "linear-3x2": lambda rng: linear_system(3, 2, rng, curvature=0.5, s1=0.05),
-    "sine-2x1": lambda rng: sine_system(2, 1, rng, prior_amplitude=0.5),
-    "sine-3x1": lambda rng: sine_system(3, 1, rng, amplitude=0.6, frequency=2.0),
-    "sine-4x2": lambda rng: sine_system(4, 2, rng, curvature=0.4, std_frequency=3.0),
-}
-
-#: Long tubes: stable, nearly normal state matrices and the origin an equilibrium of
-#: h + mean (quadratic centred at 0). The remainder grows with l^2, so a nominal that
-#: drifts away or a strongly non-normal closed loop makes tubes explode doubly
-#: exponentially within ten steps and the containment check vacuous.
-TRAJECTORY_SYSTEMS = {
-    "linear-2x1": lambda rng: linear_system(2, 1, rng, stable=True, centre=np.zeros(3)),
-    "linear-3x2": lambda rng: linear_system(3, 2, rng, stable=True, s1=0.05,
-                                            centre=np.zeros(5)),
-    "sine-2x1": lambda rng: sine_system(2, 1, rng, stable=True, centre=np.zeros(3)),
-    "sine-3x1": lambda rng: sine_system(3, 1, rng, stable=True, prior_amplitude=0.15,
-                                        amplitude=0.15, curvature=0.1, centre=np.zeros(4)),
-    "sine-4x2": lambda rng: sine_system(4, 2, rng, stable=True, prior_amplitude=0.15,
-                                        amplitude=0.15, curvature=0.1, std_frequency=3.0,
-                                        centre=np.zeros(6)),
-}
-
-
 def _predictor(system: System, metric: np.ndarray | None = None,
                **options: object) -> EllipsoidalPredictor:
     r = system.residual
     return EllipsoidalPredictor(system.prior, r, r.lipschitz(metric), system.beta, **options)
 
-
-def _anisotropic_metrics(system: System, rng: np.random.Generator) -> np.ndarray:
-    """Per output a random positive definite metric with eigenvalues spread over 1e-2..1e2."""
-    n_z = system.n_x + system.n_u
-    metrics = []
-    for _ in range(system.n_x):
-        basis = np.linalg.qr(rng.standard_normal((n_z, n_z)))[0]
-        metrics.append(basis @ np.diag(10.0 ** rng.uniform(-2, 2, n_z)) @ basis.T)
-    return np.array(metrics)
 
 
 def _linearisation(system: System, p: np.ndarray, K: np.ndarray, k: np.ndarray) -> np.ndarray:
@@ -121,16 +86,6 @@ def one_step_escapes(system: System, predictor: EllipsoidalPredictor, p: np.ndar
     return int(np.sum(~(dist <= 1.0 + RTOL))), X.shape[0], float(dist.max())
 
 
-def _lqr_gain(system: System, p: np.ndarray, k: np.ndarray) -> np.ndarray:
-    """LQR gain of the linearisation of ``h + mean`` at ``(p, k)``."""
-    A, B = system.prior.jacobians(p, k)
-    r = system.residual
-    J = np.asarray(r.casadi_function()(np.concatenate([p, k]), r.parameter_vector())[2])
-    A, B = A + J[:, :system.n_x], B + J[:, system.n_x:]
-    P = scipy.linalg.solve_discrete_are(A, B, np.eye(system.n_x), np.eye(system.n_u))
-    return -np.linalg.solve(np.eye(system.n_u) + B.T @ P @ B, B.T @ P @ A)
-
-
 def _random_region(n_x: int, scale: float, rng: np.random.Generator) -> tuple[np.ndarray,
                                                                               np.ndarray]:
     L = rng.standard_normal((n_x, n_x)) * scale
@@ -169,7 +124,7 @@ def test_one_step_contains_adversarial_images(name: str, bound: str, long_run: b
         p, Q = _random_region(system.n_x, scale, rng)
         k = rng.standard_normal(system.n_u)
         for K in (0.5 * rng.standard_normal((system.n_u, system.n_x)),
-                  _lqr_gain(system, p, k), np.zeros((system.n_u, system.n_x))):
+                  linearised_lqr_gain(system, p, k), np.zeros((system.n_u, system.n_x))):
             found, tried, dist = one_step_escapes(system, predictor, p, Q, K, k, n_samples,
                                                   rng)
             escapes, total, worst = escapes + found, total + tried, max(worst, dist)
@@ -182,7 +137,7 @@ def _metric_escapes(name: str, n_samples: int) -> tuple[int, int]:
     synthetic residual), over small to large regions and random, LQR and zero gains."""
     rng = np.random.default_rng(zlib.crc32(f"metric/{name}".encode()))
     system = SYSTEMS[name](rng)
-    metric = _anisotropic_metrics(system, rng)
+    metric = anisotropic_metrics(system, rng)
     system.residual.lipschitz_metric = metric
     predictor = _predictor(system, metric)
     total = escapes = 0
@@ -190,7 +145,7 @@ def _metric_escapes(name: str, n_samples: int) -> tuple[int, int]:
         p, Q = _random_region(system.n_x, scale, rng)
         k = rng.standard_normal(system.n_u)
         for K in (0.5 * rng.standard_normal((system.n_u, system.n_x)),
-                  _lqr_gain(system, p, k), np.zeros((system.n_u, system.n_x))):
+                  linearised_lqr_gain(system, p, k), np.zeros((system.n_u, system.n_x))):
             found, tried, _ = one_step_escapes(system, predictor, p, Q, K, k, n_samples, rng)
             escapes, total = escapes + found, total + tried
     return escapes, total
@@ -277,13 +232,13 @@ def trajectory_escapes(system: System, predictor: EllipsoidalPredictor, horizon:
     theta = system.residual.parameter_vector()
     k = np.zeros((n_u, horizon))
     gains = [np.zeros((n_u, n_x))]
-    k[:, 0] = _lqr_gain(system, x0, k[:, 0]) @ x0 + 0.1 * rng.standard_normal(n_u)
+    k[:, 0] = linearised_lqr_gain(system, x0, k[:, 0]) @ x0 + 0.1 * rng.standard_normal(n_u)
     p, Q = (np.asarray(v) for v in predictor.one_step_from_point(x0, k[:, 0], theta))
     p = p.ravel()
-    K = _lqr_gain(system, x0, k[:, 0])
+    K = linearised_lqr_gain(system, x0, k[:, 0])
     for t in range(1, horizon):
         try:  # once a tube has blown up its centre may be far out: keep the last gain
-            K = _lqr_gain(system, p, k[:, t - 1])
+            K = linearised_lqr_gain(system, p, k[:, t - 1])
         except (np.linalg.LinAlgError, ValueError):
             pass
         gains.append(K + 0.05 * rng.standard_normal((n_u, n_x)))

@@ -24,9 +24,9 @@ import zlib
 
 import numpy as np
 import pytest
-import scipy.linalg
-from _guaranteed import Band, aiming_factors, cartpole_band, ellipsoid_points, pendulum_band, \
-    worst_in_ellipsoid, worst_in_zonotope, zonotope_points
+from _guaranteed import Band, aiming_factors, cartpole_band, pendulum_band, step_escapes, \
+    worst_in_ellipsoid, worst_in_zonotope
+from _synthetic import linearised_lqr_gain
 
 import safempc as sm
 from safempc.zonotope import Zonotope
@@ -47,17 +47,6 @@ def predictor(band: Band, tube: str, weights: str):
     return cls(band.prior, band.model, band.model.terms(), band.beta, weights=weights)
 
 
-def lqr_gain(band: Band, p: np.ndarray, k: np.ndarray) -> np.ndarray:
-    """LQR gain of the linearisation of ``h + mu`` at ``(p, k)``."""
-    A, B = band.prior.jacobians(p, k)
-    model = band.model
-    J = np.asarray(model.casadi_function()(np.concatenate([p, k]),
-                                           model.parameter_vector())[2])
-    A, B = A + J[:, :band.n_x], B + J[:, band.n_x:]
-    P = scipy.linalg.solve_discrete_are(A, B, np.eye(band.n_x), np.eye(band.n_u))
-    return -np.linalg.solve(np.eye(band.n_u) + B.T @ P @ B, B.T @ P @ A)
-
-
 def centre_and_input(system: str, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     if system == "pendulum":   # large angles: the prior's curvature matters
         return rng.uniform([-1.6, -1.0], [1.6, 1.0]), rng.uniform(-0.5, 0.5, 1)
@@ -65,20 +54,10 @@ def centre_and_input(system: str, rng: np.random.Generator) -> tuple[np.ndarray,
 
 
 def one_step(band: Band, tube, p, S, K, k, n_samples, rng) -> tuple[int, int, float]:
-    """Escapes, samples and the largest gauge of one step from ``(p, S)`` (S: Q or G)."""
-    factors = aiming_factors(band.model)
-    c_next, S_next = tube.propagate(p, S, K, k)
-    if isinstance(tube, ZonotopePredictor):
-        X = zonotope_points(p, S, K, factors, n_samples, rng)
-    else:
-        X = ellipsoid_points(p, S, K, factors, n_samples, rng)
-    U = (X - p) @ K.T + k
-    nominal, half = band.nominal(X, U)
-    if isinstance(tube, ZonotopePredictor):
-        _, gauge = worst_in_zonotope(nominal, half, c_next, S_next)
-    else:
-        _, gauge = worst_in_ellipsoid(nominal, half, c_next, S_next)
-    return int(np.sum(~(gauge <= 1.0 + RTOL))), X.shape[0], float(np.nanmax(gauge))
+    """Escapes, samples and the largest gauge of one step from ``(p, S)`` (S: Q or G),
+    aimed where each of the model's constants reaches furthest."""
+    return step_escapes(band, tube, p, S, K, k, aiming_factors(band.model), n_samples, rng,
+                        RTOL)
 
 
 def family_escapes(system: str, tube_name: str, n_samples: int, every_weighting: bool
@@ -96,7 +75,7 @@ def family_escapes(system: str, tube_name: str, n_samples: int, every_weighting:
             p, k = centre_and_input(system, rng)
             M = scale * rng.standard_normal((n_x, n_x + 2)) / np.sqrt(n_x + 2)
             S = M if tube_name == "zonotope" else M @ M.T + 1e-8 * scale ** 2 * np.eye(n_x)
-            for K in (0.5 * rng.standard_normal((n_u, n_x)), lqr_gain(band, p, k),
+            for K in (0.5 * rng.standard_normal((n_u, n_x)), linearised_lqr_gain(band, p, k),
                       np.zeros((n_u, n_x))):
                 for tube in tubes if every_weighting else [tubes[case % 3]]:
                     found, tried, gauge = one_step(band, tube, p, S, K, k, n_samples, rng)
@@ -139,12 +118,12 @@ def trajectory_escapes(system: str, band: Band, tube_name: str, tube, horizon: i
     x0 = 0.5 * centre_and_input(system, rng)[0]
     k = np.zeros((n_u, horizon))
     gains = [np.zeros((n_u, n_x))]
-    K = lqr_gain(band, x0, k[:, 0])
+    K = linearised_lqr_gain(band, x0, k[:, 0])
     k[:, 0] = K @ x0 + 0.1 * rng.standard_normal(n_u)
     c = band.nominal(x0[None], k[None, :, 0])[0][0]
     for t in range(1, horizon):
         try:
-            K = lqr_gain(band, c, k[:, t - 1])
+            K = linearised_lqr_gain(band, c, k[:, t - 1])
         except (np.linalg.LinAlgError, ValueError):
             pass
         gains.append(K + 0.05 * rng.standard_normal((n_u, n_x)))

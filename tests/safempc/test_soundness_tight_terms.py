@@ -26,8 +26,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 import pytest
-from _guaranteed import Band, TightGuaranteedModel, euler_pendulum_prior, ellipsoid_points, \
-    worst_in_ellipsoid, worst_in_zonotope, zonotope_points
+from _guaranteed import Band, TightGuaranteedModel, euler_pendulum_prior, step_escapes
 from _synthetic import SyntheticResidual
 
 import safempc as sm
@@ -76,21 +75,10 @@ def escapes(band: Band, tube: str, weights: str, S: np.ndarray, K: np.ndarray, p
 
 
 def _escapes(band, predictor, S, K, p, k, n_samples, rng) -> tuple[int, int, float]:
-    c_next, S_next = predictor.propagate(p, S, K, k)
     factors = [np.eye(band.n_x + band.n_u)]
     if isinstance(band.model, TightGuaranteedModel):
         factors += list(band.model.D) + list(band.model.R_s) + list(band.model.R_l)
-    if isinstance(predictor, ZonotopePredictor):
-        X = zonotope_points(p, S, K, factors, n_samples, rng)
-    else:
-        X = ellipsoid_points(p, S, K, factors, n_samples, rng)
-    U = (X - p) @ K.T + k
-    nominal, half = band.nominal(X, U)
-    if isinstance(predictor, ZonotopePredictor):
-        _, gauge = worst_in_zonotope(nominal, half, c_next, S_next)
-    else:
-        _, gauge = worst_in_ellipsoid(nominal, half, c_next, S_next)
-    return int(np.sum(~(gauge <= 1.0 + RTOL))), X.shape[0], float(np.nanmax(gauge))
+    return step_escapes(band, predictor, p, S, K, k, factors, n_samples, rng, RTOL)
 
 
 def guaranteed_cases(tube: str, weights: str) -> list[tuple[Band, np.ndarray, np.ndarray]]:

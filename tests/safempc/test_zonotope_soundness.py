@@ -20,8 +20,8 @@ import zlib
 import casadi as ca
 import numpy as np
 import pytest
-import scipy.linalg
-from _synthetic import SyntheticResidual, System, linear_system, sine_system
+from _synthetic import SYSTEMS, TRAJECTORY_SYSTEMS, SyntheticResidual, System, \
+    anisotropic_metrics, linearised_lqr_gain
 
 import safempc.zonotope_predictor as zp
 from safempc.models.dynamics import LinearModel, NonlinearModel
@@ -29,28 +29,6 @@ from safempc.zonotope import Zonotope, smooth_abs
 from safempc.zonotope_predictor import ZonotopePredictor
 
 RTOL = 1e-9
-
-SYSTEMS = {
-    "linear-2x1": lambda rng: linear_system(2, 1, rng),
-    "linear-3x2": lambda rng: linear_system(3, 2, rng, curvature=0.5, s1=0.05),
-    "sine-2x1": lambda rng: sine_system(2, 1, rng, prior_amplitude=0.5),
-    "sine-3x1": lambda rng: sine_system(3, 1, rng, amplitude=0.6, frequency=2.0),
-    "sine-4x2": lambda rng: sine_system(4, 2, rng, curvature=0.4, std_frequency=3.0),
-}
-
-#: Long tubes: stable, nearly normal dynamics with the origin an equilibrium of h + mean.
-TRAJECTORY_SYSTEMS = {
-    "linear-2x1": lambda rng: linear_system(2, 1, rng, stable=True, centre=np.zeros(3)),
-    "linear-3x2": lambda rng: linear_system(3, 2, rng, stable=True, s1=0.05,
-                                            centre=np.zeros(5)),
-    "sine-2x1": lambda rng: sine_system(2, 1, rng, stable=True, centre=np.zeros(3)),
-    "sine-3x1": lambda rng: sine_system(3, 1, rng, stable=True, prior_amplitude=0.15,
-                                        amplitude=0.15, curvature=0.1, centre=np.zeros(4)),
-    "sine-4x2": lambda rng: sine_system(4, 2, rng, stable=True, prior_amplitude=0.15,
-                                        amplitude=0.15, curvature=0.1, std_frequency=3.0,
-                                        centre=np.zeros(6)),
-}
-
 
 def _predictor(system: System, metric: np.ndarray | None = None,
                **options: object) -> ZonotopePredictor:
@@ -112,27 +90,10 @@ def one_step_escapes(system: System, predictor: ZonotopePredictor, p: np.ndarray
     return int(np.sum(~(gauge <= 1.0 + RTOL))), X.shape[0], float(np.nanmax(gauge))
 
 
-def _lqr_gain(system: System, p: np.ndarray, k: np.ndarray) -> np.ndarray:
-    A, B = system.prior.jacobians(p, k)
-    r = system.residual
-    J = np.asarray(r.casadi_function()(np.concatenate([p, k]), r.parameter_vector())[2])
-    A, B = A + J[:, :system.n_x], B + J[:, system.n_x:]
-    P = scipy.linalg.solve_discrete_are(A, B, np.eye(system.n_x), np.eye(system.n_u))
-    return -np.linalg.solve(np.eye(system.n_u) + B.T @ P @ B, B.T @ P @ A)
-
-
 def _random_region(n_x: int, n_generators: int, scale: float, rng: np.random.Generator
                    ) -> tuple[np.ndarray, np.ndarray]:
     return rng.standard_normal(n_x), scale * rng.standard_normal((n_x, n_generators))
 
-
-def _anisotropic_metrics(system: System, rng: np.random.Generator) -> np.ndarray:
-    n_z = system.n_x + system.n_u
-    metrics = []
-    for _ in range(system.n_x):
-        basis = np.linalg.qr(rng.standard_normal((n_z, n_z)))[0]
-        metrics.append(basis @ np.diag(10.0 ** rng.uniform(-2, 2, n_z)) @ basis.T)
-    return np.array(metrics)
 
 
 def _family_escapes(name: str, n_samples: int, metric: bool = False,
@@ -143,7 +104,7 @@ def _family_escapes(name: str, n_samples: int, metric: bool = False,
     system = SYSTEMS[name](rng)
     metrics = None
     if metric:
-        metrics = _anisotropic_metrics(system, rng)
+        metrics = anisotropic_metrics(system, rng)
         system.residual.lipschitz_metric = metrics
     options = {}
     if noise:
@@ -157,7 +118,7 @@ def _family_escapes(name: str, n_samples: int, metric: bool = False,
         p, G = _random_region(system.n_x, n_generators, scale / np.sqrt(n_generators), rng)
         k = rng.standard_normal(system.n_u)
         for K in (0.5 * rng.standard_normal((system.n_u, system.n_x)),
-                  _lqr_gain(system, p, k), np.zeros((system.n_u, system.n_x))):
+                  linearised_lqr_gain(system, p, k), np.zeros((system.n_u, system.n_x))):
             found, tried, gauge = one_step_escapes(system, predictor, p, G, K, k, n_samples,
                                                    rng)
             escapes, total, worst = escapes + found, total + tried, max(worst, gauge)
@@ -223,13 +184,13 @@ def trajectory_escapes(system: System, predictor: ZonotopePredictor, horizon: in
     theta = system.residual.parameter_vector()
     k = np.zeros((n_u, horizon))
     gains = [np.zeros((n_u, n_x))]
-    K = _lqr_gain(system, x0, k[:, 0])
+    K = linearised_lqr_gain(system, x0, k[:, 0])
     k[:, 0] = K @ x0 + 0.1 * rng.standard_normal(n_u)
     c, G = (np.asarray(v) for v in predictor.one_step_from_point(x0, k[:, 0], theta))
     c = c.ravel()
     for t in range(1, horizon):
         try:
-            K = _lqr_gain(system, c, k[:, t - 1])
+            K = linearised_lqr_gain(system, c, k[:, t - 1])
         except (np.linalg.LinAlgError, ValueError):
             pass
         gains.append(K + 0.05 * rng.standard_normal((n_u, n_x)))
