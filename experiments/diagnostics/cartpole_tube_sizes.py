@@ -6,14 +6,21 @@ inputs ``k = 0`` and the prior's LQR gains, for each tube shape and weighting of
 guaranteed remainder (``safempc.guaranteed_remainder``). Its size per step is the
 zonotope's largest interval-hull half-width, ``max_i sum_j |G_ij|``, or the ellipsoid's
 largest semi-axis, ``sqrt(lambda_max(Q))``: the figures the README's cart-pole section
-quotes. The tube is the run's own (its beta and noise bound) but with the guaranteed
-constants and without gain design, whatever the run used.
+quotes. Beside each size it prints the set's smallest margin in the run's terminal set
+(negative: the plan of that horizon with ``k = 0`` ends outside it; ``k = 0`` is one plan
+among many, so that is evidence, not proof, that no plan exists). The tube is the run's
+own (its beta, noise bound and terminal set) but with the guaranteed constants and without
+gain design, whatever the run used; ``--noise-probability p`` replaces the run's noise
+bound with the one that holds for all of an episode's draws with probability ``p`` (0: no
+noise in the tube), which shows what bounding the plant's noise costs. With noise it also
+prints :func:`noise_fit_margin`: where that is negative, no plan of any horizon can end in
+the terminal set, since every set of the tube contains a translate of the noise set.
 
 Run from the repository root::
 
     python -m experiments.diagnostics.cartpole_tube_sizes RUN_DIR [--seeds 0,1,2]
         [--horizon 5] [--tubes zonotope,ellipsoid] [--weights auto,min]
-        [--state 0,0,0,0]
+        [--state 0,0,0,0] [--noise-probability 0.99]
 """
 
 from __future__ import annotations
@@ -28,6 +35,7 @@ import dataclasses  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
+import scipy.optimize  # noqa: E402
 from numpy.typing import NDArray  # noqa: E402
 
 import safempc as sm  # noqa: E402
@@ -50,14 +58,40 @@ def set_size(tube_set: NDArray[np.float64], tube: str) -> float:
     return float(np.sqrt(np.linalg.eigvalsh(tube_set).max()))
 
 
-def tube_sizes(run: RunDir, seed: int, horizon: int, tube: str, weights: str,
-               state: NDArray[np.float64]) -> list[float]:
-    """The sizes of the ``k = 0`` tube's sets after steps ``1 .. horizon``, shape
-    (horizon,)."""
+def tube(run: RunDir, seed: int, horizon: int, tube: str, weights: str,
+         state: NDArray[np.float64], noise_probability: float | None = None
+         ) -> tuple[NDArray[np.float64], list[NDArray[np.float64]], sm.Polytope,
+                    NDArray[np.float64] | None]:
+    """The ``k = 0`` tube of the run's SafeMPC (see the module docstring).
+
+    Parameters
+    ----------
+    run : RunDir
+        A cart-pole run with the setup of ``seed``.
+    seed, horizon : int
+    tube : {"zonotope", "ellipsoid"}
+    weights : str
+        The guaranteed remainder's weighting (``safempc.guaranteed_remainder``).
+    state : ndarray, shape (4,)
+    noise_probability : float, optional
+        Replaces the run's ``noise_probability`` (0: no noise in the tube).
+
+    Returns
+    -------
+    centres : ndarray, shape (4, horizon)
+    sets : list of ``horizon`` ndarrays
+        The zonotope's generators (4, m_t) or the ellipsoid's shapes (4, 4).
+    terminal_set : Polytope
+        The set the run's plans end in.
+    noise_shape : ndarray, shape (4, 4), or None
+        The noise ellipsoid added at every step.
+    """
     if tube not in TUBES:
         raise ValueError(f"tube must be one of {sorted(TUBES)}, got {tube!r}")
     _, config = load_config(run)
     config = dataclasses.replace(config, constants="guaranteed", gain_design=False)
+    if noise_probability is not None:
+        config = dataclasses.replace(config, noise_probability=noise_probability)
     setup = load_npz(run.setup_path(seed))
     plant = sm.CartPole()
     gp = initial_gp(setup, config, input_map=cartpole_episodes.INPUT_MAP)
@@ -68,8 +102,69 @@ def tube_sizes(run: RunDir, seed: int, horizon: int, tube: str, weights: str,
     predictor = TUBES[tube](prior, model, mpc.lipschitz, mpc.beta,
                             noise_shape=mpc.noise_shape, weights=weights)
     gains = planning_gains(mpc, prior, sm.LQRBackup.for_plant(plant))
-    _, sets = predictor.predict(state, np.zeros((plant.n_u, horizon)), gains)
-    return [set_size(np.asarray(s), tube) for s in sets]
+    centres, sets = predictor.predict(state, np.zeros((plant.n_u, horizon)), gains)
+    return np.asarray(centres), [np.asarray(s) for s in sets], mpc.terminal_set, \
+        mpc.noise_shape
+
+
+def tube_sizes(run: RunDir, seed: int, horizon: int, tube_name: str, weights: str,
+               state: NDArray[np.float64], noise_probability: float | None = None
+               ) -> list[float]:
+    """The sizes of the ``k = 0`` tube's sets after steps ``1 .. horizon`` (arguments as
+    for :func:`tube`), length ``horizon``."""
+    _, sets, _, _ = tube(run, seed, horizon, tube_name, weights, state, noise_probability)
+    return [set_size(s, tube_name) for s in sets]
+
+
+def terminal_margins(centres: NDArray[np.float64], sets: list[NDArray[np.float64]],
+                     tube_name: str, terminal_set: sm.Polytope) -> list[float]:
+    """Each set's smallest exact margin in ``terminal_set`` (negative: not inside it),
+    length ``len(sets)``; ``centres`` shape (n_x, len(sets))."""
+    if tube_name == "zonotope":
+        return [float(sm.Zonotope(centres[:, t], G).margins(terminal_set.H,
+                                                             terminal_set.h).min())
+                for t, G in enumerate(sets)]
+    return [float(terminal_set.ellipsoid_margins(centres[:, t], Q).min())
+            for t, Q in enumerate(sets)]
+
+
+def noise_fit_margin(terminal_set: sm.Polytope, noise_shape: NDArray[np.float64],
+                     tube_name: str) -> float:
+    """The largest smallest-margin that the noise set alone reaches in ``terminal_set``,
+    over every centre ``c`` (a linear program).
+
+    The zonotope adds the box ``+- sqrt(diag(W))`` of the noise ellipsoid ``E(0, W)`` as
+    generators at every step, the ellipsoid adds ``E(0, W)`` by an outer Minkowski sum;
+    either way every set of the tube contains a translate of that noise set (all other
+    generator weights zero; the outer sum contains the exact one). So where this margin is
+    negative, no set of the tube, and no plan of any horizon, fits in the terminal set.
+
+    Parameters
+    ----------
+    terminal_set : Polytope
+        ``H x <= h``, r faces.
+    noise_shape : ndarray, shape (n_x, n_x)
+        ``W``.
+    tube_name : {"zonotope", "ellipsoid"}
+
+    Returns
+    -------
+    float
+        ``max_c min_f (h_f - H_f c - s_f)`` with ``s_f = sum_i |H_fi| sqrt(W_ii)``
+        (zonotope) or ``sqrt(H_f W H_f^T)`` (ellipsoid).
+    """
+    H, h = terminal_set.H, terminal_set.h
+    if tube_name == "zonotope":
+        spread = np.abs(H) @ np.sqrt(np.diag(noise_shape))
+    else:
+        spread = np.sqrt(np.einsum("fi,ij,fj->f", H, noise_shape, H))
+    n_x = H.shape[1]   # variables (c, t): maximise t subject to H c + t <= h - spread
+    result = scipy.optimize.linprog(np.r_[np.zeros(n_x), -1.0],
+                                    A_ub=np.c_[H, np.ones(H.shape[0])], b_ub=h - spread,
+                                    bounds=[(None, None)] * (n_x + 1))
+    if not result.success:
+        raise RuntimeError(f"the margin's linear program failed: {result.message}")
+    return float(-result.fun)
 
 
 def _values(text: str, name: str, allowed: tuple[str, ...]) -> list[str]:
@@ -90,24 +185,47 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--weights", default="auto",
                         type=lambda s: _values(s, "weights", WEIGHTINGS))
     parser.add_argument("--state", default="0,0,0,0")
+    parser.add_argument("--noise-probability", type=float, default=None,
+                        help="in [0, 1); default the run's own")
     args = parser.parse_args(argv)
     run, config = run_of(parser, args.run, "cartpole", "a cart-pole run")
     horizon_of(parser, args.horizon)
     state = state_of(parser, args.state, 4)
+    probability = args.noise_probability
+    if probability is not None and not 0.0 <= probability < 1.0:
+        parser.error("--noise-probability must lie in [0, 1)")
     seeds = list(config.seeds) if args.seeds is None else [
         int(v) for v in args.seeds.split(",")]
     print(f"{run.path.name}: the k = 0 tube from x0 = {state} with the LQR gains and the "
-          "guaranteed constants, size per step (zonotope: largest interval-hull "
-          "half-width; ellipsoid: largest semi-axis)")
-    steps = " ".join(f"{t:>8}" for t in range(1, args.horizon + 1))
-    for tube in args.tubes:
+          "guaranteed constants; per step its size (zonotope: largest interval-hull "
+          "half-width; ellipsoid: largest semi-axis) / its smallest margin in the "
+          "terminal set")
+    steps = " ".join(f"{f'step {t}':>17}" for t in range(1, args.horizon + 1))
+    _, _, terminal_set, noise = tube(run, seeds[0], 1, args.tubes[0], "auto", state,
+                                     probability)
+    print("noise in the tube: " + ("none" if noise is None else
+          "the ellipsoid whose box has half-widths "
+          + ", ".join(f"{v:.4g}" for v in np.sqrt(np.diag(noise)))))
+    for tube_name in args.tubes:
+        if noise is not None:
+            fit = noise_fit_margin(terminal_set, noise, tube_name)
+            print(f"\n{tube_name}: the noise set alone reaches a margin of {fit:.4g} at best "
+                  "in the terminal set" + (" (negative: no plan of any horizon ends in it)"
+                                           if fit < 0 else ""))
         for weights in args.weights:
-            print(f"\n{tube}, weights={weights}\n{'seed':>6} {steps}")
-            sizes = np.array([tube_sizes(run, seed, args.horizon, tube, weights, state)
-                              for seed in seeds])
-            for seed, row in zip(seeds, sizes):
-                print(f"{seed:>6} " + " ".join(f"{v:>8.4g}" for v in row))
-            print(f"{'median':>6} " + " ".join(f"{v:>8.4g}" for v in np.median(sizes, 0)))
+            sizes, margins = [], []
+            for seed in seeds:
+                centres, sets, terminal_set, _ = tube(run, seed, args.horizon, tube_name,
+                                                      weights, state, probability)
+                sizes.append([set_size(s, tube_name) for s in sets])
+                margins.append(terminal_margins(centres, sets, tube_name, terminal_set))
+            print(f"\n{tube_name}, weights={weights}\n{'seed':>6} {steps}")
+            rows = [(str(seed), size, margin)
+                    for seed, size, margin in zip(seeds, sizes, margins)]
+            rows.append(("median", np.median(sizes, 0), np.median(margins, 0)))
+            for label, size, margin in rows:
+                print(f"{label:>6} " + " ".join(f"{f'{a:.4g}/{b:.4g}':>17}"
+                                                for a, b in zip(size, margin)))
     return 0
 
 

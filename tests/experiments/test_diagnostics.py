@@ -252,6 +252,22 @@ def test_tube_sizes_match_an_independent_evaluation(quick_run) -> None:
                         else float(np.sqrt(np.linalg.eigvalsh(s).max())) for s in sets]
             found[tube, weights] = sizes.tube_sizes(run, 0, horizon, tube, weights, state)
             np.testing.assert_allclose(found[tube, weights], expected, rtol=1e-9)
+            if weights == "auto":
+                centres, sets, terminal_set, _ = sizes.tube(run, 0, horizon, tube, weights,
+                                                            state)
+                margins = sizes.terminal_margins(centres, sets, tube, terminal_set)
+                if tube == "zonotope":   # exact: the support in each face's normal
+                    expected_margins = [min(terminal_set.h - terminal_set.H @ centres[:, t]
+                                            - np.abs(terminal_set.H @ G).sum(axis=1))
+                                        for t, G in enumerate(sets)]
+                else:                    # the ellipsoid's: sqrt(a^T Q a) per face
+                    expected_margins = [min(terminal_set.h - terminal_set.H @ centres[:, t]
+                                            - np.sqrt(np.einsum("fi,ij,fj->f",
+                                                                terminal_set.H, Q,
+                                                                terminal_set.H)))
+                                        for t, Q in enumerate(sets)]
+                np.testing.assert_allclose(margins, expected_margins, rtol=1e-9, atol=1e-12)
+                assert all(np.diff(margins) < 0)   # a growing set from a point inside
         assert found[tube, "auto"][0] == pytest.approx(found[tube, "min"][0], rel=1e-12)
         assert found[tube, "min"][1] <= found[tube, "auto"][1] * (1 + 1e-12)
         assert all(np.diff(found[tube, "auto"]) > 0)   # the tube grows from a point
@@ -266,14 +282,51 @@ def test_tube_sizes_print_a_row_per_seed_and_reject_bad_input(quick_run, capsys)
     lines = capsys.readouterr().out.splitlines()
     rows = [line.split() for line in lines if line.split()[:1] in (["0"], ["median"])]
     assert len(rows) == 4 and all(len(row) == 3 for row in rows)
-    assert "zonotope, weights=min" in lines
+    assert all(len(cell.split("/")) == 2 for row in rows for cell in row[1:])
+    assert "zonotope, weights=min" in lines and "noise in the tube: none" in lines
+    state = np.array([0.1, 0.0, 0.02, 0.0])
+    noise_free = sizes.tube_sizes(RunDir(quick_run("cartpole")), 0, 2, "zonotope", "auto", state)
+    noisy = sizes.tube_sizes(RunDir(quick_run("cartpole")), 0, 2, "zonotope", "auto", state, 0.9)
+    assert all(b > a for a, b in zip(noise_free, noisy))   # the noise only widens the tube
+    assert sizes.main([run, "--seeds", "0", "--horizon", "1", "--tubes", "zonotope",
+                       "--noise-probability", "0.9"]) == 0
+    assert "noise in the tube: the ellipsoid whose box has half-widths" in \
+        capsys.readouterr().out
     for argv, message in (([run, "--tubes", "box"], "--tubes takes values"),
                           ([run, "--weights", "best"], "--weights takes values"),
                           ([run, "--state", "0,0"], "--state needs 4 values"),
+                          ([run, "--noise-probability", "1"], "must lie in [0, 1)"),
                           ([str(quick_run("dynamic"))], "is not a cart-pole run")):
         with pytest.raises(SystemExit) as stop:
             sizes.main(argv)
         assert stop.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_noise_fit_margin_is_the_known_optimum_and_bounds_every_tube_set(quick_run) -> None:
+    """On {x + y <= 1, x >= -1, y >= -1} (unit normals, as Polytope keeps them) with
+    W = diag(0.25, 0.04) the best margin equalises the three faces: the spreads along
+    (1, 1) are 0.7 (the noise box) or sqrt(0.29) (the ellipsoid), 0.5 and 0.2 along the
+    axes, and adding the faces (the first times sqrt 2) gives (3 - 0.7 - 0.5 - 0.2) /
+    (2 + sqrt 2) or (3 - sqrt(0.29) - 0.7) / (2 + sqrt 2); no sampled centre beats it. On a
+    run, no set of the noisy tube has a larger margin than the noise set alone."""
+    from experiments.diagnostics import cartpole_tube_sizes as sizes
+
+    triangle = sm.Polytope(np.array([[1.0, 1.0], [-1.0, 0.0], [0.0, -1.0]]), np.ones(3))
+    W = np.diag([0.25, 0.04])
+    box = sizes.noise_fit_margin(triangle, W, "zonotope")
+    ellipse = sizes.noise_fit_margin(triangle, W, "ellipsoid")
+    assert box == pytest.approx((3 - 1.4) / (2 + np.sqrt(2)), abs=1e-9)
+    assert ellipse == pytest.approx((3 - np.sqrt(0.29) - 0.7) / (2 + np.sqrt(2)), abs=1e-9)
+    centres = np.random.default_rng(0).uniform(-1, 1, (2000, 2))
+    spread = np.abs(triangle.H) @ np.sqrt(np.diag(W))
+    assert np.max(np.min(triangle.h - centres @ triangle.H.T - spread, axis=1)) <= box
+    run = RunDir(quick_run("cartpole"))
+    state = np.array([0.1, 0.0, 0.02, 0.0])
+    for tube in ("zonotope", "ellipsoid"):
+        centres, sets, terminal_set, noise = sizes.tube(run, 0, 3, tube, "auto", state, 0.5)
+        fit = sizes.noise_fit_margin(terminal_set, noise, tube)
+        margins = sizes.terminal_margins(centres, sets, tube, terminal_set)
+        assert max(margins) <= fit + 1e-12
 
 
 def test_pendulum_noise_tube_matches_an_independent_evaluation(quick_run, capsys) -> None:
