@@ -126,6 +126,9 @@ def format_table(rows: list[dict[str, Any]]) -> str:
 
 
 def _fmt(value: Any) -> str:
+    """A cell: floats to 4 significant digits, also inside a list (per-output values)."""
     if isinstance(value, float):
         return f"{value:.4g}"
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_fmt(v) for v in value) + "]"
     return str(value)

@@ -17,7 +17,7 @@ import safempc as sm
 from experiments.cli import build_parser, main, resolve_config
 from experiments import cartpole_episodes, dynamic_exploration, static_exploration
 from experiments.config import LEGACY_DEFAULTS, ConfigError, parse_assignment, resolve, to_toml
-from experiments.sweep import expand_grid
+from experiments.sweep import expand_grid, format_table
 
 
 def test_defaults_are_the_full_experiments() -> None:
@@ -260,3 +260,14 @@ def test_the_cartpole_terminal_invariance_reaches_safempc() -> None:
     legacy = _resumed_without("terminal_invariance")
     assert (legacy.terminal_invariance_steps, legacy.terminal_invariance_margin) == (0, 0.0)
     assert _resumed_without().terminal_invariance_steps == 20
+
+
+def test_format_table_rounds_floats_also_in_per_output_lists() -> None:
+    """Per-output metrics (lists) print like scalars, to 4 significant digits, so a
+    status table stays readable; ints, strings and bools print as they are."""
+    table = format_table([{"controller": "safempc", "horizon": 3, "share": 0.9245833333,
+                           "coverage": [0.94, 0.952916666666, 1.0], "held": False}])
+    header, row = table.splitlines()
+    assert header.split() == ["controller", "horizon", "share", "coverage", "held"]
+    assert row.split(None, 3)[:3] == ["safempc", "3", "0.9246"]
+    assert row.rstrip().endswith("[0.94, 0.9529, 1]  False")
