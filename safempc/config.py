@@ -19,6 +19,7 @@ from safempc.models._validation import as_array, as_matrix, as_vector, check_cou
 from safempc.models.exceptions import DimensionError, ParameterError
 from safempc.models.guaranteed_residual import GuaranteedTerms
 from safempc.models.residual import LipschitzConstants
+from safempc.guaranteed_remainder import WEIGHTINGS
 from safempc.polytope import Polytope
 from safempc.solvers import IpoptOptions, SolverInputError, SolverSpec, backend_name, \
     solver_options
@@ -351,6 +352,13 @@ class SafeMPCConfig(MPCConfig):
         Extra NLP rows that keep a plan's last set where the backup's next steps would
         still fit in X_safe, so that the next step can plan again; they restrict plans
         only and are not part of the guarantee. Default: none (the method's source).
+    remainder_weights : {"auto", "min", "first", "zeroth"}, default "auto"
+        With guaranteed constants (``lipschitz`` a :class:`GuaranteedTerms`): how the
+        first- and zeroth-order bounds of the mean's remainder combine per output
+        (:mod:`safempc.guaranteed_remainder`; every choice is sound). "auto" blends them
+        smoothly, within twice the smaller; "min" takes the smaller exactly, and the NLP
+        is then not smooth where the two cross. Ignored with stated
+        :class:`LipschitzConstants`.
     """
 
     safe_set: Polytope
@@ -360,6 +368,7 @@ class SafeMPCConfig(MPCConfig):
     eigenvalue_bound: str | None = None
     noise_shape: NDArray[np.float64] | None = None
     terminal_invariance: TerminalInvariance | None = None
+    remainder_weights: str = "auto"
 
     def __post_init__(self) -> None:
         self._check_shared_types()
@@ -377,6 +386,10 @@ class SafeMPCConfig(MPCConfig):
         if self.zonotope_margins not in ("smooth", "slack"):
             raise ParameterError(f"zonotope_margins must be one of ('smooth', 'slack'), got "
                                  f"{self.zonotope_margins!r}")
+        if not isinstance(self.remainder_weights, str) \
+                or self.remainder_weights not in WEIGHTINGS:
+            raise ParameterError(f"remainder_weights must be one of {WEIGHTINGS}, got "
+                                 f"{self.remainder_weights!r}")
         n_x = self.n_x
         if self.lipschitz.n_outputs != n_x:
             raise DimensionError(f"lipschitz has {self.lipschitz.n_outputs} outputs, the "

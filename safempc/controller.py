@@ -456,7 +456,8 @@ class SafeMPC(TubeMPC):
         predictor_type = ZonotopePredictor if config.tube == "zonotope" \
             else EllipsoidalPredictor
         predictor = predictor_type(prior, model, config.lipschitz, config.beta,
-                                   noise_shape=config.noise_shape, **options)
+                                   noise_shape=config.noise_shape,
+                                   weights=config.remainder_weights, **options)
         super().__init__(config, prior, model, backup, predictor, solver)
 
 

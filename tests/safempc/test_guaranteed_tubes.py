@@ -189,3 +189,34 @@ def test_bad_guaranteed_input_is_named() -> None:
     with pytest.raises(sm.ParameterError, match="remainder_terms"):
         sm.EllipsoidalPredictor(plant.prior(), model, model.terms(), BETA).remainder_terms(
             np.zeros(2), np.eye(2) * 1e-2, np.zeros((1, 2)), np.zeros(1))
+
+
+@pytest.mark.parametrize("tube", ["zonotope", "ellipsoid"])
+def test_the_config_chooses_the_remainder_weighting(tube: str) -> None:
+    """``SafeMPCConfig.remainder_weights`` reaches the controller's tube: each weighting's
+    tube is the predictor built with that ``weights``, the two differ once a remainder
+    enters, and a weighting that does not exist is named."""
+    plant = sm.InvertedPendulum()
+    model = fitted_gp(plant, "matern52", True, seed=3)
+    prior, backup = plant.prior(), sm.LQRBackup.for_plant(plant)
+    x0, k = np.array([0.1, -0.2]), np.full((1, 3), 0.1)
+    sets = {}
+    for weights in ("auto", "min"):
+        config = sm.SafeMPCConfig.for_plant(plant, horizon=3, lipschitz=model.terms(),
+                                            tube=tube, remainder_weights=weights)
+        controller = sm.SafeMPC(config, prior, model, backup)
+        gains = controller.gains
+        centres, sets[weights] = controller.predictor.predict(x0, k, gains)
+        cls = ZonotopePredictor if tube == "zonotope" else sm.EllipsoidalPredictor
+        expected = cls(prior, model, model.terms(), config.beta, weights=weights)
+        np.testing.assert_allclose(centres, expected.predict(x0, k, gains)[0], rtol=1e-12)
+        for found, wanted in zip(sets[weights], expected.predict(x0, k, gains)[1]):
+            np.testing.assert_allclose(found, wanted, rtol=1e-12, atol=1e-15)
+
+    # From a point the first step has no remainder, so the weightings differ from step 2.
+    # (Neither tube need be smaller everywhere: the weighting also sets the linear part.)
+    np.testing.assert_allclose(sets["auto"][0], sets["min"][0], rtol=1e-12)
+    assert not np.allclose(sets["auto"][2], sets["min"][2], rtol=1e-6)
+    with pytest.raises(sm.ParameterError, match="remainder_weights"):
+        sm.SafeMPCConfig.for_plant(plant, horizon=3, lipschitz=model.terms(),
+                                   remainder_weights="best")
