@@ -75,6 +75,23 @@ def test_bring_your_own_system_runs(capsys) -> None:
     assert report.passed, report
 
 
+def test_the_four_state_block_runs_and_plans(capsys) -> None:
+    """The cart-pole block of "All of it on a 4-state system": its loop keeps the
+    constraints, plans in the share it prints (the README quotes it), builds its NLP once
+    and applies the designed gains."""
+    namespace: dict = {}
+    exec(compile(_section_block("All of it on a 4-state system"), "README.md:four-state",
+                 "exec"), namespace)
+    record, controller = namespace["record"], namespace["controller"]
+    share = float(np.mean(record.sources == "plan"))
+    assert record.n_violations == 0 and share > 0 and controller.n_builds == 1
+    np.testing.assert_array_equal(controller.gains, namespace["design"].gains)
+    printed = capsys.readouterr().out
+    assert printed.strip() == f"0 violations; {share} planned"
+    assert f"It prints `0 violations; {share} planned`: a new plan in " \
+        f"{int(round(share * 30))} of the 30 steps" in " ".join(README.read_text().split())
+
+
 def test_gain_design_block_runs_after_the_quickstart(capsys) -> None:
     """The "Gains that shrink the tube" block, on the quickstart's controller."""
     namespace: dict = {}
