@@ -165,6 +165,11 @@ class SafeMPCProblem:
         if wanted != self.kind:
             raise ParameterError(f"the configuration asks for tube={wanted!r}, the predictor "
                                  f"{type(predictor).__name__} gives a {self.kind} tube")
+        weights = getattr(config, "remainder_weights", None)
+        built = getattr(predictor, "weights", None)
+        if weights is not None and built is not None and built != weights:
+            raise ParameterError(f"the configuration asks for remainder_weights={weights!r}, "
+                                 f"the predictor was built with weights={built!r}")
         self.constant_names: tuple[str, ...] = (
             tuple(predictor.remainder_constants()) if _uses_constants(predictor) else ())
         n_x, n_u, T = config.n_x, config.n_u, config.horizon

@@ -39,9 +39,12 @@ from safempc.eigen_bounds import DEFAULT_EIGENVALUE_BOUND, factor_lambda_max_bou
     lambda_max_upper_bound
 from safempc.ellipsoid import box_to_ellipsoid_shape, minkowski_shape
 from safempc.tube_predictor import Expr, TubePredictorBase, call_inline, casadi_matrix, \
-    is_numeric
+    is_numeric, rollout_function
 
-__all__ = ["EllipsoidalPredictor", "remainder_half_widths", "EPS_RADIUS"]
+# call_inline and rollout_function live in safempc.tube_predictor; they stay importable
+# from here, where they were first defined.
+__all__ = ["EllipsoidalPredictor", "remainder_half_widths", "EPS_RADIUS", "call_inline",
+           "rollout_function"]
 
 #: Added to the eigenvalue bound under the square root of the reach radius: keeps the
 #: square root differentiable at ``Q = 0`` (safe side). Rounding needs no absolute term:
@@ -105,6 +108,9 @@ class EllipsoidalPredictor(TubePredictorBase):
         ``beta <= 0``, an unknown bound, an indefinite or non-symmetric noise shape.
     """
 
+    _rollout_name = "tube"
+    _set_name = "shapes"
+
     def __init__(self, prior: PriorModel, model: ResidualModel,
                  lipschitz: LipschitzConstants | GuaranteedTerms, beta: float, *,
                  eigenvalue_bound: str = DEFAULT_EIGENVALUE_BOUND,
@@ -154,9 +160,9 @@ class EllipsoidalPredictor(TubePredictorBase):
         return self._from_point(x, u, theta)[:2]
 
     def _from_point(self, x: Expr, u: Expr, theta: Expr) -> tuple[Expr, Expr, Expr]:
-        x = casadi_matrix(x, "x", self.n_x, 1)
-        u = casadi_matrix(u, "u", self.n_u, 1)
-        theta = casadi_matrix(theta, "theta", self.n_parameters, 1)
+        x = casadi_matrix(x, "x", self.n_x, 1, column=True)
+        u = casadi_matrix(u, "u", self.n_u, 1, column=True)
+        theta = casadi_matrix(theta, "theta", self.n_parameters, 1, column=True)
         h, _, _ = call_inline(self._h, x, u)
         mean, std, _ = call_inline(self._residual, ca.vertcat(x, u), theta)
         return h + mean, self._add_noise(box_to_ellipsoid_shape(self._beta * std)), std
@@ -182,13 +188,13 @@ class EllipsoidalPredictor(TubePredictorBase):
 
     def _step(self, p: Expr, Q: Expr, K: Expr, k: Expr, theta: Expr
               ) -> tuple[Expr, Expr, Expr]:
-        p = casadi_matrix(p, "p", self.n_x, 1)
+        p = casadi_matrix(p, "p", self.n_x, 1, column=True)
         Q = casadi_matrix(Q, "Q", self.n_x, self.n_x)
         if is_numeric(Q):
             Q = ca.DM(check_symmetric_psd(np.asarray(Q), "Q"))
         K = casadi_matrix(K, "K", self.n_u, self.n_x)
-        k = casadi_matrix(k, "k", self.n_u, 1)
-        theta = casadi_matrix(theta, "theta", self.n_parameters, 1)
+        k = casadi_matrix(k, "k", self.n_u, 1, column=True)
+        theta = casadi_matrix(theta, "theta", self.n_parameters, 1, column=True)
         n_x = self.n_x
         h, A_h, B_h = call_inline(self._h, p, k)
         mean, std, jac = call_inline(self._residual, ca.vertcat(p, k), theta)

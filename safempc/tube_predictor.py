@@ -43,21 +43,25 @@ def is_numeric(value: object) -> bool:
     return not isinstance(value, (ca.SX, ca.MX))
 
 
-def casadi_matrix(value: ArrayLike | Expr, name: str, rows: int, cols: int | None) -> Expr:
+def casadi_matrix(value: ArrayLike | Expr, name: str, rows: int, cols: int | None, *,
+                  column: bool = False) -> Expr:
     """``value`` as a CasADi matrix of shape ``(rows, cols)`` (``cols=None``: any number).
 
-    NumPy input becomes a DM; a 1-D array is a column where a column may be meant
-    (``cols`` 1 or None) and an error otherwise. Symbols pass with their shape checked.
+    NumPy input becomes a DM. A 1-D array is accepted only for a vector argument
+    (``column=True``, or a set of generators, where it is one generator) and becomes a
+    column; a matrix argument must be 2-D. Symbols pass with their shape checked.
 
     Raises
     ------
     DimensionError
-        Another shape.
+        Another shape or number of dimensions.
     NonFiniteError
         A numeric value with a non-finite entry.
     """
     if not isinstance(value, (ca.SX, ca.MX, ca.DM)):
-        arr = as_array(value, name) if cols in (1, None) else as_matrix(value, name)
+        arr = as_array(value, name) if column or cols is None else as_matrix(value, name)
+        if arr.ndim > 2:
+            raise DimensionError(f"{name} must be a vector or a matrix, got shape {arr.shape}")
         value = ca.DM(arr[:, None] if arr.ndim == 1 else arr)
     if value.shape[0] != rows or (cols is not None and value.shape[1] != cols):
         want = f"({rows}, {'m' if cols is None else cols})"
@@ -103,13 +107,19 @@ class TubePredictorBase(ABC):
     """Checks and stores the inputs every tube predictor takes (see the subclasses).
 
     A subclass sets ``_rollout_name`` and ``_set_name`` (the name of its CasADi rollout
-    function and of that function's set output) and implements ``_from_point``,
-    ``_step``, ``one_step``, ``rollout``, ``_numeric_step``, ``_numeric_reach`` and
-    ``_remainder_constants``.
+    function and of that function's set output), calls :meth:`_setup` from its
+    ``__init__`` and implements the abstract methods (``_from_point``, ``one_step``,
+    ``rollout``, ``_numeric_step``, ``_numeric_reach``, ``_remainder_constants``).
     """
 
-    _rollout_name = "tube"
-    _set_name = "shapes"
+    _rollout_name: str
+    _set_name: str
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        missing = [name for name in ("_rollout_name", "_set_name") if not hasattr(cls, name)]
+        if missing:
+            raise TypeError(f"{cls.__name__} must set {', '.join(missing)}")
 
     def _setup(self, prior: PriorModel, model: ResidualModel,
                lipschitz: LipschitzConstants | GuaranteedTerms, beta: float,
@@ -194,6 +204,12 @@ class TubePredictorBase(ABC):
     def eigenvalue_bound(self) -> str:
         """Name of the ``lambda_max`` upper bound (used by the ellipsoid only)."""
         return self._eigenvalue_bound
+
+    @property
+    def weights(self) -> str | None:
+        """With guaranteed constants, how the remainder's first- and zeroth-order mean terms
+        combine (:data:`safempc.guaranteed_remainder.WEIGHTINGS`); None with stated ones."""
+        return None if self._guaranteed is None else self._guaranteed.weights
 
     @property
     def noise_shape(self) -> NDArray[np.float64] | None:
@@ -288,7 +304,7 @@ class TubePredictorBase(ABC):
         return self._rollouts[horizon]
 
     # numeric wrappers ------------------------------------------------------------------------
-    def propagate(self, p: ArrayLike, S: ArrayLike, K: ArrayLike, k: ArrayLike,
+    def propagate(self, p: ArrayLike, S: ArrayLike, K: ArrayLike, k: ArrayLike, /,
                   theta: ArrayLike | None = None) -> tuple[NDArray[np.float64],
                                                            NDArray[np.float64]]:
         """Validated numeric one step (see ``one_step``).
@@ -314,7 +330,7 @@ class TubePredictorBase(ABC):
         p_next, S_next = self.one_step(p_, S_, K_, k_, self._theta(theta))
         return np.asarray(p_next).ravel(), np.asarray(S_next)
 
-    def remainder_terms(self, p: ArrayLike, S: ArrayLike, K: ArrayLike, k: ArrayLike,
+    def remainder_terms(self, p: ArrayLike, S: ArrayLike, K: ArrayLike, k: ArrayLike, /,
                         theta: ArrayLike | None = None) -> dict[str, NDArray[np.float64]]:
         """The half-widths of one step's remainder box, split by where they come from.
 

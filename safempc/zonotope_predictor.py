@@ -214,7 +214,8 @@ class ZonotopePredictor(TubePredictorBase):
             if name not in merged:
                 raise ParameterError(f"constants has an unknown entry {name!r}; expected "
                                      f"{sorted(merged)}")
-            merged[name] = casadi_matrix(value, f"constants[{name!r}]", self.n_x, 1)
+            merged[name] = casadi_matrix(value, f"constants[{name!r}]", self.n_x, 1,
+                                         column=True)
         return merged
 
     def one_step_from_point(self, x: Expr, u: Expr, theta: Expr) -> tuple[Expr, Expr]:
@@ -228,9 +229,9 @@ class ZonotopePredictor(TubePredictorBase):
         return self._from_point(x, u, theta)[:2]
 
     def _from_point(self, x: Expr, u: Expr, theta: Expr) -> tuple[Expr, Expr, Expr]:
-        x = casadi_matrix(x, "x", self.n_x, 1)
-        u = casadi_matrix(u, "u", self.n_u, 1)
-        theta = casadi_matrix(theta, "theta", self.n_parameters, 1)
+        x = casadi_matrix(x, "x", self.n_x, 1, column=True)
+        u = casadi_matrix(u, "u", self.n_u, 1, column=True)
+        theta = casadi_matrix(theta, "theta", self.n_parameters, 1, column=True)
         h, _, _ = call_inline(self._h, x, u)
         mean, std, _ = call_inline(self._residual, ca.vertcat(x, u), theta)
         return h + mean, self._add_noise(box_generators(self._beta * std)), std
@@ -258,11 +259,11 @@ class ZonotopePredictor(TubePredictorBase):
 
     def _step(self, p: Expr, G: Expr, K: Expr, k: Expr, theta: Expr,
               constants: Mapping[str, Expr]) -> tuple[Expr, Expr, Expr]:
-        p = casadi_matrix(p, "p", self.n_x, 1)
+        p = casadi_matrix(p, "p", self.n_x, 1, column=True)
         G = casadi_matrix(G, "G", self.n_x, None)
         K = casadi_matrix(K, "K", self.n_u, self.n_x)
-        k = casadi_matrix(k, "k", self.n_u, 1)
-        theta = casadi_matrix(theta, "theta", self.n_parameters, 1)
+        k = casadi_matrix(k, "k", self.n_u, 1, column=True)
+        theta = casadi_matrix(theta, "theta", self.n_parameters, 1, column=True)
         n_x = self.n_x
         h, A_h, B_h = call_inline(self._h, p, k)
         mean, std, jac = call_inline(self._residual, ca.vertcat(p, k), theta)

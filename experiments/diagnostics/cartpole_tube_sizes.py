@@ -58,7 +58,7 @@ def set_size(tube_set: NDArray[np.float64], tube: str) -> float:
     return float(np.sqrt(np.linalg.eigvalsh(tube_set).max()))
 
 
-def tube(run: RunDir, seed: int, horizon: int, tube: str, weights: str,
+def tube(run: RunDir, seed: int, horizon: int, tube_name: str, weights: str,
          state: NDArray[np.float64], noise_probability: float | None = None
          ) -> tuple[NDArray[np.float64], list[NDArray[np.float64]], sm.Polytope,
                     NDArray[np.float64] | None]:
@@ -69,7 +69,7 @@ def tube(run: RunDir, seed: int, horizon: int, tube: str, weights: str,
     run : RunDir
         A cart-pole run with the setup of ``seed``.
     seed, horizon : int
-    tube : {"zonotope", "ellipsoid"}
+    tube_name : {"zonotope", "ellipsoid"}
     weights : str
         The guaranteed remainder's weighting (``safempc.guaranteed_remainder``).
     state : ndarray, shape (4,)
@@ -86,8 +86,7 @@ def tube(run: RunDir, seed: int, horizon: int, tube: str, weights: str,
     noise_shape : ndarray, shape (4, 4), or None
         The noise ellipsoid added at every step.
     """
-    if tube not in TUBES:
-        raise ValueError(f"tube must be one of {sorted(TUBES)}, got {tube!r}")
+    _check_tube(tube_name)
     _, config = load_config(run)
     config = dataclasses.replace(config, constants="guaranteed", gain_design=False)
     if noise_probability is not None:
@@ -99,7 +98,7 @@ def tube(run: RunDir, seed: int, horizon: int, tube: str, weights: str,
     model, constants = tube_model(config, gp, setup)   # the run's SafeMPC, without its NLP
     mpc = cartpole_episodes.mpc_config(config, unit, plant, constants)
     prior = plant.prior()
-    predictor = TUBES[tube](prior, model, mpc.lipschitz, mpc.beta,
+    predictor = TUBES[tube_name](prior, model, mpc.lipschitz, mpc.beta,
                             noise_shape=mpc.noise_shape, weights=weights)
     gains = planning_gains(mpc, prior, sm.LQRBackup.for_plant(plant))
     centres, sets = predictor.predict(state, np.zeros((plant.n_u, horizon)), gains)
@@ -120,6 +119,7 @@ def terminal_margins(centres: NDArray[np.float64], sets: list[NDArray[np.float64
                      tube_name: str, terminal_set: sm.Polytope) -> list[float]:
     """Each set's smallest exact margin in ``terminal_set`` (negative: not inside it),
     length ``len(sets)``; ``centres`` shape (n_x, len(sets))."""
+    _check_tube(tube_name)
     if tube_name == "zonotope":
         return [float(sm.Zonotope(centres[:, t], G).margins(terminal_set.H,
                                                              terminal_set.h).min())
@@ -153,11 +153,12 @@ def noise_fit_margin(terminal_set: sm.Polytope, noise_shape: NDArray[np.float64]
         ``max_c min_f (h_f - H_f c - s_f)`` with ``s_f = sum_i |H_fi| sqrt(W_ii)``
         (zonotope) or ``sqrt(H_f W H_f^T)`` (ellipsoid).
     """
+    _check_tube(tube_name)
     H, h = terminal_set.H, terminal_set.h
-    if tube_name == "zonotope":
-        spread = np.abs(H) @ np.sqrt(np.diag(noise_shape))
+    if tube_name == "zonotope":   # the predictor's noise box, sqrt of the clipped diagonal
+        spread = np.abs(H) @ np.sqrt(np.maximum(np.diag(noise_shape), 0.0))
     else:
-        spread = np.sqrt(np.einsum("fi,ij,fj->f", H, noise_shape, H))
+        spread = np.sqrt(np.maximum(np.einsum("fi,ij,fj->f", H, noise_shape, H), 0.0))
     n_x = H.shape[1]   # variables (c, t): maximise t subject to H c + t <= h - spread
     result = scipy.optimize.linprog(np.r_[np.zeros(n_x), -1.0],
                                     A_ub=np.c_[H, np.ones(H.shape[0])], b_ub=h - spread,
@@ -165,6 +166,11 @@ def noise_fit_margin(terminal_set: sm.Polytope, noise_shape: NDArray[np.float64]
     if not result.success:
         raise RuntimeError(f"the margin's linear program failed: {result.message}")
     return float(-result.fun)
+
+
+def _check_tube(tube_name: str) -> None:
+    if tube_name not in TUBES:
+        raise ValueError(f"tube_name must be one of {sorted(TUBES)}, got {tube_name!r}")
 
 
 def _values(text: str, name: str, allowed: tuple[str, ...]) -> list[str]:
@@ -201,6 +207,7 @@ def main(argv: list[str] | None = None) -> int:
           "half-width; ellipsoid: largest semi-axis) / its smallest margin in the "
           "terminal set")
     steps = " ".join(f"{f'step {t}':>17}" for t in range(1, args.horizon + 1))
+    # The terminal set and the noise bound are the run's, the same for every seed.
     _, _, terminal_set, noise = tube(run, seeds[0], 1, args.tubes[0], "auto", state,
                                      probability)
     print("noise in the tube: " + ("none" if noise is None else

@@ -58,7 +58,8 @@ def noisy_tube(run: RunDir, probability: float, horizon: int, state: NDArray[np.
     model, constants = tube_model(config, initial_gp(setup, config), setup)
     mpc = dynamic_exploration.mpc_config(config, plant, "exploration", horizon, constants)
     predictor = sm.EllipsoidalPredictor(plant.prior(), model, mpc.lipschitz, mpc.beta,
-                                        noise_shape=mpc.noise_shape)
+                                        noise_shape=mpc.noise_shape,
+                                        weights=mpc.remainder_weights)
     gain = sm.default_gain(plant.prior(), sm.LQRBackup.for_plant(plant))
     centres, shapes = predictor.predict(state, np.zeros((plant.n_u, horizon)),
                                         np.repeat(gain[None], horizon, 0))

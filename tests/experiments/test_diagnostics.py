@@ -267,7 +267,9 @@ def test_tube_sizes_match_an_independent_evaluation(quick_run) -> None:
                                                                 terminal_set.H)))
                                         for t, Q in enumerate(sets)]
                 np.testing.assert_allclose(margins, expected_margins, rtol=1e-9, atol=1e-12)
-                assert all(np.diff(margins) < 0)   # a growing set from a point inside
+                scaled = cartpole_episodes.safe_set(config)   # the run's, scaled
+                np.testing.assert_allclose(terminal_set.H, scaled.H, rtol=1e-12)
+                np.testing.assert_allclose(terminal_set.h, scaled.h, rtol=1e-12)
         assert found[tube, "auto"][0] == pytest.approx(found[tube, "min"][0], rel=1e-12)
         assert found[tube, "min"][1] <= found[tube, "auto"][1] * (1 + 1e-12)
         assert all(np.diff(found[tube, "auto"]) > 0)   # the tube grows from a point

@@ -11,6 +11,7 @@ terms removed must escape on the same cases, so the check has the power to fail.
 
 from __future__ import annotations
 
+import dataclasses
 from itertools import product
 
 import numpy as np
@@ -194,29 +195,39 @@ def test_bad_guaranteed_input_is_named() -> None:
 @pytest.mark.parametrize("tube", ["zonotope", "ellipsoid"])
 def test_the_config_chooses_the_remainder_weighting(tube: str) -> None:
     """``SafeMPCConfig.remainder_weights`` reaches the controller's tube: each weighting's
-    tube is the predictor built with that ``weights``, the two differ once a remainder
-    enters, and a weighting that does not exist is named."""
+    tube is the predictor built with that ``weights``, they differ once a remainder
+    enters, a hand-built predictor with another weighting is refused, stated constants
+    ignore it, and a weighting that does not exist is named."""
     plant = sm.InvertedPendulum()
     model = fitted_gp(plant, "matern52", True, seed=3)
     prior, backup = plant.prior(), sm.LQRBackup.for_plant(plant)
+    cls = ZonotopePredictor if tube == "zonotope" else sm.EllipsoidalPredictor
     x0, k = np.array([0.1, -0.2]), np.full((1, 3), 0.1)
     sets = {}
-    for weights in ("auto", "min"):
+    for weights in gr.WEIGHTINGS:
         config = sm.SafeMPCConfig.for_plant(plant, horizon=3, lipschitz=model.terms(),
                                             tube=tube, remainder_weights=weights)
         controller = sm.SafeMPC(config, prior, model, backup)
+        assert controller.predictor.weights == weights
         gains = controller.gains
         centres, sets[weights] = controller.predictor.predict(x0, k, gains)
-        cls = ZonotopePredictor if tube == "zonotope" else sm.EllipsoidalPredictor
         expected = cls(prior, model, model.terms(), config.beta, weights=weights)
         np.testing.assert_allclose(centres, expected.predict(x0, k, gains)[0], rtol=1e-12)
         for found, wanted in zip(sets[weights], expected.predict(x0, k, gains)[1]):
             np.testing.assert_allclose(found, wanted, rtol=1e-12, atol=1e-15)
-
     # From a point the first step has no remainder, so the weightings differ from step 2.
-    # (Neither tube need be smaller everywhere: the weighting also sets the linear part.)
-    np.testing.assert_allclose(sets["auto"][0], sets["min"][0], rtol=1e-12)
-    assert not np.allclose(sets["auto"][2], sets["min"][2], rtol=1e-6)
+    # (None need be smaller everywhere: the weighting also sets the linear part.)
+    for weights in gr.WEIGHTINGS:
+        np.testing.assert_allclose(sets["auto"][0], sets[weights][0], rtol=1e-12)
+        if weights != "auto":
+            assert not np.allclose(sets["auto"][2], sets[weights][2], rtol=1e-6)
+    mismatched = cls(prior, model, model.terms(), config.beta, weights="auto")
+    with pytest.raises(sm.ParameterError, match="remainder_weights='min'"):
+        sm.TubeMPC(dataclasses.replace(config, remainder_weights="min"), prior, model,
+                   backup, mismatched)
+    stated = sm.SafeMPCConfig.for_plant(plant, horizon=3, lipschitz=model.gp.estimate_lipschitz(
+        -np.ones(3), np.ones(3), n_samples=50), tube=tube, remainder_weights="min")
+    assert sm.SafeMPC(stated, prior, model.gp, backup).predictor.weights is None
     with pytest.raises(sm.ParameterError, match="remainder_weights"):
         sm.SafeMPCConfig.for_plant(plant, horizon=3, lipschitz=model.terms(),
                                    remainder_weights="best")

@@ -370,3 +370,28 @@ def test_remainder_terms_of_an_output_without_lipschitz_terms() -> None:
     c = np.sqrt(np.trace(Q1) / np.trace(Q2))
     np.testing.assert_allclose(one.propagate(p, Q, K, k)[1], (1 + 1 / c) * Q1 + (1 + c) * Q2,
                                rtol=1e-10)
+
+
+def test_casadi_matrix_takes_1d_only_for_vectors_and_names_the_argument() -> None:
+    """A 1-D array is a column only where a vector is meant (or one generator of a set of
+    any width); a matrix argument must be 2-D even when it has one column, and more than
+    two dimensions is refused."""
+    import casadi as ca
+    from safempc.models.exceptions import DimensionError
+    from safempc.tube_predictor import casadi_matrix
+
+    assert casadi_matrix(np.full(1, 0.5), "k", 1, 1, column=True).shape == (1, 1)
+    assert casadi_matrix(np.ones(3), "G", 3, None).shape == (3, 1)
+    with pytest.raises(DimensionError, match="Q"):
+        casadi_matrix(np.full(1, 0.01), "Q", 1, 1)
+    with pytest.raises(DimensionError, match="G must be a vector or a matrix"):
+        casadi_matrix(np.zeros((2, 1, 1)), "G", 2, None)
+    with pytest.raises(DimensionError, match=r"K must have shape \(1, 2\)"):
+        casadi_matrix(ca.MX.sym("K", 2, 1), "K", 1, 2)
+
+
+def test_a_tube_predictor_must_name_its_rollout() -> None:
+    from safempc.tube_predictor import TubePredictorBase
+
+    with pytest.raises(TypeError, match="_rollout_name, _set_name"):
+        type("Unnamed", (TubePredictorBase,), {})
