@@ -1,11 +1,12 @@
-"""The main job: a closed-loop SafeMPC run on the inverted pendulum, with a summary and a plot.
+"""The demo: a closed-loop SafeMPC run on the inverted pendulum, with a summary and a plot.
 
 Run it as ``python -m safempc`` (``--help`` lists the options). It starts the true
 pendulum (with process noise) at rest inside the safe set, learns the model error with a
 GP from 25 transitions of the backup controller, then lets SafeMPC explore for
 ``--steps`` steps with the exploration objective, updating the GP after every step. Its
-tube takes the GP's guaranteed constants (:class:`safempc.GuaranteedResidual`), so the
-only premise it adds to the safe set's is that the GP's confidence intervals hold.
+tube takes the GP's guaranteed constants (:class:`safempc.GuaranteedResidual`), so beside
+the safe set's its premises are that the GP's confidence intervals hold and that the
+pendulum's process noise stays small: the tube bounds the noise-free dynamics.
 """
 
 from __future__ import annotations
@@ -158,14 +159,14 @@ def plot(result: DemoResult, path: str | Path) -> Path:
 def main(argv: Sequence[str] | None = None) -> int:
     """Command-line entry point of ``python -m safempc``."""
     parser = argparse.ArgumentParser(prog="python -m safempc", description=__doc__.split(
-        "\n")[0])
+        "\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--horizon", type=int, default=3, help="safety horizon T")
     parser.add_argument("--steps", type=int, default=100, help="closed-loop steps")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="of the plant's noise and the data")
     parser.add_argument("--plot", default="safempc_demo.png", help="output PNG path")
     parser.add_argument("--solver", choices=BACKENDS, default="ipopt",
-                        help="NLP backend: interior point (default), SQP on OSQP, or its "
-                             "real-time iteration")
+                        help="NLP backend: interior point, SQP on OSQP, or its real-time "
+                             "iteration")
     args = parser.parse_args(argv)
     result = run_demo(horizon=args.horizon, n_steps=args.steps, seed=args.seed,
                       solver=args.solver)
