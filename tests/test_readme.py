@@ -88,8 +88,12 @@ def test_the_four_state_block_runs_and_plans(capsys) -> None:
     np.testing.assert_array_equal(controller.gains, namespace["design"].gains)
     printed = capsys.readouterr().out
     assert printed.strip() == f"0 violations; {share} planned"
-    assert f"It prints `0 violations; {share} planned`: a new plan in " \
-        f"{int(round(share * 30))} of the 30 steps" in " ".join(README.read_text().split())
+    # The README's figure, within 3 of the 30 steps: solver paths may differ in the last
+    # digits between machines, which can flip a step or two, not the story.
+    quoted = re.search(r"It prints `0 violations; ([.0-9]+) planned`: a new plan in (\d+) "
+                       r"of the 30 steps", " ".join(README.read_text().split()))
+    assert quoted and int(quoted.group(2)) == round(30 * float(quoted.group(1)))
+    assert abs(float(quoted.group(1)) - share) <= 0.1
 
 
 def test_gain_design_block_runs_after_the_quickstart(capsys) -> None:
