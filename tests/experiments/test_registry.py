@@ -163,8 +163,8 @@ def test_the_readme_pendulum_table_is_the_recorded_pendulum_runs() -> None:
 
 
 def test_the_pendulum_reruns_with_the_current_defaults_equal_the_recorded_runs() -> None:
-    """The README's claim that both pendulum sweeps, rerun from commit 406d2e5 with
-    ``accept_feasible_iterates``, give the kept tables' numbers: every column but the
+    """The recorded README's claim that both pendulum sweeps, rerun from commit 406d2e5
+    with ``accept_feasible_iterates``, give the kept tables' numbers: every column but the
     run names and the timings is equal, as text, row by row."""
     recorded = Path(__file__).parents[2] / "experiments" / "recorded" / "pendulum-floor"
     for name in ("static", "dynamic"):
@@ -178,10 +178,10 @@ def test_the_pendulum_reruns_with_the_current_defaults_equal_the_recorded_runs()
         assert "final_information_gain" in compared and "coverage_share" in compared
         for a, b in zip(old, new):
             assert {k: a[k] for k in compared} == {k: b[k] for k in compared}
-    readme = " ".join((Path(__file__).parents[2] / "README.md").read_text().split())
-    assert ("Both sampled sweeps, rerun from commit 406d2e5 with `accept_feasible_iterates` "
-            "(on by default since), give the same information gains, plans and coverage"
-            ) in readme
+    notes = " ".join((recorded.parent / "README.md").read_text().split())
+    assert ("`static_table_406d2e5.csv` and `dynamic_table_406d2e5.csv` are the same two "
+            "sweeps rerun on 2026-12-22 from commit 406d2e5, with `accept_feasible_iterates "
+            "= true`: every number but the timings equals the tables above") in notes
 
 
 def test_the_readme_h0_table_is_the_recorded_h0_run() -> None:
