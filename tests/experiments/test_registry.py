@@ -297,9 +297,9 @@ def test_the_readme_noise_margin_figures_are_the_recorded_runs() -> None:
 
 
 def test_the_readme_tube_sizes_are_the_recorded_setups() -> None:
-    """The README's cart-pole tube sizes (the zonotope's and the ellipsoid's medians over
-    the six seeds per step, their ranges at steps 3 and 5) and the exact minimum's gain
-    over the blend, from ``cartpole_tube_sizes`` on the kept grid's setups: the first
+    """The README's cart-pole tube sizes per T (the zonotope's and the ellipsoid's medians
+    over the six seeds and their ranges, seed 0's at T = 3 and 5) and the exact minimum's
+    gain over the blend, from ``cartpole_tube_sizes`` on the kept grid's setups: the first
     episode's GP of each seed, from the origin, ``k = 0``, the LQR gains."""
     from experiments.diagnostics.cartpole_tube_sizes import tube_sizes
 
@@ -310,18 +310,15 @@ def test_the_readme_tube_sizes_are_the_recorded_setups() -> None:
                                         for seed in range(6)])
              for tube in ("zonotope", "ellipsoid") for weights in ("auto", "min")}
     medians = {key: np.median(value, axis=0) for key, value in sizes.items()}
-    zonotope, ellipsoid = medians["zonotope", "auto"], medians["ellipsoid", "auto"]
-    assert ("the largest half-width of the zonotope is "
-            f"{zonotope[0]:.3f}, {zonotope[1]:.3f}, {zonotope[2]:.3f}, {zonotope[3]:.3f} "
-            f"and {zonotope[4]:.2f} after steps 1 to 5") in readme
-    z = sizes["zonotope", "auto"]
-    assert (f"seeds; {z[:, 2].min():.3f}-{z[:, 2].max():.3f} at step 3 and "
-            f"{z[:, 4].min():.2f}-{z[:, 4].max():.2f} at step 5)") in readme
-    e = sizes["ellipsoid", "auto"]
-    assert (f"reaches {ellipsoid[0]:.3f}, {ellipsoid[1]:.3f}, {ellipsoid[2]:.3f}, "
-            f"{ellipsoid[3]:.2f} and {ellipsoid[4]:.2f} ({e[:, 2].min():.2f}-"
-            f"{e[:, 2].max():.2f} at step 3, {e[:, 4].min():.1f}-{e[:, 4].max():.1f} at "
-            "step 5)") in readme
+    def cell(tube: str, t: int) -> str:
+        values = sizes[tube, "auto"][:, t]
+        return (f"{np.median(values):.3g} ({values.min():.3g}-{values.max():.3g})")
+
+    for t in range(5):
+        assert f"| {t + 1} | {cell('zonotope', t)} | {cell('ellipsoid', t)} |" in readme
+    z, e = sizes["zonotope", "auto"][0], sizes["ellipsoid", "auto"][0]
+    assert (f"Seed 0's are {z[2]:.3g} and {z[4]:.3g} (zonotope) and {e[2]:.3g} and "
+            f"{e[4]:.3g} (ellipsoid) at T = 3 and 5") in readme
     gain = {tube: [100 * (1 - medians[tube, "min"][t] / medians[tube, "auto"][t])
                    for t in (2, 4)] for tube in ("zonotope", "ellipsoid")}
     assert (f"the zonotope {gain['zonotope'][0]:.1f} % smaller at T = 3 and "
