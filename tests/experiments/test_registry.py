@@ -92,18 +92,47 @@ def test_nothing_but_units_writes_a_unit_key(name, quick_run, tmp_path, monkeypa
     assert f"{len(renamed(config))} of {len(renamed(config))} units finished" in out
 
 
+def _assert_readme_holds(table: list[str]) -> None:
+    """The README holds ``table``'s lines as one block (tables may share rows, so every
+    place its first data row stands is tried)."""
+    readme = (Path(__file__).parents[2] / "README.md").read_text().splitlines()
+    starts = [i - 2 for i, line in enumerate(readme) if line == table[2]]
+    assert any(readme[i:i + len(table)] == table for i in starts), table
+
+
 def _recorded_cartpole_table(name: str) -> tuple[Path, dict, list[str]]:
     """The directory and summary of ``experiments/recorded/NAME`` and the markdown table
     its per-controller rows print (``status --markdown``), after asserting that the
-    README holds that table row by row (found by its first data row: the header repeats)."""
+    README holds that table row by row."""
     recorded = Path(__file__).parents[2] / "experiments" / "recorded" / name
     summary = json.loads((recorded / "summary.json").read_text())
     table = cartpole_episodes.markdown_rows(cartpole_episodes.Config(),
                                             summary["controllers"]).splitlines()
-    readme = (Path(__file__).parents[2] / "README.md").read_text().splitlines()
-    start = readme.index(table[2]) - 2
-    assert readme[start:start + len(table)] == table
+    _assert_readme_holds(table)
     return recorded, summary, table
+
+
+def test_the_readme_holds_the_full_grid_in_progress_as_it_stands() -> None:
+    """The README's table of the full grid with the current defaults is what ``status
+    --markdown`` prints for the kept run directory, whose finished units the README
+    counts; that run is the default grid, and its H = 0 rows equal the H = 0 run's."""
+    from experiments.status import markdown_status, run_progress
+
+    root = Path(__file__).parents[2]
+    run = RunDir(next((root / "experiments" / "recorded").glob("in-progress/cartpole-*")))
+    table = markdown_status(run).splitlines()
+    _assert_readme_holds(table)
+    progress = run_progress(run)
+    readme = " ".join((root / "README.md").read_text().split())
+    assert (f"holds it as it stands: {len(progress['finished'])} of 144 units, no failed "
+            "episode") in readme
+    assert all(row.split("|")[2].strip() == "0" for row in table[2:])   # none failed
+    config = cartpole_episodes.Config()
+    assert [unit["key"] for unit in cartpole_episodes.units(config)] == [
+        unit["key"] for unit in cartpole_episodes.units(progress["config"])]
+    _, _, h0 = _recorded_cartpole_table("cartpole-h0-invariance")
+    assert [row for row in table if ", H = 0 |" in row] == h0[2:2 + sum(
+        ", H = 0 |" in row for row in table)]
 
 
 def test_the_readme_table_is_the_recorded_grid_summary() -> None:
@@ -122,6 +151,54 @@ def test_the_readme_table_is_the_recorded_grid_summary() -> None:
     with open(recorded / "table.csv") as handle:
         assert list(csv.DictReader(handle))[5]["final_cost"] == str(
             summary["rows"][5]["final_cost"])
+
+
+def test_the_readme_bullets_on_the_full_grid_are_its_units() -> None:
+    """The README's bullets on the full grid in progress, from its finished unit files
+    (T with all four H finished): the plan shares, the costs of episode 8 and where the
+    cart ends episode 8, as ranges over the controllers (means over the seeds)."""
+    from experiments.status import run_progress
+
+    root = Path(__file__).parents[2]
+    run = RunDir(next((root / "experiments" / "recorded").glob("in-progress/cartpole-*")))
+    finished = {unit["key"] for unit in run_progress(run)["finished"]}
+    config = cartpole_episodes.Config()
+    per = {}
+    for T in config.horizons:
+        keys = {H: [f"safempc-T{T}-H{H}-s{seed}" for seed in config.seeds]
+                for H in config.perf_horizons}
+        if not all(key in finished for group in keys.values() for key in group):
+            continue
+        for H, group in keys.items():
+            units = [load_npz(run.unit_path(key)) for key in group]
+            per[T, H] = (np.mean([u["n_plan"].sum() / u["n_plan"].size / 50 for u in units]),
+                         np.mean([u["cost"][-1] for u in units]),
+                         np.mean([u["states"][-1, -1, 0] for u in units]))
+    assert {T for T, _ in per} >= {1, 2, 3}
+    readme = " ".join((root / "README.md").read_text().split())
+
+    def span(Ts, Hs, index, digits, percent=False):
+        values = [per[T, H][index] * (100 if percent else 1) for T, H in per
+                  if T in Ts and H in Hs]
+        low, high = min(values), max(values)
+        if digits == 0:
+            return f"{low:,.0f}", f"{high:,.0f}"
+        return f"{low:.{digits}f}", f"{high:.{digits}f}"
+
+    middle = {T for T, _ in per} & {3, 4}
+    low, high = span(middle, {0, 5, 10, 15}, 0, 0, True)
+    assert f"new plan in {low}-{high} % of all steps" in readme
+    low, high = span(set(config.horizons), {10, 15}, 1, 0)
+    assert f"episode 8 is {low}-{high} for every T" in readme
+    low, high = span(set(config.horizons), {0, 5}, 1, 0)
+    assert f"against {low}-{high} with H = 0 or 5" in readme
+    low, high = span(set(config.horizons), {10, 15}, 2, 1)
+    assert f"ends episode 8 at x = {low}-{high} on the way" in readme
+    high, low = span(set(config.horizons), {0, 5}, 2, 1)   # negative: the larger first
+    assert f"it ends at x = {low} to {high}, away from it" in readme
+    low, high = span(set(config.horizons), {10, 15}, 0, 0, True)
+    low0, high0 = span(set(config.horizons), {0, 5}, 0, 0, True)
+    assert f"({low}-{high} % of the steps against {low0}-{high0} %)" in readme
 
 
 def _pendulum_gains(recorded: Path, name: str, setting: str | None = None) -> list[float]:
