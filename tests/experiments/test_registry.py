@@ -155,14 +155,17 @@ def test_the_readme_table_is_the_recorded_grid_summary() -> None:
 
 def test_the_readme_bullets_on_the_full_grid_are_its_units() -> None:
     """The README's bullets on the full grid in progress, from its finished unit files
-    (T with all four H finished): the plan shares, the costs of episode 8 and where the
-    cart ends episode 8, as ranges over the controllers (means over the seeds)."""
+    (T with all four H finished): the plan shares, the costs of episode 8, where the cart
+    ends episode 8 and the share of steps that start in X_safe, as ranges over the
+    controllers (means over the seeds)."""
+    from experiments.diagnostics.cartpole_plan_shares import plan_shares
     from experiments.status import run_progress
 
     root = Path(__file__).parents[2]
     run = RunDir(next((root / "experiments" / "recorded").glob("in-progress/cartpole-*")))
     finished = {unit["key"] for unit in run_progress(run)["finished"]}
     config = cartpole_episodes.Config()
+    safe_set = cartpole_episodes.safe_set(config)
     per = {}
     for T in config.horizons:
         keys = {H: [f"safempc-T{T}-H{H}-s{seed}" for seed in config.seeds]
@@ -171,9 +174,11 @@ def test_the_readme_bullets_on_the_full_grid_are_its_units() -> None:
             continue
         for H, group in keys.items():
             units = [load_npz(run.unit_path(key)) for key in group]
+            counts = sum(plan_shares(u["states"], u["feasible"], safe_set) for u in units)
             per[T, H] = (np.mean([u["n_plan"].sum() / u["n_plan"].size / 50 for u in units]),
                          np.mean([u["cost"][-1] for u in units]),
-                         np.mean([u["states"][-1, -1, 0] for u in units]))
+                         np.mean([u["states"][-1, -1, 0] for u in units]),
+                         counts[1] / (counts[1] + counts[3]))
     assert {T for T, _ in per} >= {1, 2, 3}
     readme = " ".join((root / "README.md").read_text().split())
 
@@ -199,6 +204,10 @@ def test_the_readme_bullets_on_the_full_grid_are_its_units() -> None:
     low, high = span(set(config.horizons), {10, 15}, 0, 0, True)
     low0, high0 = span(set(config.horizons), {0, 5}, 0, 0, True)
     assert f"({low}-{high} % of the steps against {low0}-{high0} %)" in readme
+    low, high = span(set(config.horizons), {10, 15}, 3, 0, True)
+    low0, high0 = span(set(config.horizons), {0, 5}, 3, 0, True)
+    assert f"({low}-{high} % of their steps start in X_safe, against {low0}-{high0} %)" \
+        in readme
 
 
 def _pendulum_gains(recorded: Path, name: str, setting: str | None = None) -> list[float]:
