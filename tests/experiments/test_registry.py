@@ -193,8 +193,11 @@ def test_the_readme_bullets_on_the_full_grid_are_its_units() -> None:
     middle = {T for T, _ in per} & {3, 4}
     low, high = span(middle, {0, 5, 10, 15}, 0, 0, True)
     assert f"new plan in {low}-{high} % of all steps" in readme
+    complete = sorted({T for T, _ in per})
+    assert complete == list(range(1, complete[-1] + 1))
     low, high = span(set(config.horizons), {10, 15}, 1, 0)
-    assert f"episode 8 is {low}-{high} for every T" in readme
+    assert (f"For T = 1 to {complete[-1]}, with H = 10 or 15 the cost of episode 8 is "
+            f"{low}-{high}") in readme
     low, high = span(set(config.horizons), {0, 5}, 1, 0)
     assert f"against {low}-{high} with H = 0 or 5" in readme
     low, high = span(set(config.horizons), {10, 15}, 2, 1)
