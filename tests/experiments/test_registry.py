@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -211,6 +212,43 @@ def test_the_readme_bullets_on_the_full_grid_are_its_units() -> None:
     low0, high0 = span(set(config.horizons), {0, 5}, 3, 0, True)
     assert f"({low}-{high} % of their steps start in X_safe, against {low0}-{high0} %)" \
         in readme
+
+
+def test_the_readme_compares_the_full_grid_with_its_run_without_invariance() -> None:
+    """The README's comparison of the full grid in progress with the same grid without the
+    invariance rows (its kept table): new plans per 2,400 steps over every finished T = 1
+    to 4 row, and the episode-8 costs with H = 10 or 15."""
+    from experiments.status import markdown_status
+
+    root = Path(__file__).parents[2]
+    recorded = root / "experiments" / "recorded"
+    run = RunDir(next(recorded.glob("in-progress/cartpole-*")))
+
+    def rows(lines: list[str]) -> dict[tuple[int, int], tuple[int, int]]:
+        found = {}
+        for line in lines:
+            match = re.match(r"\| SafeMPC T = (\d), H = (\d+) \| \d+ \| [\d,]+ \| ([\d,]+) \| "
+                             r"([\d,]+) /", line)
+            if match and int(match.group(1)) <= 4:
+                T, H, cost, plans = match.groups()
+                found[int(T), int(H)] = (int(cost.replace(",", "")),
+                                         int(plans.replace(",", "")))
+        return found
+
+    new = rows(markdown_status(run).splitlines())
+    old = rows((recorded / "cartpole-no-invariance" / "table.md").read_text().splitlines())
+    assert len(new) == len(old) == 16
+
+    def span(table, index, Hs=(0, 5, 10, 15)):
+        values = [v[index] for (T, H), v in table.items() if H in Hs]
+        return f"{min(values):,}-{max(values):,}"
+
+    readme = " ".join((root / "README.md").read_text().split())
+    assert (f"plans in more steps at every H ({span(new, 1)} of 2,400 against "
+            f"{span(old, 1)} for T = 1 to 4)") in readme
+    assert (f"episode 8 costs more ({span(new, 0, (10, 15))} against "
+            f"{span(old, 0, (10, 15))};") in readme
+    assert all(new[key][1] > old[key][1] for key in new)   # more plans in every row
 
 
 def _pendulum_gains(recorded: Path, name: str, setting: str | None = None) -> list[float]:
