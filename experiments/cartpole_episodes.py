@@ -92,10 +92,11 @@ class Config(CommonConfig):
         solution), which makes a short horizon plan like the long one. With Q and no
         performance trajectory (H = 0) the plans drive the cart away from the target (a
         nominal T = 3 MPC with a perfect model on the true plant drifts from x = -1 to
-        -7.1 in 50 steps; with "lqr" it reaches 2.49). Measured for SafeMPC (seed 0, T = 3,
-        H = 0, 3 episodes): with "lqr" the cost falls from 284 to 190 (with Q it rises from
-        about 1,000 to 1,500), but the cart then runs out of X_safe at speed and plans in
-        35 % of the steps (about 55 % with Q).
+        -7.1 in 50 steps; with "lqr" it reaches 2.49). For SafeMPC with the current
+        defaults (seed 0, T = 3, H = 0, 3 episodes) "lqr" costs 434, 339 and 254 against
+        768, 752 and 701 with Q, and plans in 63 % of the steps against 93 % (the README's
+        cart-pole section; an earlier measurement, before the invariance rows, gave 35
+        against about 55 %).
     feedback_gain_scale : float, default 1.0
         The tube's feedback gains are this multiple of the LQR gain of the prior with the
         backup's weights (1: the controller's default gains); the start of the design.
