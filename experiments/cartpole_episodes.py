@@ -15,8 +15,9 @@ horizon. Units are (controller, horizons, seed); each checkpoints after every ep
 the batches to rebuild the GP exactly.
 
 With ``noise_probability`` p > 0 the SafeMPC tubes bound the plant's process noise
-(``noise_shape``: the ellipsoid that holds all ``episode_length`` noise draws of an
-episode with probability p, :func:`noise_bound`); the default p = 0 leaves the noise out
+(``CommonConfig.noise_fields``: the box, for the zonotope, or the ellipsoid that holds
+all ``episode_length`` noise draws of an episode with probability p,
+:func:`noise_bound`); the default p = 0 leaves the noise out
 of the tube, and the terminal set's ``safe_set_scale`` is a margin against it, not a
 bound (``experiments/README.md`` says why). Every unit records, per step, how far the
 true (noise-free) residual lay from the GP's mean in units of its std, scored by the GP of
@@ -279,12 +280,11 @@ def mpc_config(config: Config, unit: dict[str, Any], plant: sm.CartPole,
                     performance=performance, feedback_gains=gains,
                     **config.controller_settings())
     if unit["controller"] == "safempc":
-        bound = noise_bound(config, plant)
         return sm.SafeMPCConfig.for_plant(plant, horizon=T, lipschitz=lipschitz,
                                           safe_set=safe_set(config),
                                           terminal_invariance=terminal_invariance(config, backup),
-                                          noise_shape=None if bound is None else bound.shape,
-                                          tube=config.tube, **settings)
+                                          tube=config.tube, **settings,
+                                          **config.noise_fields(plant, config.episode_length))
     return sm.CautiousMPCConfig.for_plant(plant, horizon=T, **settings)
 
 
@@ -389,7 +389,7 @@ def collect(config: Config, run: RunDir) -> tuple[dict[str, np.ndarray], dict[st
     return metrics, {"rows": [summary_row(config, unit, u) for unit, u in finished],
                      "controllers": controller_rows(config, finished),
                      **noise_summary(sm.CartPole(), noise_bound(config, sm.CartPole()),
-                                    safe_set(config))}
+                                    config.tube, safe_set(config))}
 
 
 def status_rows(config: Config, finished: Finished) -> tuple[str, list[dict[str, Any]]]:

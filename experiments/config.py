@@ -97,10 +97,11 @@ class CommonConfig:
         The hyperparameter fit constrains each lengthscale to at least this multiple of
         the fit data's spacing (``SetupRecipe.lengthscale_floor``; 0: unconstrained).
     noise_probability : float, default 0.0
-        With p > 0 the SafeMPC tubes bound the plant's process noise by the ellipsoid that
-        holds all of a unit's noise draws (the experiment's :func:`noise_steps`) with
-        probability p (:func:`noise_bound`; 0.99 is the stated choice); 0: the tube
-        ignores the noise. Off by default for now: with p = 0.99 the pendulum (seed 0)
+        With p > 0 the SafeMPC tubes bound the plant's process noise by a set that holds
+        all of a unit's noise draws (an episode's, or a unit's, steps) with
+        probability p (:meth:`noise_bound`; 0.99 is the stated choice): the zonotope by
+        a box, the ellipsoid by an ellipsoid (:meth:`noise_fields`); 0: the tube ignores
+        the noise. Off by default for now: with p = 0.99 the pendulum (seed 0)
         finds no plan from the origin at T = 3 or 5, and the cart-pole's safe set is not
         invariant under the backup with that noise box (sampled states leave X), so the
         noise-robust premise does not hold there yet.
@@ -170,6 +171,13 @@ class CommonConfig:
         if self.noise_probability == 0.0 or not np.any(std > 0):
             return None
         return gaussian_noise_bound(std, self.noise_probability, steps)
+
+    def noise_fields(self, plant: Any, steps: int) -> dict[str, Any]:
+        """The ``SafeMPCConfig`` noise field of the tube: :meth:`noise_bound` for the
+        config's ``tube`` (``NoiseBound.for_tube``: the box for a zonotope, the ellipsoid
+        for an ellipsoid), or nothing without a bound."""
+        bound = self.noise_bound(plant, steps)
+        return {} if bound is None else bound.for_tube(self.tube)
 
     def solver_options(self) -> sm.IpoptOptions:
         """The Ipopt options of every controller of the experiment."""

@@ -12,8 +12,8 @@ whole: a killed run resumes by skipping finished units and rerunning the interru
 from its start, which gives exactly the numbers of an uninterrupted run.
 
 With ``noise_probability`` p > 0 the tubes bound the plant's process noise
-(``noise_shape``, :func:`noise_bound`: all ``iterations`` draws of a unit with
-probability p); the default p = 0 leaves it out (``experiments/README.md`` says why).
+(``CommonConfig.noise_fields``, :func:`noise_bound`: all ``iterations`` draws of a
+unit with probability p); the default p = 0 leaves it out (``experiments/README.md`` says why).
 Every step records
 ``|g - mean| / std`` of the true (noise-free) residual under the GP of that step, before
 the step's transition was added (``coverage_ratio``); the summary states the share within
@@ -126,12 +126,11 @@ def mpc_config(config: Config, plant: Any, setting: str, horizon: int,
                lipschitz: sm.LipschitzConstants | sm.GuaranteedTerms) -> sm.SafeMPCConfig:
     """The SafeMPC configuration of one setting (the config's tube, the noise bound of
     :func:`noise_bound`)."""
-    bound = noise_bound(config, plant)
-    noise = None if bound is None else bound.shape
+    noise = config.noise_fields(plant, config.iterations)
     if setting == "exploration":
         return sm.SafeMPCConfig.for_plant(plant, horizon=horizon, lipschitz=lipschitz,
                                           beta=config.beta, objective="exploration",
-                                          tube=config.tube, noise_shape=noise,
+                                          tube=config.tube, **noise,
                                           **config.controller_settings())
     H = config.perf_horizon or horizon
     performance = sm.PerformanceTrajectory(
@@ -140,8 +139,7 @@ def mpc_config(config: Config, plant: Any, setting: str, horizon: int,
     return sm.SafeMPCConfig.for_plant(plant, horizon=horizon, lipschitz=lipschitz,
                                       beta=config.beta, objective="exploration_performance",
                                       performance=performance, tube=config.tube,
-                                      noise_shape=noise,
-                                      **config.controller_settings())
+                                      **noise, **config.controller_settings())
 
 
 def run_unit(config: Config, unit: dict[str, Any], io: UnitIO, progress: Progress) -> None:
@@ -216,7 +214,8 @@ def collect(config: Config, run: RunDir) -> tuple[dict[str, np.ndarray], dict[st
                    settings=np.array(config.settings))
     rows = [summary_row(config, unit, u) for unit, u in zip(units(config), loaded)]
     return metrics, {"rows": rows,
-                     **noise_summary(sm.InvertedPendulum(), noise_bound(config, sm.InvertedPendulum()))}
+                     **noise_summary(sm.InvertedPendulum(),
+                                     noise_bound(config, sm.InvertedPendulum()), config.tube)}
 
 
 def summary_row(config: Config, unit: dict[str, Any], u: dict[str, np.ndarray]

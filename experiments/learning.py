@@ -186,26 +186,31 @@ def coverage_summary(ratios: np.ndarray | None, beta: float) -> dict[str, Any]:
 NOISE_CHECK_SAMPLES = 400
 
 
-def noise_summary(plant: Any, bound: Any, safe_set: sm.Polytope | None = None
+def noise_summary(plant: Any, bound: Any, tube: str, safe_set: sm.Polytope | None = None
                   ) -> dict[str, Any]:
     """The tube's noise bound and the safe set's check under that noise, as summary fields.
 
     The check is ``safempc.verify_safe_set`` of ``safe_set`` and the plant's backup with
-    ``noise_shape``, for ``bound.steps`` steps: a random corner of the noise box at every
-    step, from :data:`NOISE_CHECK_SAMPLES` initial states, drawn from ``default_rng(0)``.
+    the tube's noise set (``bound.for_tube(tube)``), for ``bound.steps`` steps: a random
+    corner of its box at every step, from :data:`NOISE_CHECK_SAMPLES` initial states,
+    drawn from ``default_rng(0)``.
 
     Parameters
     ----------
     plant : sm.InvertedPendulum or sm.CartPole
     bound : safempc.models.noise.NoiseBound or None
         The tube's noise bound; None: the tube ignores the noise.
+    tube : {"ellipsoid", "zonotope"}
+        The experiment's tube: the zonotope adds ``bound.box``, the ellipsoid
+        ``bound.shape``, whose bounding box the check then uses.
     safe_set : Polytope, optional
         The terminal set to check; default: the plant's safe set.
 
     Returns
     -------
     dict
-        ``noise_probability``, ``noise_steps``, ``noise_box`` and ``safe_set_noise``:
+        ``noise_probability``, ``noise_steps``, ``noise_box`` (the box of the check) and
+        ``safe_set_noise``:
         whether the check passed (no state left ``X``, every final state back in the safe
         set), how many states left ``X`` and how many ended outside the safe set. All None
         without a bound.
@@ -218,9 +223,9 @@ def noise_summary(plant: Any, bound: Any, safe_set: sm.Polytope | None = None
                                 sm.Polytope(*plant.safe_set) if safe_set is None else safe_set,
                                 None if state is None else sm.Polytope(*state, bounded=False),
                                 n_samples=NOISE_CHECK_SAMPLES, horizon=bound.steps,
-                                rng=np.random.default_rng(0), noise_shape=bound.shape)
+                                rng=np.random.default_rng(0), **bound.for_tube(tube))
     return {"noise_probability": bound.probability, "noise_steps": bound.steps,
-            "noise_box": bound.box.tolist(),
+            "noise_box": report.noise_box.tolist(),
             "safe_set_noise": {"passed": report.passed, "n_checked": report.n_checked,
                                "left_constraints": report.n_left_constraints,
                                "ended_outside": report.n_not_converged,

@@ -15,8 +15,8 @@ with the fixed hyperparameters, after every iteration. Units are
 the generator state), and a resumed unit replays the additions to rebuild the GP exactly.
 
 With ``noise_probability`` p > 0 the tubes bound the plant's process noise
-(``noise_shape``, :func:`noise_bound`: all ``iterations`` draws of a unit with
-probability p); the default p = 0 leaves it out (``experiments/README.md`` says why).
+(``CommonConfig.noise_fields``, :func:`noise_bound`: all ``iterations`` draws of a
+unit with probability p); the default p = 0 leaves it out (``experiments/README.md`` says why).
 Every sample
 records ``|g - mean| / std`` of the true (noise-free) residual under the GP before it was
 added (``coverage_ratio``); the summary states the share within ``beta`` per output.
@@ -117,11 +117,10 @@ def mpc_config(config: Config, plant: Any, horizon: int,
     """The SafeMPC configuration of a unit: objective "initial_std", ``x_0`` free in the
     state box, the config's tube, the noise bound of :func:`noise_bound`."""
     box = np.array(config.state_box)
-    bound = noise_bound(config, plant)
     return sm.SafeMPCConfig.for_plant(
         plant, horizon=horizon, lipschitz=lipschitz, beta=config.beta, tube=config.tube,
         objective="initial_std", initial_state_set=sm.Polytope.from_box(-box, box),
-        noise_shape=None if bound is None else bound.shape, **config.controller_settings())
+        **config.noise_fields(plant, config.iterations), **config.controller_settings())
 
 
 def run_unit(config: Config, unit: dict[str, Any], io: UnitIO, progress: Progress) -> None:
@@ -202,7 +201,8 @@ def collect(config: Config, run: RunDir) -> tuple[dict[str, np.ndarray], dict[st
     rows = [summary_row(config, unit, u) for unit, u in zip(units(config), loaded)]
     return metrics, {"rows": rows, "infeasible_policy": "an iteration without a feasible "
                      "restart samples nothing and is counted in infeasible_iterations",
-                     **noise_summary(sm.InvertedPendulum(), noise_bound(config, sm.InvertedPendulum()))}
+                     **noise_summary(sm.InvertedPendulum(),
+                                     noise_bound(config, sm.InvertedPendulum()), config.tube)}
 
 
 def summary_row(config: Config, unit: dict[str, Any], u: dict[str, np.ndarray]

@@ -9,9 +9,21 @@ draws the ellipsoid
 
 holds each draw with probability exactly ``q`` (``w^T diag(s^2)^{-1} w`` is chi-square
 with ``n_x`` degrees of freedom) and all ``steps`` draws with probability exactly ``p``.
-Its bounding box ``|w_i| <= sqrt(c) s_i`` (what a zonotope tube adds) holds them at least
-as often. ``W`` is the ``noise_shape`` of :class:`safempc.SafeMPCConfig`. Coordinates with
-``s_i = 0`` get no width (that draw is exactly zero).
+``W`` is the ``noise_shape`` of :class:`safempc.SafeMPCConfig`, the set an ellipsoid tube
+adds.
+
+A zonotope tube adds a box, and the box need not be the ellipsoid's bounding box
+``|w_i| <= sqrt(c) s_i``. The coordinates of ``w`` are independent, so the box
+
+    |w_i| <= r s_i,  r = Phi^{-1}((1 + q^(1/m)) / 2),  m = #{i : s_i > 0},
+
+holds each of the ``m`` noisy coordinates with probability ``q^(1/m)``, a draw with
+probability exactly ``q`` and all ``steps`` draws with probability exactly ``p``, as the
+ellipsoid does. It is the narrower of the two for ``m >= 2`` (the bounding box holds a draw
+with a probability above ``q``): ``r = 4.05`` against ``sqrt(c) = 4.69`` at ``p = 0.99``
+over 50 steps with 4 states, 14 % narrower. That box is ``noise_box`` of
+:class:`safempc.SafeMPCConfig`. Coordinates with ``s_i = 0`` get no width in either set
+(that draw is exactly zero).
 """
 
 from __future__ import annotations
@@ -20,12 +32,13 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.stats import chi2
+from scipy.stats import chi2, norm
 
-from ._validation import as_vector, check_nonnegative
+from ._validation import as_matrix, as_vector, check_nonnegative, check_symmetric_psd
 from .exceptions import ParameterError
 
-__all__ = ["NoiseBound", "gaussian_noise_bound"]
+__all__ = ["NoiseBound", "gaussian_noise_bound", "check_noise_set", "noise_ellipsoid",
+           "noise_half_widths"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -38,14 +51,18 @@ class NoiseBound:
         ``W``: every one of ``steps`` draws lies in ``E(0, W)`` with probability
         ``probability``.
     box : ndarray, shape (n_x,)
-        Half-widths ``sqrt(W_ii)`` of the ellipsoid's bounding box.
+        Half-widths ``r s_i`` of the box that holds all ``steps`` draws with probability
+        ``probability`` (module docstring); narrower than the ellipsoid's bounding box
+        ``sqrt(W_ii)`` with two or more noisy coordinates.
     probability : float
         ``p``, over all ``steps`` draws.
     steps : int
     per_step : float
         ``q = p^(1 / steps)``, the probability of one draw.
     radius : float
-        ``sqrt(c)``: the box is ``radius * noise_std``.
+        ``sqrt(c)``: the ellipsoid's semi-axes are ``radius * noise_std``.
+    box_radius : float
+        ``r``: the box is ``box_radius * noise_std``.
     """
 
     shape: NDArray[np.float64]
@@ -54,6 +71,7 @@ class NoiseBound:
     steps: int
     per_step: float
     radius: float
+    box_radius: float
 
     def contains(self, draws: ArrayLike) -> NDArray[np.bool_]:
         """Whether each draw lies in ``E(0, W)``.
@@ -73,10 +91,47 @@ class NoiseBound:
         exact = np.all((std > 0) | (w == 0), axis=-1)
         return exact & (np.sum(scaled ** 2, axis=-1) <= 1.0 + 1e-12)
 
+    def for_tube(self, tube: str) -> dict[str, NDArray[np.float64]]:
+        """The :class:`safempc.SafeMPCConfig` field of this bound for a tube: ``noise_box``
+        for ``"zonotope"`` (the narrower box), ``noise_shape`` for ``"ellipsoid"``.
+
+        Parameters
+        ----------
+        tube : {"ellipsoid", "zonotope"}
+
+        Returns
+        -------
+        dict
+            ``{"noise_box": box}`` or ``{"noise_shape": shape}``, to pass as keywords.
+
+        Raises
+        ------
+        ParameterError
+            Another ``tube``.
+        """
+        if tube == "zonotope":
+            return {"noise_box": self.box.copy()}
+        if tube == "ellipsoid":
+            return {"noise_shape": self.shape.copy()}
+        raise ParameterError(f"tube must be 'ellipsoid' or 'zonotope', got {tube!r}")
+
+    def in_box(self, draws: ArrayLike) -> NDArray[np.bool_]:
+        """Whether each draw lies in the box ``|w_i| <= box_i``.
+
+        Parameters
+        ----------
+        draws : array_like, shape (..., n_x)
+
+        Returns
+        -------
+        ndarray of bool, shape (...)
+        """
+        return np.all(np.abs(np.asarray(draws, dtype=float)) <= self.box, axis=-1)
+
 
 def gaussian_noise_bound(noise_std: ArrayLike, probability: float, steps: int) -> NoiseBound:
-    """The ellipsoid that holds ``steps`` draws of ``N(0, diag(noise_std^2))`` with
-    probability ``probability`` (module docstring).
+    """The ellipsoid and the box that each hold ``steps`` draws of
+    ``N(0, diag(noise_std^2))`` with probability ``probability`` (module docstring).
 
     Parameters
     ----------
@@ -105,8 +160,70 @@ def gaussian_noise_bound(noise_std: ArrayLike, probability: float, steps: int) -
     if isinstance(steps, bool) or int(steps) != steps or steps < 1:
         raise ParameterError(f"steps must be an integer >= 1, got {steps!r}")
     per_step = p ** (1.0 / int(steps))
-    # the tail 1 - q without cancellation
+    # the tails 1 - q and 1 - q^(1/m) without cancellation
     radius = float(np.sqrt(chi2.isf(-np.expm1(np.log(p) / int(steps)), df=std.size)))
+    noisy = max(int(np.count_nonzero(std > 0)), 1)
+    box_radius = float(norm.isf(-np.expm1(np.log(p) / (int(steps) * noisy)) / 2.0))
     shape = np.diag((radius * std) ** 2)
-    return NoiseBound(shape=shape, box=radius * std, probability=p, steps=int(steps),
-                      per_step=per_step, radius=radius)
+    return NoiseBound(shape=shape, box=box_radius * std, probability=p, steps=int(steps),
+                      per_step=per_step, radius=radius, box_radius=box_radius)
+
+
+def check_noise_set(noise_shape: ArrayLike | None, noise_box: ArrayLike | None, n_x: int
+                    ) -> tuple[NDArray[np.float64] | None, NDArray[np.float64] | None]:
+    """Validate a bound of additive noise, given as an ellipsoid ``E(0, W)`` or as a box
+    ``|w_i| <= b_i``, not both.
+
+    Parameters
+    ----------
+    noise_shape : array_like, shape (n_x, n_x), or None
+        ``W``, symmetric positive semi-definite.
+    noise_box : array_like, shape (n_x,), or None
+        ``b``, finite and >= 0.
+    n_x : int
+
+    Returns
+    -------
+    (ndarray, shape (n_x, n_x), or None; ndarray, shape (n_x,), or None)
+        The checked ``W`` and ``b``.
+
+    Raises
+    ------
+    ParameterError
+        Both are given, ``W`` is not symmetric PSD or ``b`` has a negative or non-finite
+        entry.
+    DimensionError
+        A shape does not fit ``n_x``.
+    """
+    if noise_shape is not None and noise_box is not None:
+        raise ParameterError("give the noise bound as noise_shape (an ellipsoid) or as "
+                             "noise_box (a box), not both")
+    shape = None if noise_shape is None else check_symmetric_psd(
+        as_matrix(noise_shape, "noise_shape", n_x, n_x), "noise_shape")
+    box = None
+    if noise_box is not None:
+        box = as_vector(noise_box, "noise_box", n_x)
+        if np.any(box < 0):
+            raise ParameterError(f"noise_box must be >= 0, got {box.tolist()}")
+    return shape, box
+
+
+def noise_ellipsoid(noise_shape: NDArray[np.float64] | None,
+                    noise_box: NDArray[np.float64] | None) -> NDArray[np.float64] | None:
+    """The shape of an ellipsoid ``E(0, .)`` that contains the noise bound: ``noise_shape``
+    itself, or for a box ``b`` with ``m`` positive entries ``m diag(b^2)`` (a point of the
+    box has ``sum_{b_i > 0} (w_i / b_i)^2 <= m``); None without a bound. Arguments as
+    returned by :func:`check_noise_set`."""
+    if noise_box is None:
+        return None if noise_shape is None else noise_shape.copy()
+    return max(int(np.count_nonzero(noise_box > 0)), 1) * np.diag(noise_box ** 2)
+
+
+def noise_half_widths(noise_shape: NDArray[np.float64] | None,
+                      noise_box: NDArray[np.float64] | None) -> NDArray[np.float64] | None:
+    """Half-widths of a box ``|w_i| <= b_i`` that contains the noise bound: ``noise_box``
+    itself, or the bounding box ``sqrt(W_ii)`` of ``E(0, W)``; None without a bound.
+    Arguments as returned by :func:`check_noise_set`."""
+    if noise_shape is None:
+        return None if noise_box is None else noise_box.copy()
+    return np.sqrt(np.maximum(np.diag(noise_shape), 0.0))

@@ -24,7 +24,7 @@ refined). A cell passes at level ``c`` when its tube lies in ``X`` at steps ``1.
 
 **What holds.** If every cell that meets ``V(c)``, ``c <= c_max``, passes, then for every
 ``x_0`` in ``V(c)`` the true closed loop ``x_{t+1} = f(x_t, pi(x_t))`` (+ noise in
-``E(0, W)`` with ``noise_shape``; without it the certainty-equivalent system, as in the
+``E(0, W)`` with ``noise_shape``, in the box with ``noise_box``; without it the certainty-equivalent system, as in the
 source) has ``x_t`` in ``X`` for all ``t >= 0`` and ``x_{jk}`` in ``V(c)`` for all
 ``j``: ``x_0`` lies in a passing cell, whose tube holds ``x_1 .. x_k``, so
 ``x_1 .. x_{k-1}`` lie in ``X`` and ``x_k`` in ``V(c)`` (in ``X``, as ``c <= c_max``);
@@ -78,6 +78,7 @@ def certify_recurrent_set(prior: PriorModel, model: ResidualModel, backup: LQRBa
                           steps: int, *, state_constraints: Polytope | None = None,
                           lyapunov: ArrayLike | None = None, max_level: float | None = None,
                           noise_shape: ArrayLike | None = None,
+                          noise_box: ArrayLike | None = None,
                           points_per_dim: int | None = None, max_cells: int = 200_000,
                           min_radius: float = 1e-6, batch: int = 2_000
                           ) -> SafeSetCertificate:
@@ -109,6 +110,8 @@ def certify_recurrent_set(prior: PriorModel, model: ResidualModel, backup: LQRBa
         Largest level to examine; required without state constraints.
     noise_shape : array_like, shape (n_x, n_x), optional
         ``W`` of a bound ``E(0, W)`` on the process noise (default: none).
+    noise_box : array_like, shape (n_x,), optional
+        Or the half-widths of a box bounding it (not with ``noise_shape``).
     points_per_dim : int, optional
         Initial grid per dimension (default: 41 for n_x <= 2, 15 for 3, 9 for more).
     max_cells : int, default 200000
@@ -135,7 +138,8 @@ def certify_recurrent_set(prior: PriorModel, model: ResidualModel, backup: LQRBa
                              f"{backup.n_x}, {backup.n_u}")
     if isinstance(steps, bool) or int(steps) != steps or steps < 1:
         raise ParameterError(f"steps must be an integer >= 1, got {steps!r}")
-    predictor = ZonotopePredictor(prior, model, lipschitz, beta, noise_shape=noise_shape)
+    predictor = ZonotopePredictor(prior, model, lipschitz, beta, noise_shape=noise_shape,
+                                  noise_box=noise_box)
     P, c_max, search, count = search_settings(backup, lyapunov, n_x, state_constraints,
                                               max_level, points_per_dim, max_cells, batch)
     bound = _TubeBound(predictor, np.asarray(model.parameter_vector()), backup, P,

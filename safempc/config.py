@@ -18,6 +18,7 @@ from safempc.models._validation import as_array, as_matrix, check_count, \
     check_positive, check_symmetric_psd
 from safempc.models.exceptions import DimensionError, ParameterError
 from safempc.models.guaranteed_residual import GuaranteedTerms
+from safempc.models.noise import check_noise_set
 from safempc.models.residual import LipschitzConstants
 from safempc.guaranteed_remainder import WEIGHTINGS
 from safempc.objective_settings import PerformanceTrajectory, TrackingCost
@@ -269,8 +270,13 @@ class SafeMPCConfig(MPCConfig):
         ``tube="zonotope"``, whose reach radius is the interval-hull bound of its
         generators and needs no eigenvalue (the name is still validated).
     noise_shape : array_like, shape (n_x, n_x), optional
-        Ellipsoid bounding additive process noise at the confidence the user wants (a
-        zonotope tube adds its bounding box ``+- sqrt(W_ii)``).
+        Ellipsoid ``E(0, W)`` bounding additive process noise at the confidence the user
+        wants (a zonotope tube adds its bounding box ``+- sqrt(W_ii)``).
+    noise_box : array_like, shape (n_x,), optional
+        Or a box ``|w_i| <= b_i`` bounding the noise (not with ``noise_shape``): a zonotope
+        tube adds it exactly, an ellipsoid tube its bounding ellipsoid. For Gaussian noise
+        the box of :func:`safempc.models.noise.gaussian_noise_bound` is narrower than the
+        bounding box of its ellipsoid at the same probability, so it suits the zonotope.
     terminal_invariance : TerminalInvariance, optional
         Extra NLP rows that keep a plan's last set where the backup's next steps would
         still fit in X_safe, so that the next step can plan again; they restrict plans
@@ -290,6 +296,7 @@ class SafeMPCConfig(MPCConfig):
     zonotope_margins: str = "smooth"
     eigenvalue_bound: str | None = None
     noise_shape: NDArray[np.float64] | None = None
+    noise_box: NDArray[np.float64] | None = None
     terminal_invariance: TerminalInvariance | None = None
     remainder_weights: str = "auto"
 
@@ -318,9 +325,9 @@ class SafeMPCConfig(MPCConfig):
             raise DimensionError(f"lipschitz has {self.lipschitz.n_outputs} outputs, the "
                                  f"state has {n_x}")
         self._check_shared()
-        if self.noise_shape is not None:
-            object.__setattr__(self, "noise_shape",
-                               as_matrix(self.noise_shape, "noise_shape", n_x, n_x))
+        shape, box = check_noise_set(self.noise_shape, self.noise_box, n_x)
+        object.__setattr__(self, "noise_shape", shape)
+        object.__setattr__(self, "noise_box", box)
         if self.terminal_invariance is not None:
             if not isinstance(self.terminal_invariance, TerminalInvariance):
                 raise ParameterError("terminal_invariance must be a TerminalInvariance, got "

@@ -427,9 +427,9 @@ class SafeMPC(TubeMPC):
 
     A :class:`TubeMPC` whose predictor is the configuration's ``tube``:
     :class:`safempc.EllipsoidalPredictor` ("ellipsoid", with the configuration's Lipschitz
-    constants, ``beta``, eigenvalue bound and noise shape) or
+    constants, ``beta``, eigenvalue bound and noise bound) or
     :class:`safempc.ZonotopePredictor` ("zonotope", with the Lipschitz constants, ``beta``
-    and noise shape; the eigenvalue bound is only validated).
+    and noise bound; the eigenvalue bound is only validated).
 
     Parameters
     ----------
@@ -457,6 +457,7 @@ class SafeMPC(TubeMPC):
             else EllipsoidalPredictor
         predictor = predictor_type(prior, model, config.lipschitz, config.beta,
                                    noise_shape=config.noise_shape,
+                                   noise_box=config.noise_box,
                                    weights=config.remainder_weights, **options)
         super().__init__(config, prior, model, backup, predictor, solver)
 

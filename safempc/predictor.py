@@ -99,13 +99,17 @@ class EllipsoidalPredictor(TubePredictorBase):
         step by the outer Minkowski sum.
     weights : {"auto", "first", "zeroth", "min"}, default "auto"
         With guaranteed constants: how the first- and zeroth-order mean terms combine.
+    noise_box : array_like, shape (n_x,), optional
+        Half-widths ``b`` of a box bounding the noise instead (not with ``noise_shape``);
+        its bounding ellipsoid ``m diag(b^2)`` (``m`` positive entries) is added.
 
     Raises
     ------
     DimensionError
-        Dimensions of prior, model, Lipschitz constants or noise shape disagree.
+        Dimensions of prior, model, Lipschitz constants or noise bound disagree.
     ParameterError
-        ``beta <= 0``, an unknown bound, an indefinite or non-symmetric noise shape.
+        ``beta <= 0``, an unknown bound, an indefinite or non-symmetric noise shape, a
+        negative noise box, or both noise bounds.
     """
 
     _rollout_name = "tube"
@@ -114,9 +118,10 @@ class EllipsoidalPredictor(TubePredictorBase):
     def __init__(self, prior: PriorModel, model: ResidualModel,
                  lipschitz: LipschitzConstants | GuaranteedTerms, beta: float, *,
                  eigenvalue_bound: str = DEFAULT_EIGENVALUE_BOUND,
-                 noise_shape: ArrayLike | None = None, weights: str = "auto") -> None:
+                 noise_shape: ArrayLike | None = None, weights: str = "auto",
+                 noise_box: ArrayLike | None = None) -> None:
         lipschitz = self._setup(prior, model, lipschitz, beta, eigenvalue_bound, noise_shape,
-                                weights)
+                                weights, noise_box)
         n_x, n_u = self._n_x, self._n_u
         prior_curvature = np.asarray(prior.gradient_lipschitz, dtype=float)
         mean_curvature = np.asarray(lipschitz.mean_gradient, dtype=float)

@@ -8,9 +8,9 @@ long horizon; it must stay in ``X`` at every step and end near the origin. This 
 evidence, not a proof: a failure is conclusive, a pass holds for the states checked.
 
 With ``noise_shape`` (the tube's noise ellipsoid ``E(0, W)``) every simulated step adds a
-corner of its bounding box ``+-sqrt(W_ii)`` with independent random signs (the extreme
-points of the box, so excursions are larger than for draws inside it), one sequence per
-initial state; the loop must then stay in ``X`` and END IN ``X_safe`` (noise keeps it
+corner of its bounding box ``+-sqrt(W_ii)`` (with ``noise_box``, of that box) with
+independent random signs (the extreme points of the box, so excursions are larger than
+for draws inside it), one sequence per initial state; the loop must then stay in ``X`` and END IN ``X_safe`` (noise keeps it
 from converging to the origin). A pass is evidence for those sequences only.
 
 :func:`noise_exit_shares` asks the statistical question instead: under the plant's own
@@ -26,8 +26,9 @@ from typing import Callable
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from safempc.models._validation import as_matrix, check_symmetric_psd
+from safempc.models._validation import as_matrix
 from safempc.models.exceptions import DimensionError, ParameterError
+from safempc.models.noise import check_noise_set, noise_half_widths
 from safempc.models.plant import Plant
 from safempc.backup import LQRBackup
 from safempc.polytope import Polytope
@@ -108,7 +109,8 @@ def verify_safe_set(plant: Plant, backup: LQRBackup, safe_set: Polytope,
                     state_constraints: Polytope | None = None, n_samples: int = 4000,
                     horizon: int = 300, rng: np.random.Generator | None = None,
                     convergence_tol: float = 1e-3,
-                    noise_shape: ArrayLike | None = None) -> SafeSetReport:
+                    noise_shape: ArrayLike | None = None,
+                    noise_box: ArrayLike | None = None) -> SafeSetReport:
     """Check (5.10) for ``safe_set`` and the saturated ``backup`` on the true plant.
 
     Parameters
@@ -134,6 +136,9 @@ def verify_safe_set(plant: Plant, backup: LQRBackup, safe_set: Polytope,
         The noise ellipsoid ``E(0, W)`` (symmetric PSD); each step adds a random corner of
         its bounding box, and "converged" means: the final state lies in ``safe_set``
         (module docstring). The corners are drawn from ``rng`` after the samples.
+    noise_box : array_like, shape (n_x,), optional
+        Or the half-widths of a noise box (not with ``noise_shape``): each step adds a
+        random corner of this box.
 
     Returns
     -------
@@ -157,11 +162,7 @@ def verify_safe_set(plant: Plant, backup: LQRBackup, safe_set: Polytope,
     if not convergence_tol > 0:
         raise ParameterError(f"convergence_tol must be positive, got {convergence_tol}")
     rng = np.random.default_rng(0) if rng is None else rng
-    box = None
-    if noise_shape is not None:
-        W = check_symmetric_psd(as_matrix(noise_shape, "noise_shape", n_x, n_x),
-                                "noise_shape")
-        box = np.sqrt(np.clip(np.diag(W), 0.0, None))
+    box = noise_half_widths(*check_noise_set(noise_shape, noise_box, n_x))
 
     starts = _sample_states(safe_set, int(n_samples), rng)
     x = starts.copy()

@@ -20,11 +20,11 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from safempc.models._validation import as_array, as_matrix, as_vector, check_positive, \
-    check_symmetric_psd
+from safempc.models._validation import as_array, as_matrix, as_vector, check_positive
 from safempc.models.dynamics import PriorModel
 from safempc.models.exceptions import DimensionError, NonFiniteError, ParameterError
 from safempc.models.guaranteed_residual import GuaranteedTerms
+from safempc.models.noise import check_noise_set, noise_ellipsoid, noise_half_widths
 from safempc.models.residual import LipschitzConstants, ResidualModel
 from safempc.eigen_bounds import check_bound_name
 from safempc.guaranteed_remainder import GuaranteedRemainder
@@ -124,16 +124,24 @@ class TubePredictorBase(ABC):
     def _setup(self, prior: PriorModel, model: ResidualModel,
                lipschitz: LipschitzConstants | GuaranteedTerms, beta: float,
                eigenvalue_bound: str, noise_shape: ArrayLike | None,
-               weights: str) -> LipschitzConstants:
+               weights: str, noise_box: ArrayLike | None = None) -> LipschitzConstants:
         """Validate and store the shared inputs; returns the stated constants (zeros with
         guaranteed ones, whose remainder is then ``self._guaranteed``).
+
+        The noise bound, given as an ellipsoid ``noise_shape`` or a box ``noise_box``, is
+        kept in both forms: ``self._noise`` the shape of an ellipsoid containing it (what
+        the ellipsoid adds) and ``self._noise_widths`` the half-widths of a box containing
+        it (what the zonotope adds); each is the given set itself where it has that form
+        (:func:`safempc.models.noise.noise_ellipsoid`,
+        :func:`safempc.models.noise.noise_half_widths`).
 
         Raises
         ------
         DimensionError
-            Dimensions of prior, model, constants or noise shape disagree.
+            Dimensions of prior, model, constants or noise bound disagree.
         ParameterError
-            Wrong types, ``beta <= 0``, an unknown bound or weighting, a bad noise shape.
+            Wrong types, ``beta <= 0``, an unknown bound or weighting, a bad noise shape or
+            box, or both.
         """
         if not isinstance(prior, PriorModel):
             raise ParameterError(f"prior must be a PriorModel, got {type(prior).__name__}")
@@ -170,10 +178,9 @@ class TubePredictorBase(ABC):
                                  f"{out_expected}")
         check_bound_name(eigenvalue_bound)
         self._eigenvalue_bound = eigenvalue_bound
-        self._noise: NDArray[np.float64] | None = None
-        if noise_shape is not None:
-            self._noise = check_symmetric_psd(as_matrix(noise_shape, "noise_shape", n_x, n_x),
-                                              "noise_shape")
+        shape, box = check_noise_set(noise_shape, noise_box, n_x)
+        self._noise = noise_ellipsoid(shape, box)
+        self._noise_widths = noise_half_widths(shape, box)
         self._prior, self._model, self._residual = prior, model, function
         self._n_x, self._n_u, self._n_p = n_x, n_u, n_p
         self._h = prior.casadi_function()
@@ -213,8 +220,15 @@ class TubePredictorBase(ABC):
 
     @property
     def noise_shape(self) -> NDArray[np.float64] | None:
-        """Shape of the noise ellipsoid, or None."""
+        """Shape (n_x, n_x) of an ellipsoid ``E(0, W)`` containing the noise bound (the
+        given ``noise_shape``, or the bounding ellipsoid of ``noise_box``), or None."""
         return None if self._noise is None else self._noise.copy()
+
+    @property
+    def noise_box(self) -> NDArray[np.float64] | None:
+        """Half-widths (n_x,) of a box containing the noise bound (the given
+        ``noise_box``, or the bounding box of ``noise_shape``), or None."""
+        return None if self._noise_widths is None else self._noise_widths.copy()
 
     def _theta(self, theta: ArrayLike | None) -> NDArray[np.float64]:
         """``theta`` as a checked vector; default the model's current one."""

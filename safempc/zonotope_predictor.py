@@ -137,8 +137,13 @@ class ZonotopePredictor(TubePredictorBase):
     eigenvalue_bound : str, default ``"schatten8"``
         Validated and kept for a common signature; a zonotope needs no eigenvalue bound.
     noise_shape : array_like, shape (n_x, n_x), optional
-        Shape of an ellipsoid ``E(0, W)`` bounding additive process noise; its box
-        ``+- sqrt(W_ii)`` is appended as generators every step.
+        Shape of an ellipsoid ``E(0, W)`` bounding additive process noise; its bounding
+        box ``+- sqrt(W_ii)`` is appended as generators every step.
+    noise_box : array_like, shape (n_x,), optional
+        Half-widths ``b`` of a box ``|w_i| <= b_i`` bounding the noise instead (not with
+        ``noise_shape``); ``diag(b)`` is appended as generators every step, exactly
+        (:func:`safempc.models.noise.gaussian_noise_bound` gives a box that is narrower
+        than the bounding box of its ellipsoid at the same probability).
     reach_bound : {"box", "triangle"}, default ``"box"``
         The reach radius bound (module docstring); ``"box"`` is never larger.
     abs_eps : float, default EPS_ABS
@@ -160,9 +165,10 @@ class ZonotopePredictor(TubePredictorBase):
                  lipschitz: LipschitzConstants | GuaranteedTerms,
                  beta: float, *, eigenvalue_bound: str = DEFAULT_EIGENVALUE_BOUND,
                  noise_shape: ArrayLike | None = None, reach_bound: str = "box",
-                 abs_eps: float = EPS_ABS, weights: str = "auto") -> None:
+                 abs_eps: float = EPS_ABS, weights: str = "auto",
+                 noise_box: ArrayLike | None = None) -> None:
         lipschitz = self._setup(prior, model, lipschitz, beta, eigenvalue_bound, noise_shape,
-                                weights)
+                                weights, noise_box)
         n_x, n_u = self._n_x, self._n_u
         if reach_bound not in REACH_BOUNDS:
             raise ParameterError(f"reach_bound must be one of {sorted(REACH_BOUNDS)}, "
@@ -170,8 +176,8 @@ class ZonotopePredictor(TubePredictorBase):
         self._reach_bound = reach_bound
         self._abs_eps = check_positive(abs_eps, "abs_eps")
         self._noise_box: ca.DM | None = None
-        if self._noise is not None:
-            self._noise_box = ca.DM(np.diag(np.sqrt(np.maximum(np.diag(self._noise), 0.0))))
+        if self._noise_widths is not None:
+            self._noise_box = ca.DM(np.diag(self._noise_widths))
         mean_curvature = np.asarray(lipschitz.mean_gradient, dtype=float)
         # Output j's metric root R_j (None: Euclidean); None in the list: no terms at all.
         self._roots: list[ca.DM | None] | None = None

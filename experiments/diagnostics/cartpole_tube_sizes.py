@@ -12,7 +12,7 @@ among many, so that is evidence, not proof, that no plan exists). The tube is th
 own (its beta, noise bound and terminal set) but with the guaranteed constants and without
 gain design, whatever the run used; ``--noise-probability p`` replaces the run's noise
 bound with the one that holds for all of an episode's draws with probability ``p`` (0: no
-noise in the tube), which shows what bounding the plant's noise costs. With noise it also
+noise in the tube; a box for the zonotope, an ellipsoid for the ellipsoid), which shows what bounding the plant's noise costs. With noise it also
 prints :func:`noise_fit_margin`: where that is negative, no plan of any horizon can end in
 the terminal set, since every set of the tube contains a translate of the noise set.
 
@@ -61,7 +61,7 @@ def set_size(tube_set: NDArray[np.float64], tube: str) -> float:
 def tube(run: RunDir, seed: int, horizon: int, tube_name: str, weights: str,
          state: NDArray[np.float64], noise_probability: float | None = None
          ) -> tuple[NDArray[np.float64], list[NDArray[np.float64]], sm.Polytope,
-                    NDArray[np.float64] | None]:
+                    dict[str, NDArray[np.float64]]]:
     """The ``k = 0`` tube of the run's SafeMPC (see the module docstring).
 
     Parameters
@@ -83,12 +83,16 @@ def tube(run: RunDir, seed: int, horizon: int, tube_name: str, weights: str,
         The zonotope's generators (4, m_t) or the ellipsoid's shapes (4, 4).
     terminal_set : Polytope
         The set the run's plans end in.
-    noise_shape : ndarray, shape (4, 4), or None
-        The noise ellipsoid added at every step.
+    noise : dict
+        The noise set the tube adds at every step, as keywords of
+        :func:`noise_fit_margin`: ``{"noise_box": (4,)}`` (zonotope), ``{"noise_shape":
+        (4, 4)}`` (ellipsoid), ``{}`` without noise. The experiment's config gives the
+        zonotope its box and the ellipsoid its ellipsoid (``CommonConfig.noise_fields``).
     """
     _check_tube(tube_name)
     _, config = load_config(run)
-    config = dataclasses.replace(config, constants="guaranteed", gain_design=False)
+    config = dataclasses.replace(config, constants="guaranteed", gain_design=False,
+                                 tube=tube_name)
     if noise_probability is not None:
         config = dataclasses.replace(config, noise_probability=noise_probability)
     setup = load_npz(run.setup_path(seed))
@@ -99,11 +103,14 @@ def tube(run: RunDir, seed: int, horizon: int, tube_name: str, weights: str,
     mpc = cartpole_episodes.mpc_config(config, unit, plant, constants)
     prior = plant.prior()
     predictor = TUBES[tube_name](prior, model, mpc.lipschitz, mpc.beta,
-                            noise_shape=mpc.noise_shape, weights=weights)
+                                 noise_shape=mpc.noise_shape, noise_box=mpc.noise_box,
+                                 weights=weights)
     gains = planning_gains(mpc, prior, sm.LQRBackup.for_plant(plant))
     centres, sets = predictor.predict(state, np.zeros((plant.n_u, horizon)), gains)
-    return np.asarray(centres), [np.asarray(s) for s in sets], mpc.terminal_set, \
-        mpc.noise_shape
+    noise = {} if predictor.noise_shape is None else (
+        {"noise_box": predictor.noise_box} if tube_name == "zonotope"
+        else {"noise_shape": predictor.noise_shape})
+    return np.asarray(centres), [np.asarray(s) for s in sets], mpc.terminal_set, noise
 
 
 def tube_sizes(run: RunDir, seed: int, horizon: int, tube_name: str, weights: str,
@@ -128,35 +135,38 @@ def terminal_margins(centres: NDArray[np.float64], sets: list[NDArray[np.float64
             for t, Q in enumerate(sets)]
 
 
-def noise_fit_margin(terminal_set: sm.Polytope, noise_shape: NDArray[np.float64],
-                     tube_name: str) -> float:
-    """The largest smallest-margin that the noise set alone reaches in ``terminal_set``,
-    over every centre ``c`` (a linear program).
+def noise_fit_margin(terminal_set: sm.Polytope, *,
+                     noise_shape: NDArray[np.float64] | None = None,
+                     noise_box: NDArray[np.float64] | None = None) -> float:
+    """The largest smallest-margin that a tube's noise set alone reaches in
+    ``terminal_set``, over every centre ``c`` (a linear program).
 
-    The zonotope adds the box ``+- sqrt(diag(W))`` of the noise ellipsoid ``E(0, W)`` as
-    generators at every step, the ellipsoid adds ``E(0, W)`` by an outer Minkowski sum;
-    either way every set of the tube contains a translate of that noise set (all other
-    generator weights zero; the outer sum contains the exact one). So where this margin is
-    negative, no set of the tube, and no plan of any horizon, fits in the terminal set.
+    The zonotope adds its noise box as generators at every step, the ellipsoid adds its
+    noise ellipsoid ``E(0, W)`` by an outer Minkowski sum; either way every set of the
+    tube contains a translate of that noise set (all other generator weights zero; the
+    outer sum contains the exact one). So where this margin is negative, no set of the
+    tube, and no plan of any horizon, fits in the terminal set.
 
     Parameters
     ----------
     terminal_set : Polytope
         ``H x <= h``, r faces.
-    noise_shape : ndarray, shape (n_x, n_x)
-        ``W``.
-    tube_name : {"zonotope", "ellipsoid"}
+    noise_shape : ndarray, shape (n_x, n_x), optional
+        ``W`` of the ellipsoid; or
+    noise_box : ndarray, shape (n_x,), optional
+        ``b`` of the box ``|w_i| <= b_i`` (exactly one of the two).
 
     Returns
     -------
     float
-        ``max_c min_f (h_f - H_f c - s_f)`` with ``s_f = sum_i |H_fi| sqrt(W_ii)``
-        (zonotope) or ``sqrt(H_f W H_f^T)`` (ellipsoid).
+        ``max_c min_f (h_f - H_f c - s_f)`` with ``s_f = sum_i |H_fi| b_i`` (box) or
+        ``sqrt(H_f W H_f^T)`` (ellipsoid).
     """
-    _check_tube(tube_name)
+    if (noise_shape is None) == (noise_box is None):
+        raise ValueError("noise_fit_margin takes exactly one of noise_shape and noise_box")
     H, h = terminal_set.H, terminal_set.h
-    if tube_name == "zonotope":   # the predictor's noise box, sqrt of the clipped diagonal
-        spread = np.abs(H) @ np.sqrt(np.maximum(np.diag(noise_shape), 0.0))
+    if noise_box is not None:
+        spread = np.abs(H) @ np.asarray(noise_box, dtype=float)
     else:
         spread = np.sqrt(np.maximum(np.einsum("fi,ij,fj->f", H, noise_shape, H), 0.0))
     n_x = H.shape[1]   # variables (c, t): maximise t subject to H c + t <= h - spread
@@ -166,6 +176,15 @@ def noise_fit_margin(terminal_set: sm.Polytope, noise_shape: NDArray[np.float64]
     if not result.success:
         raise RuntimeError(f"the margin's linear program failed: {result.message}")
     return float(-result.fun)
+
+
+def _noise_text(noise: dict[str, NDArray[np.float64]]) -> str:
+    if not noise:
+        return "none"
+    if "noise_box" in noise:
+        return "the box with half-widths " + ", ".join(f"{v:.4g}" for v in noise["noise_box"])
+    return "the ellipsoid whose bounding box has half-widths " + ", ".join(
+        f"{v:.4g}" for v in np.sqrt(np.diag(noise["noise_shape"])))
 
 
 def _check_tube(tube_name: str) -> None:
@@ -207,16 +226,14 @@ def main(argv: list[str] | None = None) -> int:
           "half-width; ellipsoid: largest semi-axis) / its smallest margin in the "
           "terminal set")
     steps = " ".join(f"{f'step {t}':>17}" for t in range(1, args.horizon + 1))
-    # The terminal set and the noise bound are the run's, the same for every seed.
-    _, _, terminal_set, noise = tube(run, seeds[0], 1, args.tubes[0], "auto", state,
-                                     probability)
-    print("noise in the tube: " + ("none" if noise is None else
-          "the ellipsoid whose box has half-widths "
-          + ", ".join(f"{v:.4g}" for v in np.sqrt(np.diag(noise)))))
     for tube_name in args.tubes:
-        if noise is not None:
-            fit = noise_fit_margin(terminal_set, noise, tube_name)
-            print(f"\n{tube_name}: the noise set alone reaches a margin of {fit:.4g} at best "
+        # The terminal set and the noise bound are the run's, the same for every seed.
+        _, _, terminal_set, noise = tube(run, seeds[0], 1, tube_name, "auto", state,
+                                         probability)
+        print(f"\n{tube_name}: noise in the tube: " + _noise_text(noise))
+        if noise:
+            fit = noise_fit_margin(terminal_set, **noise)
+            print(f"{tube_name}: the noise set alone reaches a margin of {fit:.4g} at best "
                   "in the terminal set" + (" (negative: no plan of any horizon ends in it)"
                                            if fit < 0 else ""))
         for weights in args.weights:

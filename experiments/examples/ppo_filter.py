@@ -54,9 +54,8 @@ def filtered_env(seed: int, horizon: int, max_points: int) -> tuple[gym.Env, sm.
     recipe = sm.SetupRecipe.for_plant(plant, n_hyper=100, hyper_iterations=50,
                                       lipschitz_samples=200)
     learned = recipe.prepare(plant, rng, backup=backup, max_points=max_points)
-    noise = plant.n_x * np.diag((3.0 * plant.noise_std) ** 2)
     config = env.unwrapped.safe_mpc_config(horizon, learned.lipschitz, objective="filter",
-                                           noise_shape=noise)
+                                           noise_box=3.0 * plant.noise_std)
     controller = sm.SafeMPC(config, plant.prior(), learned.gp, backup)
     return SafetyFilterWrapper(env, controller, learn=True), controller
 

@@ -39,25 +39,33 @@ def _safempc_configs(**settings) -> list[tuple[str, object, int, sm.SafeMPCConfi
              static_exploration.mpc_config(sta, pend, 2, _lipschitz(2)))]
 
 
+@pytest.mark.parametrize("tube", ["ellipsoid", "zonotope"])
 @pytest.mark.parametrize("index", range(4))
-def test_experiment_tubes_bound_the_plants_noise(index) -> None:
-    """Each SafeMPC config's noise_shape is the stated 99 % ellipsoid over the unit's
-    steps, and covers the plant's own noise draws at that probability (seeded MC over
-    30,000 draws grouped into units, the share of units whose every draw is inside within
-    4 standard errors of 0.99 or above; a bound that held per step only would cover
+def test_experiment_tubes_bound_the_plants_noise(index, tube) -> None:
+    """Each SafeMPC config carries the stated 99 % bound over the unit's steps in its
+    tube's form (the ellipsoid's ``noise_shape``, the zonotope's narrower ``noise_box``),
+    and it covers the plant's own noise draws at that probability (seeded MC over 30,000
+    draws grouped into units, the share of units whose every draw is inside within 4
+    standard errors of 0.99 or above; a bound that held per step only would cover
     0.99^steps <= 0.61)."""
-    name, plant, steps, config = _safempc_configs(noise_probability=0.99)[index]
-    assert config.noise_shape is not None, name
+    name, plant, steps, config = _safempc_configs(noise_probability=0.99, tube=tube)[index]
     expected = gaussian_noise_bound(plant.noise_std, 0.99, steps)
-    np.testing.assert_allclose(config.noise_shape, expected.shape, rtol=1e-12)
     units = 30000 // steps
     rng = np.random.default_rng([index, 5])
     x = np.zeros((units * steps, plant.n_x))
     u = np.zeros((units * steps, plant.n_u))
     draws = (plant.step(x, u, rng) - plant.step(x, u)).reshape(units, steps, plant.n_x)
-    scaled = draws / np.sqrt(np.diag(config.noise_shape))
-    all_inside = (np.sum(scaled ** 2, axis=-1) <= 1.0).all(axis=1)
-    assert all_inside.mean() >= 0.99 - 4 * np.sqrt(0.99 * 0.01 / units), name
+    if tube == "ellipsoid":
+        assert config.noise_box is None, name
+        np.testing.assert_allclose(config.noise_shape, expected.shape, rtol=1e-12)
+        scaled = draws / np.sqrt(np.diag(config.noise_shape))
+        inside = np.sum(scaled ** 2, axis=-1) <= 1.0
+    else:
+        assert config.noise_shape is None, name
+        np.testing.assert_allclose(config.noise_box, expected.box, rtol=1e-12)
+        assert np.all(config.noise_box < np.sqrt(np.diag(expected.shape))), name
+        inside = np.all(np.abs(draws) <= config.noise_box, axis=-1)
+    assert inside.all(axis=1).mean() >= 0.99 - 4 * np.sqrt(0.99 * 0.01 / units), name
 
 
 def test_noise_probability_zero_leaves_the_noise_out() -> None:
@@ -67,7 +75,8 @@ def test_noise_probability_zero_leaves_the_noise_out() -> None:
     unit = cartpole_episodes.units(config)[0]
     assert cartpole_episodes.mpc_config(config, unit, sm.CartPole(),
                                         _lipschitz(4)).noise_shape is None
-    assert all(c.noise_shape is None for *_, c in _safempc_configs())
+    assert all(c.noise_shape is None and c.noise_box is None
+               for tube in ("ellipsoid", "zonotope") for *_, c in _safempc_configs(tube=tube))
 
 
 def test_an_old_run_resumes_with_its_old_settings(tmp_path: Path) -> None:
@@ -150,32 +159,38 @@ def test_pendulum_experiments_record_the_coverage(name, quick_run) -> None:
     assert summary["noise_box"] is None  # noise_probability = 0 by default
 
 
-def test_noise_summary_verifies_the_safe_set_under_the_stated_box() -> None:
-    """With a noise bound (here the pendulum's 99 % box over 20 steps), the summary holds
-    the box and the safe set's check under it; the box is the bound's."""
+@pytest.mark.parametrize("tube", ["ellipsoid", "zonotope"])
+def test_noise_summary_verifies_the_safe_set_under_the_stated_box(tube) -> None:
+    """With a noise bound (here the pendulum's 99 % bound over 20 steps), the summary holds
+    the box of the check and the safe set's check under it: the bound's own box for the
+    zonotope, its ellipsoid's bounding box for the ellipsoid."""
     from experiments.learning import noise_summary
     plant = sm.InvertedPendulum()
     bound = gaussian_noise_bound(plant.noise_std, 0.99, 20)
-    fields = noise_summary(plant, bound)
-    np.testing.assert_allclose(fields["noise_box"], bound.box)
+    fields = noise_summary(plant, bound, tube)
+    np.testing.assert_allclose(fields["noise_box"], bound.box if tube == "zonotope"
+                               else np.sqrt(np.diag(bound.shape)))
     assert fields["noise_probability"] == 0.99 and fields["noise_steps"] == 20
     check = fields["safe_set_noise"]
     assert check["n_checked"] > 0 and isinstance(check["passed"], bool)
 
 
-def test_noise_summary_checks_the_terminal_set_it_is_given() -> None:
+@pytest.mark.parametrize("tube", ["ellipsoid", "zonotope"])
+def test_noise_summary_checks_the_terminal_set_it_is_given(tube) -> None:
     """The cart-pole passes its run's (scaled) terminal set: the check is that of
-    ``verify_safe_set`` on it, which differs from the check of the shipped set."""
+    ``verify_safe_set`` on it with the tube's noise set, which differs from the check of
+    the shipped set."""
     from experiments.learning import NOISE_CHECK_SAMPLES, noise_summary
     plant = sm.CartPole()
     bound = gaussian_noise_bound(plant.noise_std, 0.99, 3)
     terminal = cartpole_episodes.safe_set(cartpole_episodes.Config(safe_set_scale=0.5))
-    check = noise_summary(plant, bound, terminal)["safe_set_noise"]
+    check = noise_summary(plant, bound, tube, terminal)["safe_set_noise"]
+    noise = {"noise_box": bound.box} if tube == "zonotope" else {"noise_shape": bound.shape}
     report = sm.verify_safe_set(plant, sm.LQRBackup.for_plant(plant), terminal,
                                 sm.Polytope(*plant.state_constraints, bounded=False),
                                 n_samples=NOISE_CHECK_SAMPLES, horizon=3,
-                                rng=np.random.default_rng(0), noise_shape=bound.shape)
+                                rng=np.random.default_rng(0), **noise)
     assert check["min_constraint_margin"] == report.min_constraint_margin
     assert check["ended_outside"] == report.n_not_converged
-    shipped = noise_summary(plant, bound)["safe_set_noise"]
+    shipped = noise_summary(plant, bound, tube)["safe_set_noise"]
     assert shipped["min_constraint_margin"] < check["min_constraint_margin"]

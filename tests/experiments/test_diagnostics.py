@@ -285,15 +285,22 @@ def test_tube_sizes_print_a_row_per_seed_and_reject_bad_input(quick_run, capsys)
     rows = [line.split() for line in lines if line.split()[:1] in (["0"], ["median"])]
     assert len(rows) == 4 and all(len(row) == 3 for row in rows)
     assert all(len(cell.split("/")) == 2 for row in rows for cell in row[1:])
-    assert "zonotope, weights=min" in lines and "noise in the tube: none" in lines
+    assert "zonotope, weights=min" in lines and "zonotope: noise in the tube: none" in lines
     state = np.array([0.1, 0.0, 0.02, 0.0])
     noise_free = sizes.tube_sizes(RunDir(quick_run("cartpole")), 0, 2, "zonotope", "auto", state)
     noisy = sizes.tube_sizes(RunDir(quick_run("cartpole")), 0, 2, "zonotope", "auto", state, 0.9)
     assert all(b > a for a, b in zip(noise_free, noisy))   # the noise only widens the tube
-    assert sizes.main([run, "--seeds", "0", "--horizon", "1", "--tubes", "zonotope",
+    assert sizes.main([run, "--seeds", "0", "--horizon", "1", "--tubes", "zonotope,ellipsoid",
                        "--noise-probability", "0.9"]) == 0
-    assert "noise in the tube: the ellipsoid whose box has half-widths" in \
-        capsys.readouterr().out
+    # the zonotope adds the bound's box, the ellipsoid its ellipsoid (a wider bounding box)
+    _, config = load_config(RunDir(quick_run("cartpole")))
+    bound = dataclasses.replace(config, noise_probability=0.9).noise_bound(
+        sm.CartPole(), config.episode_length)
+    out = capsys.readouterr().out
+    assert ("zonotope: noise in the tube: the box with half-widths "
+            + ", ".join(f"{v:.4g}" for v in bound.box)) in out
+    assert ("ellipsoid: noise in the tube: the ellipsoid whose bounding box has half-widths "
+            + ", ".join(f"{v:.4g}" for v in np.sqrt(np.diag(bound.shape)))) in out
     for argv, message in (([run, "--tubes", "box"], "--tubes takes values"),
                           ([run, "--weights", "best"], "--weights takes values"),
                           ([run, "--state", "0,0"], "--state needs 4 values"),
@@ -315,10 +322,14 @@ def test_noise_fit_margin_is_the_known_optimum_and_bounds_every_tube_set(quick_r
 
     triangle = sm.Polytope(np.array([[1.0, 1.0], [-1.0, 0.0], [0.0, -1.0]]), np.ones(3))
     W = np.diag([0.25, 0.04])
-    box = sizes.noise_fit_margin(triangle, W, "zonotope")
-    ellipse = sizes.noise_fit_margin(triangle, W, "ellipsoid")
+    box = sizes.noise_fit_margin(triangle, noise_box=np.sqrt(np.diag(W)))
+    ellipse = sizes.noise_fit_margin(triangle, noise_shape=W)
     assert box == pytest.approx((3 - 1.4) / (2 + np.sqrt(2)), abs=1e-9)
     assert ellipse == pytest.approx((3 - np.sqrt(0.29) - 0.7) / (2 + np.sqrt(2)), abs=1e-9)
+    with pytest.raises(ValueError, match="exactly one"):
+        sizes.noise_fit_margin(triangle)
+    with pytest.raises(ValueError, match="exactly one"):
+        sizes.noise_fit_margin(triangle, noise_shape=W, noise_box=np.ones(2))
     centres = np.random.default_rng(0).uniform(-1, 1, (2000, 2))
     spread = np.abs(triangle.H) @ np.sqrt(np.diag(W))
     assert np.max(np.min(triangle.h - centres @ triangle.H.T - spread, axis=1)) <= box
@@ -326,7 +337,8 @@ def test_noise_fit_margin_is_the_known_optimum_and_bounds_every_tube_set(quick_r
     state = np.array([0.1, 0.0, 0.02, 0.0])
     for tube in ("zonotope", "ellipsoid"):
         centres, sets, terminal_set, noise = sizes.tube(run, 0, 3, tube, "auto", state, 0.5)
-        fit = sizes.noise_fit_margin(terminal_set, noise, tube)
+        assert list(noise) == ["noise_box" if tube == "zonotope" else "noise_shape"]
+        fit = sizes.noise_fit_margin(terminal_set, **noise)
         margins = sizes.terminal_margins(centres, sets, tube, terminal_set)
         assert max(margins) <= fit + 1e-12
 

@@ -455,30 +455,36 @@ def test_the_readme_tube_sizes_are_the_recorded_setups() -> None:
 
 def test_the_readme_noise_figures_are_the_recorded_setups() -> None:
     """The README's account of why the tube does not bound the cart-pole's noise: the
-    noise box, the zonotope's first step from the origin with and without the noise of
-    p = 0.99 and p = 0.5 (ranges over the six seeds), and the best margins of the noise
-    sets alone, from ``cartpole_tube_sizes`` on the kept grid's setups."""
+    zonotope's noise box against the ellipsoid's bounding box, the zonotope's first step
+    from the origin with and without the noise of p = 0.99 (ranges over the six seeds),
+    its first and second steps at p = 0.5, and the best margins of the noise sets alone,
+    from ``cartpole_tube_sizes`` on the kept grid's setups."""
     from experiments.diagnostics.cartpole_tube_sizes import noise_fit_margin, set_size, \
         terminal_margins, tube
 
     root = Path(__file__).parents[2]
     run = RunDir(next((root / "experiments" / "recorded").glob("in-progress/cartpole-*")))
     readme = " ".join((root / "README.md").read_text().split())
-    first = {}
+    first, second = {}, {}
     for p in (0.0, 0.5, 0.99):
         rows = []
         for seed in range(6):
-            centres, sets, terminal_set, noise = tube(run, seed, 1, "zonotope", "auto",
+            centres, sets, terminal_set, noise = tube(run, seed, 2, "zonotope", "auto",
                                                       np.zeros(4), p)
             rows.append((set_size(sets[0], "zonotope"),
-                         terminal_margins(centres, sets, "zonotope", terminal_set)[0]))
-        first[p] = np.array(rows)
+                         *terminal_margins(centres, sets, "zonotope", terminal_set)))
+        first[p], second[p] = np.array(rows)[:, :2], np.array(rows)[:, 2]
         if p == 0.99:
-            box = np.sqrt(np.diag(noise))
-            assert f"half-widths {box[0]:.3f} (x, theta) and {box[1]:.3f}" in readme
+            box = noise["noise_box"]
+            _, _, _, ellipsoid = tube(run, 0, 1, "ellipsoid", "auto", np.zeros(4), p)
+            hull = np.sqrt(np.diag(ellipsoid["noise_shape"]))
+            assert (f"the box has half-widths {box[0]:.3f} (x, theta) and {box[1]:.3f} "
+                    f"(velocities), {100 * (1 - box[0] / hull[0]):.0f} % narrower than the "
+                    f"ellipsoid's bounding box ({hull[0]:.3f} and {hull[1]:.3f})") in readme
             assert box[2] == box[0] and box[3] == box[1]
-            fits = {t: noise_fit_margin(terminal_set, noise, t)
-                    for t in ("zonotope", "ellipsoid")}
+            assert box[1] / box[0] == pytest.approx(2.5)
+            fits = {"zonotope": noise_fit_margin(terminal_set, **noise),
+                    "ellipsoid": noise_fit_margin(terminal_set, **ellipsoid)}
             assert f"at the best centre its margin is {fits['zonotope']:.3f}" in readme
             assert f"fits with a margin of {fits['ellipsoid']:.3f} at most" in readme
             assert fits["zonotope"] < 0 < fits["ellipsoid"]
@@ -487,10 +493,12 @@ def test_the_readme_noise_figures_are_the_recorded_setups() -> None:
             f"({quiet_size.min():.3f}-{quiet_size.max():.3f} without noise)") in readme
     assert (f"margin in the terminal set is {margin.min():.3f} to {margin.max():.3f} "
             f"({quiet_margin.min():.3f} to {quiet_margin.max():.3f} without noise)") in readme
-    half = first[0.5][:, 1]
-    assert f"every first step outside (margins {half.min():.3f} to {half.max():.3f})" \
-        in readme
-    assert half.max() < 0 and margin.max() < 0 < quiet_margin.min()
+    half, half_second = first[0.5][:, 1], second[0.5]
+    assert (f"the zonotope's first step fits (margins {half.min():.3f} to {half.max():.3f}) "
+            f"but no second step does ({half_second.min():.3f} to "
+            f"{half_second.max():.3f})") in readme
+    assert margin.max() < 0 < quiet_margin.min()
+    assert half.min() > 0 > half_second.max()
 
 
 def test_the_readme_calibration_table_is_the_recorded_calibration() -> None:

@@ -107,6 +107,14 @@ def test_noise_bound_closed_forms() -> None:
     assert many.per_step ** 50 == pytest.approx(0.99, rel=1e-12)
     np.testing.assert_allclose(np.diag(many.shape), (many.radius * np.array([0.1, 0, 0.3]))
                                ** 2)
+    # one coordinate: the box is the ellipsoid's; two noisy ones: each holds q^(1/2)
+    assert one.box_radius == pytest.approx(one.radius, rel=1e-9)
+    assert many.box_radius == pytest.approx(norm.ppf((1 + many.per_step ** 0.5) / 2),
+                                            rel=1e-9)
+    np.testing.assert_allclose(many.box, many.box_radius * np.array([0.1, 0, 0.3]))
+    # 4 states, 50 steps, p = 0.99: the figures of the module docstring
+    four = gaussian_noise_bound(np.ones(4), 0.99, 50)
+    assert (round(four.box_radius, 2), round(four.radius, 2)) == (4.05, 4.69)
     for bad in (0.0, 1.0, 1.5):
         with pytest.raises(ParameterError, match="probability"):
             gaussian_noise_bound([0.1], bad, 3)
@@ -120,8 +128,8 @@ def test_noise_bound_closed_forms() -> None:
 def test_noise_bound_covers_the_plants_draws_at_the_stated_probability(plant, steps) -> None:
     """Seeded Monte-Carlo with the plant's own noise (``step`` with a generator minus
     without): at p = 0.9 over 20 steps, the share of episodes whose every draw lies in
-    the ellipsoid matches p (4 standard errors), and per draw q = p^(1/20); the box holds
-    at least as many."""
+    the ellipsoid matches p (4 standard errors), and per draw q = p^(1/20); the same
+    holds for the box, which is narrower than the ellipsoid's bounding box."""
     bound = gaussian_noise_bound(plant.noise_std, 0.9, steps)
     rng = np.random.default_rng(11)
     episodes = 3000
@@ -134,5 +142,9 @@ def test_noise_bound_covers_the_plants_draws_at_the_stated_probability(plant, st
     assert abs(inside.mean() - bound.per_step) < 4 * np.sqrt(bound.per_step
                                                              * (1 - bound.per_step)
                                                              / inside.size)
-    in_box = np.all(np.abs(draws) <= bound.box, axis=-1)
-    assert np.all(in_box | ~inside)
+    in_box = bound.in_box(draws)
+    assert abs(in_box.all(axis=1).mean() - 0.9) < 4 * se
+    assert abs(in_box.mean() - bound.per_step) < 4 * np.sqrt(bound.per_step
+                                                             * (1 - bound.per_step)
+                                                             / in_box.size)
+    assert np.all(bound.box < np.sqrt(np.diag(bound.shape)))

@@ -2,11 +2,12 @@
 
 The true system is ``x+ = h + mean + e`` (``+ w`` with noise) with ``e`` the corner of the
 box ``+- beta std`` that pushes each image furthest out of the predicted zonotope
-``Z(c, G)``, and ``w`` the point of the noise ellipsoid ``E(0, W)`` doing the same: a legal
+``Z(c, G)``, and ``w`` the point of the noise ellipsoid ``E(0, W)`` (or of the noise box
+``|w_i| <= b_i``) doing the same: a legal
 truth under ``|g - mean| <= beta std``. "Furthest out" is the zonotope's gauge, computed
 exactly from its facet normals ``D``: ``max_f |d_f^T (y - c)| / sum_i |d_f^T g_i|``, and the
 worst corner and noise per sample have the closed form ``|d_f^T (n - c)| + |d_f|^T beta
-std + sqrt(d_f^T W d_f)`` maximised over the facets (no corner enumeration). Start points
+std + sqrt(d_f^T W d_f)`` (``+ |d_f|^T b`` for a box) maximised over the facets (no corner enumeration). Start points
 are vertices ``p + G xi``, ``xi in {-1, 1}^m`` (random and aimed), and interior points.
 Every image must have gauge <= 1 + 1e-9; NaN counts as an escape. Mutants (a dropped
 generator, an unsound reach, a dropped metric part, a dropped remainder term) must be
@@ -40,12 +41,18 @@ def worst_images(system: System, X: np.ndarray, U: np.ndarray, c: np.ndarray,
                  G: np.ndarray, noise: np.ndarray | None = None,
                  normals: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The adversarial images of ``(X, U)`` (N, n_x) and their gauges (N,) in ``Z(c, G)``
-    (``inf`` past a degenerate zonotope's flat side); in chunks that bound memory."""
+    (``inf`` past a degenerate zonotope's flat side); in chunks that bound memory.
+    ``noise``: an ellipsoid's shape (n_x, n_x) or a box's half-widths (n_x,)."""
     D = Zonotope(c, G).facet_normals() if normals is None else normals
     spread = np.abs(D @ G).sum(axis=1)
     nominal, half = system.nominal(X, U)
-    noise_push = 0.0 if noise is None else np.sqrt(np.maximum(
-        np.einsum("fi,ij,fj->f", D, noise, D), 0.0))
+    box = noise is not None and np.ndim(noise) == 1
+    if noise is None:
+        noise_push = 0.0
+    elif box:
+        noise_push = np.abs(D) @ noise
+    else:
+        noise_push = np.sqrt(np.maximum(np.einsum("fi,ij,fj->f", D, noise, D), 0.0))
     best = np.empty(X.shape[0], dtype=int)
     gauge = np.empty(X.shape[0])
     sign = np.empty(X.shape[0])
@@ -61,7 +68,9 @@ def worst_images(system: System, X: np.ndarray, U: np.ndarray, c: np.ndarray,
         sign[part] = np.where(offset[rows, best[part]] >= 0, 1.0, -1.0)
     d, s = D[best], sign[:, None]
     Y = nominal + s * np.sign(d) * half
-    if noise is not None:
+    if box:
+        Y = Y + s * np.sign(d) * noise
+    elif noise is not None:
         Wd = d @ noise
         Y = Y + s * Wd / np.sqrt(np.maximum(np.sum(Wd * d, axis=1), 1e-300))[:, None]
     return Y, gauge
@@ -81,12 +90,16 @@ def _start_points(system: System, p: np.ndarray, G: np.ndarray, K: np.ndarray,
 
 def one_step_escapes(system: System, predictor: ZonotopePredictor, p: np.ndarray,
                      G: np.ndarray, K: np.ndarray, k: np.ndarray, n_samples: int,
-                     rng: np.random.Generator) -> tuple[int, int, float]:
-    """Images of vertices and interior points of ``Z(p, G)`` outside the predicted R+."""
+                     rng: np.random.Generator, noise: np.ndarray | None = None
+                     ) -> tuple[int, int, float]:
+    """Images of vertices and interior points of ``Z(p, G)`` outside the predicted R+,
+    under the adversarial ``noise`` (default: the predictor's noise ellipsoid, if any)."""
     c_next, G_next = predictor.propagate(p, G, K, k)
     X = _start_points(system, p, G, K, n_samples, rng)
     U = (X - p) @ K.T + k
-    _, gauge = worst_images(system, X, U, c_next, G_next, predictor.noise_shape)
+    if noise is None:
+        noise = predictor.noise_shape
+    _, gauge = worst_images(system, X, U, c_next, G_next, noise)
     return int(np.sum(~(gauge <= 1.0 + RTOL))), X.shape[0], float(np.nanmax(gauge))
 
 
@@ -97,17 +110,24 @@ def _random_region(n_x: int, n_generators: int, scale: float, rng: np.random.Gen
 
 
 def _family_escapes(name: str, n_samples: int, metric: bool = False,
-                    noise: bool = False) -> tuple[int, int, float]:
+                    noise: bool | str = False, box_scale: float = 1.0
+                    ) -> tuple[int, int, float]:
     """One step from small to large regions (few and many generators) under random, LQR
-    and zero gains."""
+    and zero gains. ``noise``: True for an ellipsoid, ``"box"`` for a box, whose predictor
+    gets ``box_scale`` times the box the adversary uses."""
     rng = np.random.default_rng(zlib.crc32(f"zonotope/{name}/{metric}/{noise}".encode()))
     system = SYSTEMS[name](rng)
     metrics = None
     if metric:
         metrics = anisotropic_metrics(system, rng)
         system.residual.lipschitz_metric = metrics
-    options = {}
-    if noise:
+    options: dict[str, object] = {}
+    adversary = None
+    if noise == "box":
+        adversary = rng.uniform(0.01, 0.1, system.n_x)
+        adversary[0] = 0.0          # a noise-free coordinate gets no width
+        options["noise_box"] = box_scale * adversary
+    elif noise:
         L = 0.05 * rng.standard_normal((system.n_x, system.n_x))
         options["noise_shape"] = L @ L.T + 1e-4 * np.eye(system.n_x)
     predictor = _predictor(system, metrics, **options)
@@ -120,7 +140,7 @@ def _family_escapes(name: str, n_samples: int, metric: bool = False,
         for K in (0.5 * rng.standard_normal((system.n_u, system.n_x)),
                   linearised_lqr_gain(system, p, k), np.zeros((system.n_u, system.n_x))):
             found, tried, gauge = one_step_escapes(system, predictor, p, G, K, k, n_samples,
-                                                   rng)
+                                                   rng, adversary)
             escapes, total, worst = escapes + found, total + tried, max(worst, gauge)
     return escapes, total, worst
 
@@ -170,6 +190,19 @@ def test_one_step_with_noise_contains_adversarial_images(name: str, long_run: bo
           f"max gauge {worst:.4f}")
     assert total >= 100_000
     assert escapes == 0
+
+
+@pytest.mark.parametrize("name", ["linear-2x1", "sine-3x1"])
+def test_one_step_with_box_noise_contains_adversarial_images(name: str, long_run: bool) -> None:
+    """Noise in a box (``noise_box``), each image pushed to the box's worst corner: the
+    box's generators cover it exactly, so none leaves R+; with the predictor's box at 0.9
+    of the adversary's (a box too narrow), the tight small regions show escapes."""
+    escapes, total, worst = _family_escapes(name, 40000 if long_run else 7000, noise="box")
+    print(f"zonotope one-step box noise {name}: {escapes} escapes / {total} samples, "
+          f"max gauge {worst:.4f}")
+    assert total >= 100_000
+    assert escapes == 0
+    assert _family_escapes(name, 3000, noise="box", box_scale=0.9)[0] > 0
 
 
 # --- whole trajectories -------------------------------------------------------------------------
