@@ -19,6 +19,7 @@ from safempc.models.dynamics import LinearModel, NonlinearModel, PriorModel
 from safempc.models.gp import (LIPSCHITZ_METRICS, GPHyperparameters, GPResidualModel,
                                residual_data)
 from safempc.models.guaranteed_residual import GuaranteedResidual, GuaranteedTerms
+from safempc.models.noise import NoiseBound, gaussian_noise_bound
 from safempc.models.ode_plant import ODEPlant
 from safempc.models.pendulum import InvertedPendulum, PendulumParameters
 from safempc.models.plant import Plant
@@ -87,7 +88,7 @@ __all__ = [
     "simulate", "SimulationRecord", "verify_safe_set", "SafeSetReport",
     "certify_safe_set", "SafeSetCertificate", "largest_level_inside", "certify_recurrent_set",
     "largest_verified_scale", "noise_exit_shares", "NoiseExitReport",
-    "largest_noise_robust_scale",
+    "largest_noise_robust_scale", "gaussian_noise_bound", "NoiseBound",
     # geometry
     "Polytope", "Ellipsoid", "EllipsoidalPredictor", "TubeConstraints",
     "Zonotope", "ZonotopePredictor", "ZonotopeTubeConstraints",

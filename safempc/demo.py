@@ -117,7 +117,8 @@ def summary(result: DemoResult) -> str:
 
 
 def plot(result: DemoResult, path: str | Path) -> Path:
-    """Write the phase-plane plot of the run (trajectory, safe set, last tube) to ``path``."""
+    """Write the plot of the run to ``path``: the phase plane (the closed loop, the
+    terminal set and the last plan's tube) and the inputs and angle over the steps."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -126,28 +127,39 @@ def plot(result: DemoResult, path: str | Path) -> Path:
     from safempc.plotting import add_headroom, plot_polytope, plot_tube
 
     record, controller = result.record, result.controller
-    fig, (ax_phase, ax_time) = plt.subplots(1, 2, figsize=(11, 4.5))
-    safe = controller.config.safe_set
+    fig, (ax_phase, ax_time) = plt.subplots(1, 2, figsize=(11, 4.8))
+    ax_phase.plot(record.states[:, 0], record.states[:, 1], ".-", lw=0.7, ms=2.5,
+                  color="0.6", label="closed loop", zorder=1)
+    # The pendulum has no state constraints (X = R^2): the closed loop may leave X_safe,
+    # which only every plan's last set must reach.
+    plot_polytope(ax_phase, controller.config.safe_set, color="tab:green",
+                  label=r"$X_{safe}$ (plans end here)")
     plan = controller.plan
-    if plan is not None:
-        plot_tube(ax_phase, plan.centres.T, plan.shapes, safe_set=safe, x0=plan.x0)
-    else:
-        plot_polytope(ax_phase, safe, color="tab:red", label="safe set")
-    ax_phase.plot(record.states[:, 0], record.states[:, 1], ".-", lw=0.8, ms=3,
-                  color="tab:blue", label="closed loop")
+    if plan is not None:   # the demo's tube is the config's default, the ellipsoid
+        widest = max(float(np.sqrt(np.linalg.eigvalsh(Q[:2, :2]).max())) for Q in plan.shapes)
+        artists = plot_tube(ax_phase, plan.centres.T, plan.shapes, x0=plan.x0,
+                            color="tab:orange", alpha=0.55,
+                            label=f"last plan (semi-axes <= {widest:.2g})")
+        for artist in (artist for group in artists.values() for artist in group):
+            artist.set_zorder(3)
+    ax_phase.plot(*record.states[0, :2], "s", color="black", ms=5, label="start", zorder=4)
+    ax_phase.plot(*record.states[-1, :2], "*", color="tab:red", ms=10, label="end",
+                  zorder=4)
     ax_phase.set_xlabel(r"$\theta$ [rad]")
     ax_phase.set_ylabel(r"$\dot\theta$ [rad/s]")
-    ax_phase.set_title("Phase plane: trajectory, safe set, last tube")
+    ax_phase.set_title("Phase plane (no state constraints; plans end in $X_{safe}$)",
+                       fontsize=10)
     t = np.arange(record.n_steps)
     n_missed = np.count_nonzero(~record.feasible)
-    ax_time.step(t, record.inputs[:, 0], where="post", label="u [N m]")
-    ax_time.plot(t, record.states[:-1, 0], label=r"$\theta$ [rad]")
+    ax_time.step(t, record.inputs[:, 0], where="post", label="torque u [N m]")
+    ax_time.plot(t, record.states[:-1, 0], label=r"angle $\theta$ [rad]")
     ax_time.scatter(t[~record.feasible], np.zeros(n_missed), marker="x", color="tab:red",
                     s=12, label=f"no new plan ({n_missed} steps)")
     ax_time.set_xlabel("step")
-    ax_time.set_title("Inputs and angle")
-    for ax in (ax_phase, ax_time):   # one row of legend, above every curve
-        add_headroom(ax, fraction=0.15)
+    ax_time.set_ylabel(r"u [N m], $\theta$ [rad]")
+    ax_time.set_title("Input and angle over the steps", fontsize=10)
+    for ax, headroom in ((ax_phase, 0.3), (ax_time, 0.15)):   # legends above every curve
+        add_headroom(ax, fraction=headroom)
         ax.legend(loc="upper center", ncol=3, fontsize=8)
     fig.tight_layout()
     path = Path(path)

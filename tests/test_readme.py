@@ -136,3 +136,17 @@ def test_terminal_invariance_block_runs_after_the_quickstart(capsys) -> None:
         controller.config.safe_set.n_rows
     controller.step(np.zeros(2))
     assert controller.info.source.value == "plan"
+
+
+def test_the_noise_bound_block_runs_and_its_comment_holds(capsys) -> None:
+    """The block in "What the guarantee rests on": the config carries the bound's box, and
+    the radii its comment quotes are the printed ones."""
+    namespace: dict = {}
+    exec(compile(_section_block("What the guarantee rests on"), "README.md:noise", "exec"),
+         namespace)
+    bound, config = namespace["bound"], namespace["config"]
+    np.testing.assert_array_equal(config.noise_box, bound.box)
+    assert config.noise_shape is None and config.tube == "zonotope"
+    box_radius, radius = (float(v) for v in capsys.readouterr().out.split())
+    assert (round(box_radius, 2), round(radius, 2)) == (4.05, 4.29)
+    assert "# 4.05 sigma per coordinate; the ellipsoid's 4.29" in README.read_text()
