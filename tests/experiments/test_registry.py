@@ -113,6 +113,15 @@ def _recorded_cartpole_table(name: str) -> tuple[Path, dict, list[str]]:
     return recorded, summary, table
 
 
+def _full_grid() -> RunDir:
+    """The kept run directory of the full cart-pole grid with the current defaults (still
+    running: ``experiments/recorded/in-progress/``)."""
+    recorded = Path(__file__).parents[2] / "experiments" / "recorded"
+    found = sorted(recorded.glob("in-progress/cartpole-*"))
+    assert len(found) == 1, f"expected one full grid in progress, found {found}"
+    return RunDir(found[0])
+
+
 def test_the_readme_holds_the_full_grid_in_progress_as_it_stands() -> None:
     """The README's table of the full grid with the current defaults is what ``status
     --markdown`` prints for the kept run directory, whose finished units the README
@@ -120,7 +129,7 @@ def test_the_readme_holds_the_full_grid_in_progress_as_it_stands() -> None:
     from experiments.status import markdown_status, run_progress
 
     root = Path(__file__).parents[2]
-    run = RunDir(next((root / "experiments" / "recorded").glob("in-progress/cartpole-*")))
+    run = _full_grid()
     table = markdown_status(run).splitlines()
     _assert_readme_holds(table)
     progress = run_progress(run)
@@ -163,7 +172,7 @@ def test_the_readme_bullets_on_the_full_grid_are_its_units() -> None:
     from experiments.status import run_progress
 
     root = Path(__file__).parents[2]
-    run = RunDir(next((root / "experiments" / "recorded").glob("in-progress/cartpole-*")))
+    run = _full_grid()
     finished = {unit["key"] for unit in run_progress(run)["finished"]}
     config = cartpole_episodes.Config()
     safe_set = cartpole_episodes.safe_set(config)
@@ -222,7 +231,7 @@ def test_the_readme_compares_the_full_grid_with_its_run_without_invariance() -> 
 
     root = Path(__file__).parents[2]
     recorded = root / "experiments" / "recorded"
-    run = RunDir(next(recorded.glob("in-progress/cartpole-*")))
+    run = _full_grid()
 
     def rows(lines: list[str]) -> dict[tuple[int, int], tuple[int, int]]:
         found = {}
@@ -431,7 +440,7 @@ def test_the_readme_tube_sizes_are_the_recorded_setups() -> None:
     from experiments.diagnostics.cartpole_tube_sizes import tube_sizes
 
     root = Path(__file__).parents[2]
-    run = RunDir(next((root / "experiments" / "recorded").glob("in-progress/cartpole-*")))
+    run = _full_grid()
     readme = " ".join((root / "README.md").read_text().split())
     sizes = {(tube, weights): np.array([tube_sizes(run, seed, 5, tube, weights, np.zeros(4))
                                         for seed in range(6)])
@@ -463,7 +472,7 @@ def test_the_readme_noise_figures_are_the_recorded_setups() -> None:
         terminal_margins, tube
 
     root = Path(__file__).parents[2]
-    run = RunDir(next((root / "experiments" / "recorded").glob("in-progress/cartpole-*")))
+    run = _full_grid()
     readme = " ".join((root / "README.md").read_text().split())
     first, second = {}, {}
     for p in (0.0, 0.5, 0.99):
