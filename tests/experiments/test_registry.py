@@ -503,7 +503,8 @@ def test_the_readme_noise_figures_are_the_recorded_setups() -> None:
     assert (f"margin in the terminal set is {margin.min():.3f} to {margin.max():.3f} "
             f"({quiet_margin.min():.3f} to {quiet_margin.max():.3f} without noise)") in readme
     half, half_second = first[0.5][:, 1], second[0.5]
-    assert (f"the zonotope's first step fits (margins {half.min():.3f} to {half.max():.3f}) "
+    assert (f"the zonotope's first step fits (same start, inputs and gains; margins "
+            f"{half.min():.3f} to {half.max():.3f}) "
             f"but no second step does ({half_second.min():.3f} to "
             f"{half_second.max():.3f})") in readme
     assert margin.max() < 0 < quiet_margin.min()
