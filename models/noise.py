@@ -8,7 +8,8 @@ draws the ellipsoid
     E(0, W),  W = c diag(s^2),  c = the chi-square(n_x) quantile at q = p^(1 / steps),
 
 holds each draw with probability exactly ``q`` (``w^T diag(s^2)^{-1} w`` is chi-square
-with ``n_x`` degrees of freedom) and all ``steps`` draws with probability exactly ``p``.
+with ``n_x`` degrees of freedom) and all ``steps`` draws with probability exactly ``p``
+when every ``s_i > 0`` (with zero coordinates, fewer degrees of freedom: more often).
 ``W`` is the ``noise_shape`` of :class:`safempc.SafeMPCConfig`, the set an ellipsoid tube
 adds.
 
@@ -18,10 +19,10 @@ A zonotope tube adds a box, and the box need not be the ellipsoid's bounding box
     |w_i| <= r s_i,  r = Phi^{-1}((1 + q^(1/m)) / 2),  m = #{i : s_i > 0},
 
 holds each of the ``m`` noisy coordinates with probability ``q^(1/m)``, a draw with
-probability exactly ``q`` and all ``steps`` draws with probability exactly ``p``, as the
-ellipsoid does. It is the narrower of the two for ``m >= 2`` (the bounding box holds a draw
-with a probability above ``q``): ``r = 4.05`` against ``sqrt(c) = 4.69`` at ``p = 0.99``
-over 50 steps with 4 states, 14 % narrower. That box is ``noise_box`` of
+probability exactly ``q`` and all ``steps`` draws with probability exactly ``p`` (with
+``m = 0``, no noise, it holds always). It is narrower than the ellipsoid's bounding box
+whenever ``n_x >= 2`` (that box holds a draw with a probability above ``q``): ``r = 4.05``
+against ``sqrt(c) = 4.69`` at ``p = 0.99`` over 50 steps with 4 states, 14 % narrower. That box is ``noise_box`` of
 :class:`safempc.SafeMPCConfig`. Coordinates with ``s_i = 0`` get no width in either set
 (that draw is exactly zero).
 """
@@ -53,7 +54,7 @@ class NoiseBound:
     box : ndarray, shape (n_x,)
         Half-widths ``r s_i`` of the box that holds all ``steps`` draws with probability
         ``probability`` (module docstring); narrower than the ellipsoid's bounding box
-        ``sqrt(W_ii)`` with two or more noisy coordinates.
+        ``sqrt(W_ii)`` for ``n_x >= 2``.
     probability : float
         ``p``, over all ``steps`` draws.
     steps : int
@@ -202,7 +203,7 @@ def check_noise_set(noise_shape: ArrayLike | None, noise_box: ArrayLike | None, 
         as_matrix(noise_shape, "noise_shape", n_x, n_x), "noise_shape")
     box = None
     if noise_box is not None:
-        box = as_vector(noise_box, "noise_box", n_x)
+        box = as_vector(noise_box, "noise_box", n_x).copy()   # not a view of the caller's
         if np.any(box < 0):
             raise ParameterError(f"noise_box must be >= 0, got {box.tolist()}")
     return shape, box

@@ -52,7 +52,8 @@ def noisy_tube(run: RunDir, probability: float, horizon: int, state: NDArray[np.
         The largest half-width of the noise ellipsoid (0 without noise).
     """
     _, config = load_config(run)
-    config = dataclasses.replace(config, noise_probability=probability)
+    # the ellipsoid tube, whatever the run used: its noise set is the ellipsoid
+    config = dataclasses.replace(config, noise_probability=probability, tube="ellipsoid")
     setup = load_npz(run.setup_path(config.seeds[0]))
     plant = sm.InvertedPendulum()
     model, constants = tube_model(config, initial_gp(setup, config), setup)

@@ -245,8 +245,7 @@ def test_tube_sizes_match_an_independent_evaluation(quick_run) -> None:
                       ("ellipsoid", sm.EllipsoidalPredictor)):
         for weights in ("auto", "min"):
             predictor = cls(plant.prior(), model, model.terms(), config.beta,
-                            noise_shape=None if bound is None else bound.shape,
-                            weights=weights)
+                            weights=weights, **({} if bound is None else bound.for_tube(tube)))
             _, sets = predictor.predict(state, np.zeros((1, horizon)), gains)
             expected = [float(np.max(np.sum(np.abs(s), axis=1))) if tube == "zonotope"
                         else float(np.sqrt(np.linalg.eigvalsh(s).max())) for s in sets]

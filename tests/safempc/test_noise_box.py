@@ -98,6 +98,11 @@ def test_safempc_passes_the_configs_box_to_its_tube() -> None:
                                             tube=tube, noise_box=box)
         np.testing.assert_array_equal(config.noise_box, box)
         assert config.noise_shape is None
+        mutable = box.copy()
+        kept = sm.SafeMPCConfig.for_plant(plant, horizon=2, tube=tube, noise_box=mutable,
+                                          lipschitz=sm.LipschitzConstants.zeros(2))
+        mutable[0] = -5.0                      # the frozen config holds its own copy
+        np.testing.assert_array_equal(kept.noise_box, box)
         controller = sm.SafeMPC(config, plant.prior(), gp, backup)
         np.testing.assert_array_equal(controller.predictor.noise_box, box)
 
