@@ -147,30 +147,8 @@ class EllipsoidalPredictor(TubePredictorBase):
             return Q
         return minkowski_shape(Q, ca.DM(self._noise))
 
-    def one_step_from_point(self, x: Expr, u: Expr, theta: Expr) -> tuple[Expr, Expr]:
-        """``R_1`` from the point ``x`` under the input ``u``.
-
-        Parameters
-        ----------
-        x : shape (n_x, 1)
-        u : shape (n_u, 1)
-        theta : shape (n_parameters, 1)
-
-        Returns
-        -------
-        p1 : shape (n_x, 1)
-        Q1 : shape (n_x, n_x)
-            CasADi expressions (DM for numeric input).
-        """
-        return self._from_point(x, u, theta)[:2]
-
-    def _from_point(self, x: Expr, u: Expr, theta: Expr) -> tuple[Expr, Expr, Expr]:
-        x = casadi_matrix(x, "x", self.n_x, 1, column=True)
-        u = casadi_matrix(u, "u", self.n_u, 1, column=True)
-        theta = casadi_matrix(theta, "theta", self.n_parameters, 1, column=True)
-        h, _, _ = call_inline(self._h, x, u)
-        mean, std, _ = call_inline(self._residual, ca.vertcat(x, u), theta)
-        return h + mean, self._add_noise(box_to_ellipsoid_shape(self._beta * std)), std
+    def _box_set(self, half_widths: Expr) -> Expr:
+        return box_to_ellipsoid_shape(half_widths)
 
     def one_step(self, p: Expr, Q: Expr, K: Expr, k: Expr, theta: Expr) -> tuple[Expr, Expr]:
         """``R+`` from ``R = E(p, Q)`` under ``u = K (x - p) + k``.

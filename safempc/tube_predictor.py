@@ -6,8 +6,9 @@ residual's parameter vector (:class:`GuaranteedTerms`, remainder
 :class:`safempc.guaranteed_remainder.GuaranteedRemainder`). :class:`TubePredictorBase`
 validates that once, holds the common properties and runs what does not depend on the
 set's geometry: the rollout loop, its cached CasADi function, the numeric one step and the
-split of the Lipschitz-constant remainder. Each tube adds its set's step (``_from_point``,
-``_step``), its numeric checks (``_numeric_step``) and its reach radii
+split of the Lipschitz-constant remainder, and the first step from a point. Each tube adds
+its set's form of a box and of the noise (``_box_set``, ``_add_noise``), its step
+(``one_step``), its numeric checks (``_numeric_step``) and its reach radii
 (``_numeric_reach``).
 """
 
@@ -108,8 +109,9 @@ class TubePredictorBase(ABC):
 
     A subclass sets ``_rollout_name`` and ``_set_name`` (the name of its CasADi rollout
     function and of that function's set output), calls :meth:`_setup` from its
-    ``__init__`` and implements the abstract methods (``_from_point``, ``one_step``,
-    ``rollout``, ``_numeric_step``, ``_numeric_reach``, ``_remainder_constants``).
+    ``__init__`` and implements the abstract methods (``_box_set``, ``_add_noise``,
+    ``one_step``, ``rollout``, ``_numeric_step``, ``_numeric_reach``,
+    ``_remainder_constants``).
     """
 
     _rollout_name: str
@@ -384,10 +386,43 @@ class TubePredictorBase(ABC):
                 "prior_curvature": 0.5 * constants["prior_curvature"] * euclidean ** 2,
                 "reach": reach}
 
+    def one_step_from_point(self, x: Expr, u: Expr, theta: Expr) -> tuple[Expr, Expr]:
+        """``R_1`` from the point ``x`` under the input ``u``: the centre ``h + mu`` and the
+        box ``+- beta sigma`` in the set's form (the ellipsoid ``E(., n diag((beta
+        sigma)^2))``, the zonotope ``Z(., diag(beta sigma))``), plus the noise bound.
+
+        Parameters
+        ----------
+        x : shape (n_x, 1)
+        u : shape (n_u, 1)
+        theta : shape (n_parameters, 1)
+
+        Returns
+        -------
+        centre : shape (n_x, 1)
+        set : the shape (n_x, n_x) or the generators (n_x, generators_per_step())
+            CasADi expressions (DM for numeric input).
+        """
+        return self._from_point(x, u, theta)[:2]
+
+    def _from_point(self, x: Expr, u: Expr, theta: Expr) -> tuple[Expr, Expr, Expr]:
+        """``(centre, set, std)`` of ``R_1`` (:meth:`one_step_from_point`)."""
+        x = casadi_matrix(x, "x", self.n_x, 1, column=True)
+        u = casadi_matrix(u, "u", self.n_u, 1, column=True)
+        theta = casadi_matrix(theta, "theta", self.n_parameters, 1, column=True)
+        h, _, _ = call_inline(self._h, x, u)
+        mean, std, _ = call_inline(self._residual, ca.vertcat(x, u), theta)
+        return h + mean, self._add_noise(self._box_set(self._beta * std)), std
+
     # what a subclass provides ----------------------------------------------------------------
     @abstractmethod
-    def _from_point(self, x: Expr, u: Expr, theta: Expr) -> tuple[Expr, Expr, Expr]:
-        """``(centre, set, std)`` of ``R_1`` from the point ``x`` under ``u``."""
+    def _box_set(self, half_widths: Expr) -> Expr:
+        """The box ``0 +- half_widths`` ((n_x, 1)) in the set's form (an outer ellipsoid's
+        shape, or generators)."""
+
+    @abstractmethod
+    def _add_noise(self, S: Expr) -> Expr:
+        """The set ``S`` plus the noise bound, in the set's form (``S`` without noise)."""
 
     @abstractmethod
     def one_step(self, p: Expr, S: Expr, K: Expr, k: Expr, theta: Expr

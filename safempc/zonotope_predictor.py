@@ -224,23 +224,8 @@ class ZonotopePredictor(TubePredictorBase):
                                          column=True)
         return merged
 
-    def one_step_from_point(self, x: Expr, u: Expr, theta: Expr) -> tuple[Expr, Expr]:
-        """``R_1 = Z(h + mu, diag(beta sigma))`` from the point ``x`` under ``u``.
-
-        Returns
-        -------
-        c1 : shape (n_x, 1)
-        G1 : shape (n_x, generators_per_step())
-        """
-        return self._from_point(x, u, theta)[:2]
-
-    def _from_point(self, x: Expr, u: Expr, theta: Expr) -> tuple[Expr, Expr, Expr]:
-        x = casadi_matrix(x, "x", self.n_x, 1, column=True)
-        u = casadi_matrix(u, "u", self.n_u, 1, column=True)
-        theta = casadi_matrix(theta, "theta", self.n_parameters, 1, column=True)
-        h, _, _ = call_inline(self._h, x, u)
-        mean, std, _ = call_inline(self._residual, ca.vertcat(x, u), theta)
-        return h + mean, self._add_noise(box_generators(self._beta * std)), std
+    def _box_set(self, half_widths: Expr) -> Expr:
+        return box_generators(half_widths)
 
     def one_step(self, p: Expr, G: Expr, K: Expr, k: Expr, theta: Expr,
                  constants: Mapping[str, Any] | None = None) -> tuple[Expr, Expr]:
