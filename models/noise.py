@@ -117,16 +117,8 @@ class NoiseBound:
         raise ParameterError(f"tube must be 'ellipsoid' or 'zonotope', got {tube!r}")
 
     def in_box(self, draws: ArrayLike) -> NDArray[np.bool_]:
-        """Whether each draw lies in the box ``|w_i| <= box_i``.
-
-        Parameters
-        ----------
-        draws : array_like, shape (..., n_x)
-
-        Returns
-        -------
-        ndarray of bool, shape (...)
-        """
+        """Whether each draw (shape (..., n_x)) lies in the box ``|w_i| <= box_i``; shape
+        (...), as for :meth:`contains`."""
         return np.all(np.abs(np.asarray(draws, dtype=float)) <= self.box, axis=-1)
 
 
