@@ -93,12 +93,13 @@ def one_step_escapes(system: System, predictor: ZonotopePredictor, p: np.ndarray
                      rng: np.random.Generator, noise: np.ndarray | None = None
                      ) -> tuple[int, int, float]:
     """Images of vertices and interior points of ``Z(p, G)`` outside the predicted R+,
-    under the adversarial ``noise`` (default: the predictor's noise ellipsoid, if any)."""
+    under the adversarial ``noise`` (default: the box the predictor adds, ``noise_box``:
+    the given box, or the bounding box of a given ellipsoid, which holds the ellipsoid)."""
     c_next, G_next = predictor.propagate(p, G, K, k)
     X = _start_points(system, p, G, K, n_samples, rng)
     U = (X - p) @ K.T + k
     if noise is None:
-        noise = predictor.noise_shape
+        noise = predictor.noise_box
     _, gauge = worst_images(system, X, U, c_next, G_next, noise)
     return int(np.sum(~(gauge <= 1.0 + RTOL))), X.shape[0], float(np.nanmax(gauge))
 
@@ -184,7 +185,8 @@ def test_one_step_with_metric_constants_contains_adversarial_images(name: str,
 
 @pytest.mark.parametrize("name", ["linear-2x1", "sine-3x1"])
 def test_one_step_with_noise_contains_adversarial_images(name: str, long_run: bool) -> None:
-    """Noise in E(0, W) pushed adversarially (its boxed generators must cover it)."""
+    """Noise in the bounding box of E(0, W) pushed adversarially (a superset of the
+    ellipsoid: the boxed generators must cover it exactly)."""
     escapes, total, worst = _family_escapes(name, 40000 if long_run else 7000, noise=True)
     print(f"zonotope one-step noise {name}: {escapes} escapes / {total} samples, "
           f"max gauge {worst:.4f}")
