@@ -88,7 +88,9 @@ class TubeMPC:
     Raises
     ------
     ParameterError
-        The terminal set does not lie in ``config.state_constraints`` (5.9).
+        The terminal set does not lie in ``config.state_constraints`` (5.9), or the
+        predictor is not the configuration's: another tube, remainder weighting or noise
+        bound (a predictor without the configuration's noise would drop it silently).
     DimensionError
         The prior, the model or the predictor does not fit the configuration.
 

@@ -52,6 +52,7 @@ from numpy.typing import NDArray
 
 from safempc.models.dynamics import PriorModel
 from safempc.models.exceptions import DimensionError, ParameterError
+from safempc.models.noise import noise_ellipsoid, noise_half_widths
 from safempc.models.residual import ResidualModel
 from safempc.config import MPCConfig
 from safempc.layout import BlockLayout
@@ -170,6 +171,7 @@ class SafeMPCProblem:
         if weights is not None and built is not None and built != weights:
             raise ParameterError(f"the configuration asks for remainder_weights={weights!r}, "
                                  f"the predictor was built with weights={built!r}")
+        _check_same_noise(config, predictor, self.kind)
         self.constant_names: tuple[str, ...] = (
             tuple(predictor.remainder_constants()) if _uses_constants(predictor) else ())
         n_x, n_u, T = config.n_x, config.n_u, config.horizon
@@ -451,3 +453,24 @@ class SafeMPCProblem:
         warm start that matches :meth:`shift`. The multipliers of a row block with a
         single step (e.g. the inputs at T = 1) are kept as they are."""
         return self.rows.shift(lam_g, keep_single_steps=True)
+
+
+def _check_same_noise(config: MPCConfig, predictor: TubePredictor, kind: str) -> None:
+    """Raise :class:`ParameterError` unless the noise set a SafeMPC configuration's bound
+    (``noise_shape`` or ``noise_box``) gives its tube is the one the predictor adds (the
+    box for a zonotope, the ellipsoid for an ellipsoid): a predictor built without it
+    would drop the noise from the guarantee without a word."""
+    if not hasattr(config, "noise_shape") or not hasattr(predictor, "noise_box"):
+        return
+    shape, box = config.noise_shape, getattr(config, "noise_box", None)
+    if kind == "zonotope":
+        wanted, built = noise_half_widths(shape, box), predictor.noise_box
+    else:
+        wanted, built = noise_ellipsoid(shape, box), predictor.noise_shape
+    if (wanted is None) != (built is None) or (
+            wanted is not None and not np.array_equal(wanted, built)):
+        given = "none" if wanted is None else ("noise_shape" if box is None else "noise_box")
+        added = "none" if built is None else "a different one"
+        raise ParameterError(f"the configuration's noise bound ({given}) is not the one "
+                             f"the predictor adds ({added}): build the predictor with the "
+                             "configuration's noise_shape or noise_box")

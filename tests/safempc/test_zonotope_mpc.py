@@ -402,6 +402,31 @@ def test_a_predictor_of_another_kind_than_the_config_is_refused() -> None:
         TubeMPC(config, prior, model, _Backup(), predictor)
 
 
+@pytest.mark.parametrize("tube", ["zonotope", "ellipsoid"])
+def test_a_predictor_without_the_configs_noise_is_refused(tube) -> None:
+    """A TubeMPC whose predictor does not add the config's noise bound would drop the
+    noise from the guarantee: refused either way round; one built with the same set in
+    the tube's form (the zonotope's box of an ellipsoid) is taken."""
+    prior, model = LinearModel(A, B), ConstantResidual(2, 1, std=STD)
+    kind = ZonotopePredictor if tube == "zonotope" else sm.EllipsoidalPredictor
+    box = np.array([0.01, 0.02])
+    noisy = _config(2, tube=tube, noise_box=box)
+    quiet = _config(2, tube=tube)
+    with pytest.raises(sm.ParameterError, match=r"noise bound \(noise_box\).*\(none\)"):
+        TubeMPC(noisy, prior, model, _Backup(), kind(prior, model, noisy.lipschitz, 2.0))
+    with pytest.raises(sm.ParameterError, match=r"noise bound \(none\).*a different one"):
+        TubeMPC(quiet, prior, model, _Backup(),
+                kind(prior, model, quiet.lipschitz, 2.0, noise_box=box))
+    with pytest.raises(sm.ParameterError, match="a different one"):
+        TubeMPC(noisy, prior, model, _Backup(),
+                kind(prior, model, noisy.lipschitz, 2.0, noise_box=2 * box))
+    TubeMPC(noisy, prior, model, _Backup(), kind(prior, model, noisy.lipschitz, 2.0,
+                                                 noise_box=box))
+    if tube == "zonotope":   # the same box, given as the ellipsoid it bounds
+        TubeMPC(noisy, prior, model, _Backup(),
+                kind(prior, model, noisy.lipschitz, 2.0, noise_shape=np.diag(box ** 2)))
+
+
 def test_a_plan_needs_exactly_one_kind_of_set() -> None:
     common = dict(x0=np.zeros(2), centres=np.zeros((1, 2)), k=np.zeros((1, 1)),
                   gains=np.zeros((1, 1, 2)), min_margin=0.0)
