@@ -511,6 +511,42 @@ def test_the_readme_noise_figures_are_the_recorded_setups() -> None:
     assert half.min() > 0 > half_second.max()
 
 
+def test_the_pendulum_noise_figures_are_the_recorded_noise_runs() -> None:
+    """experiments/README.md on dynamic exploration with the noise in the tube: the kept
+    runs (p = 0.99, each tube) planned in every step at T = 1, 2 without a violation and
+    in none at T = 3..5; the quoted gains, the safe-set check and the coverage range are
+    theirs, and the gains without the noise are the guaranteed run's."""
+    root = Path(__file__).parents[2]
+    recorded = root / "experiments" / "recorded"
+    text = " ".join((root / "experiments" / "README.md").read_text().split())
+    gains, outside, shares = {}, [], []
+    for tube in ("zonotope", "ellipsoid"):
+        summary = json.loads((recorded / "pendulum-noise" / tube / "summary.json").read_text())
+        config = (recorded / "pendulum-noise" / tube / "config.toml").read_text().splitlines()
+        assert f'tube = "{tube}"' in config and "noise_probability = 0.99" in config
+        assert summary["noise_probability"] == 0.99 and summary["noise_steps"] == 200
+        for row in summary["rows"]:
+            short = row["horizon"] <= 2
+            assert row["violations"] == 0
+            assert (row["n_plan"], row["n_backup"]) == ((200, 0) if short else (0, 200))
+            if short:
+                shares += row["coverage_share"]
+        gains[tube] = [row["final_information_gain"] for row in summary["rows"]
+                       if row["setting"] == "exploration" and row["horizon"] <= 2]
+        check = summary["safe_set_noise"]
+        assert check["left_constraints"] == 0 and not check["passed"]
+        outside.append(check["ended_outside"])
+        n_checked = check["n_checked"]
+    quiet = _pendulum_gains(recorded / "pendulum-guaranteed", "dynamic", "exploration")[:2]
+    assert (f"gained {gains['zonotope'][0]:.1f} and {gains['zonotope'][1]:.1f} at T = 1 and "
+            f"2 with the zonotope's box, {gains['ellipsoid'][0]:.1f} and "
+            f"{gains['ellipsoid'][1]:.1f} with the ellipsoid, against {quiet[0]:.1f} and "
+            f"{quiet[1]:.1f} without the noise") in text
+    assert f"{outside[0]} and {outside[1]} of {n_checked} sampled states do not" in text
+    assert (f"held on {100 * min(shares):.1f}-{100 * max(shares):.0f} % of the visited "
+            "transitions per output at T = 1 and 2") in text
+
+
 def test_the_readme_calibration_table_is_the_recorded_calibration() -> None:
     """The README's held-out log densities per rule are the kept rows' means over six
     seeds; the rule they pick is the default floor; the clamp loses to it on every seed,
