@@ -545,6 +545,9 @@ def test_the_pendulum_noise_figures_are_the_recorded_noise_runs() -> None:
     assert f"{outside[0]} and {outside[1]} of {n_checked} sampled states do not" in text
     assert (f"held on {100 * min(shares):.1f}-{100 * max(shares):.0f} % of the visited "
             "transitions per output at T = 1 and 2") in text
+    readme = " ".join((root / "README.md").read_text().split())
+    assert ("dynamic exploration planned in every step at T = 1 and 2, with no violation, "
+            "and in no step at T = 3 to 5, with either tube") in readme
 
 
 def test_the_readme_calibration_table_is_the_recorded_calibration() -> None:
