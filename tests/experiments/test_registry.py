@@ -135,8 +135,14 @@ def test_the_readme_holds_the_full_grid_in_progress_as_it_stands() -> None:
     progress = run_progress(run)
     readme = " ".join((root / "README.md").read_text().split())
     assert (f"holds it as it stands: {len(progress['finished'])} of 144 units, no failed "
-            "episode") in readme
-    assert all(row.split("|")[2].strip() == "0" for row in table[2:])   # none failed
+            "SafeMPC episode") in readme
+    assert all(row.split("|")[2].strip() == "0" for row in table[2:]
+               if row.startswith("| SafeMPC"))                          # none failed
+    for row in table[2:]:    # cautious MPC has no guarantee: the README names its failures
+        match = re.match(r"\| cautious MPC, horizon (\d+) \| (\d+) \|", row)
+        if match:
+            assert (f"Cautious MPC with horizon {match.group(1)} fails in {match.group(2)} "
+                    "of its 48 episodes") in readme
     config = cartpole_episodes.Config()
     assert [unit["key"] for unit in cartpole_episodes.units(config)] == [
         unit["key"] for unit in cartpole_episodes.units(progress["config"])]
@@ -204,23 +210,31 @@ def test_the_readme_bullets_on_the_full_grid_are_its_units() -> None:
     low, high = span(middle, {0, 5, 10, 15}, 0, 0, True)
     assert f"new plan in {low}-{high} % of all steps" in readme
     complete = sorted({T for T, _ in per})
-    assert complete == list(range(1, complete[-1] + 1))
-    low, high = span(set(config.horizons), {10, 15}, 1, 0)
-    assert (f"For T = 1 to {complete[-1]}, with H = 10 or 15 the cost of episode 8 is "
-            f"{low}-{high}") in readme
-    low, high = span(set(config.horizons), {0, 5}, 1, 0)
+    assert complete == list(range(1, complete[-1] + 1)) and complete[-1] >= 4
+    first = {1, 2, 3, 4}
+    low, high = span(first, {10, 15}, 1, 0)
+    assert f"For T = 1 to 4, with H = 10 or 15 the cost of episode 8 is {low}-{high}" in readme
+    low, high = span(first, {0, 5}, 1, 0)
     assert f"against {low}-{high} with H = 0 or 5" in readme
-    low, high = span(set(config.horizons), {10, 15}, 2, 1)
+    low, high = span(first, {10, 15}, 2, 1)
     assert f"ends episode 8 at x = {low}-{high} on the way" in readme
-    high, low = span(set(config.horizons), {0, 5}, 2, 1)   # negative: the larger first
+    high, low = span(first, {0, 5}, 2, 1)   # negative: the larger first
     assert f"it ends at x = {low} to {high}, away from it" in readme
-    low, high = span(set(config.horizons), {10, 15}, 0, 0, True)
-    low0, high0 = span(set(config.horizons), {0, 5}, 0, 0, True)
+    low, high = span(first, {10, 15}, 0, 0, True)
+    low0, high0 = span(first, {0, 5}, 0, 0, True)
     assert f"({low}-{high} % of the steps against {low0}-{high0} %)" in readme
-    low, high = span(set(config.horizons), {10, 15}, 3, 0, True)
-    low0, high0 = span(set(config.horizons), {0, 5}, 3, 0, True)
+    low, high = span(first, {10, 15}, 3, 0, True)
+    low0, high0 = span(first, {0, 5}, 3, 0, True)
     assert f"({low}-{high} % of their steps start in X_safe, against {low0}-{high0} %)" \
         in readme
+    if 5 in complete:
+        cost = {H: f"{per[5, H][1]:,.0f}" for H in config.perf_horizons}
+        x = {H: f"{per[5, H][2]:.1f}" for H in config.perf_horizons}
+        low, high = span({5}, {0, 5, 10, 15}, 0, 0, True)
+        assert (f"At T = 5 the performance trajectory does less: episode 8 costs {cost[10]} "
+                f"and {cost[15]} with H = 10 and 15, against {cost[0]} and {cost[5]} with "
+                f"H = 0 and 5, and the cart ends it at x = {x[10]} and {x[15]} (H = 0 and 5: "
+                f"{x[0]} and {x[5]}); T = 5 plans in {low}-{high} % of the steps") in readme
 
 
 def test_the_readme_compares_the_full_grid_with_its_run_without_invariance() -> None:
