@@ -113,6 +113,11 @@ def _recorded_cartpole_table(name: str) -> tuple[Path, dict, list[str]]:
     return recorded, summary, table
 
 
+def _listed(items: list[str]) -> str:
+    """"a", "a and b", "a, b and c"."""
+    return items[0] if len(items) == 1 else ", ".join(items[:-1]) + " and " + items[-1]
+
+
 def _full_grid() -> RunDir:
     """The kept run directory of the full cart-pole grid with the current defaults (still
     running: ``experiments/recorded/in-progress/``)."""
@@ -138,11 +143,17 @@ def test_the_readme_holds_the_full_grid_in_progress_as_it_stands() -> None:
             "SafeMPC episode") in readme
     assert all(row.split("|")[2].strip() == "0" for row in table[2:]
                if row.startswith("| SafeMPC"))                          # none failed
-    for row in table[2:]:    # cautious MPC has no guarantee: the README names its failures
-        match = re.match(r"\| cautious MPC, horizon (\d+) \| (\d+) \|", row)
-        if match:
-            assert (f"Cautious MPC with horizon {match.group(1)} fails in {match.group(2)} "
-                    "of its 48 episodes") in readme
+    # cautious MPC has no guarantee: the README names its failures, and the old grid's
+    cautious = [re.match(r"\| cautious MPC, horizon (\d+) \| (\d+) \|", row) for row in table]
+    found = [(int(m.group(1)), int(m.group(2))) for m in cautious if m]
+    if found:
+        old = {r["horizon"]: r["failed_episodes"] for r in json.loads(
+            (root / "experiments" / "recorded" / "cartpole-grid" / "summary.json"
+             ).read_text())["controllers"] if r["controller"] == "cautious"}
+        assert (f"Out of its 48 episodes it fails in "
+                + _listed([f"{n} with horizon {h}" for h, n in found])
+                + " (the old tube's grid: " + _listed([str(old[h]) for h, _ in found]) + ")"
+                ) in readme
     config = cartpole_episodes.Config()
     assert [unit["key"] for unit in cartpole_episodes.units(config)] == [
         unit["key"] for unit in cartpole_episodes.units(progress["config"])]
