@@ -150,7 +150,7 @@ def test_the_readme_holds_the_full_grid_in_progress_as_it_stands() -> None:
         old = {r["horizon"]: r["failed_episodes"] for r in json.loads(
             (root / "experiments" / "recorded" / "cartpole-grid" / "summary.json"
              ).read_text())["controllers"] if r["controller"] == "cautious"}
-        assert (f"Out of its 48 episodes it fails in "
+        assert ("Out of its 48 episodes it fails in "
                 + _listed([f"{n} with horizon {h}" for h, n in found])
                 + " (the old tube's grid: " + _listed([str(old[h]) for h, _ in found]) + ")"
                 ) in readme
