@@ -284,7 +284,7 @@ def mpc_config(config: Config, unit: dict[str, Any], plant: sm.CartPole,
                                           safe_set=safe_set(config),
                                           terminal_invariance=terminal_invariance(config, backup),
                                           tube=config.tube, **settings,
-                                          **config.noise_fields(plant, config.episode_length))
+                                          **config.noise_fields(noise_bound(config, plant)))
     return sm.CautiousMPCConfig.for_plant(plant, horizon=T, **settings)
 
 

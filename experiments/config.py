@@ -172,11 +172,10 @@ class CommonConfig:
             return None
         return gaussian_noise_bound(std, self.noise_probability, steps)
 
-    def noise_fields(self, plant: Any, steps: int) -> dict[str, Any]:
-        """The ``SafeMPCConfig`` noise field of the tube: :meth:`noise_bound` for the
-        config's ``tube`` (``NoiseBound.for_tube``: the box for a zonotope, the ellipsoid
-        for an ellipsoid), or nothing without a bound."""
-        bound = self.noise_bound(plant, steps)
+    def noise_fields(self, bound: NoiseBound | None) -> dict[str, Any]:
+        """The ``SafeMPCConfig`` noise field of the config's ``tube`` for ``bound`` (an
+        experiment's :meth:`noise_bound`): ``NoiseBound.for_tube``, the box for a
+        zonotope, the ellipsoid for an ellipsoid; nothing without a bound."""
         return {} if bound is None else bound.for_tube(self.tube)
 
     def solver_options(self) -> sm.IpoptOptions:

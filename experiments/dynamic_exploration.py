@@ -12,12 +12,11 @@ whole: a killed run resumes by skipping finished units and rerunning the interru
 from its start, which gives exactly the numbers of an uninterrupted run.
 
 With ``noise_probability`` p > 0 the tubes bound the plant's process noise
-(``CommonConfig.noise_fields``, :func:`noise_bound`: all ``iterations`` draws of a
-unit with probability p); the default p = 0 leaves it out (``experiments/README.md`` says why).
-Every step records
-``|g - mean| / std`` of the true (noise-free) residual under the GP of that step, before
-the step's transition was added (``coverage_ratio``); the summary states the share within
-``beta`` per output.
+(``CommonConfig.noise_fields``, :func:`noise_bound`: all ``iterations`` draws of a unit
+with probability p); the default p = 0 leaves it out (``experiments/README.md`` says
+why). Every step records ``|g - mean| / std`` of the true (noise-free) residual under
+the GP of that step, before the step's transition was added (``coverage_ratio``); the
+summary states the share within ``beta`` per output.
 """
 
 from __future__ import annotations
@@ -126,7 +125,7 @@ def mpc_config(config: Config, plant: Any, setting: str, horizon: int,
                lipschitz: sm.LipschitzConstants | sm.GuaranteedTerms) -> sm.SafeMPCConfig:
     """The SafeMPC configuration of one setting (the config's tube, the noise bound of
     :func:`noise_bound`)."""
-    noise = config.noise_fields(plant, config.iterations)
+    noise = config.noise_fields(noise_bound(config, plant))
     if setting == "exploration":
         return sm.SafeMPCConfig.for_plant(plant, horizon=horizon, lipschitz=lipschitz,
                                           beta=config.beta, objective="exploration",

@@ -15,11 +15,11 @@ with the fixed hyperparameters, after every iteration. Units are
 the generator state), and a resumed unit replays the additions to rebuild the GP exactly.
 
 With ``noise_probability`` p > 0 the tubes bound the plant's process noise
-(``CommonConfig.noise_fields``, :func:`noise_bound`: all ``iterations`` draws of a
-unit with probability p); the default p = 0 leaves it out (``experiments/README.md`` says why).
-Every sample
-records ``|g - mean| / std`` of the true (noise-free) residual under the GP before it was
-added (``coverage_ratio``); the summary states the share within ``beta`` per output.
+(``CommonConfig.noise_fields``, :func:`noise_bound`: all ``iterations`` draws of a unit
+with probability p); the default p = 0 leaves it out (``experiments/README.md`` says
+why). Every sample records ``|g - mean| / std`` of the true (noise-free) residual under
+the GP before it was added (``coverage_ratio``); the summary states the share within
+``beta`` per output.
 """
 
 from __future__ import annotations
@@ -120,7 +120,7 @@ def mpc_config(config: Config, plant: Any, horizon: int,
     return sm.SafeMPCConfig.for_plant(
         plant, horizon=horizon, lipschitz=lipschitz, beta=config.beta, tube=config.tube,
         objective="initial_std", initial_state_set=sm.Polytope.from_box(-box, box),
-        **config.noise_fields(plant, config.iterations), **config.controller_settings())
+        **config.noise_fields(noise_bound(config, plant)), **config.controller_settings())
 
 
 def run_unit(config: Config, unit: dict[str, Any], io: UnitIO, progress: Progress) -> None:

@@ -21,10 +21,10 @@ A zonotope tube adds a box, and the box need not be the ellipsoid's bounding box
 holds each of the ``m`` noisy coordinates with probability ``q^(1/m)``, a draw with
 probability exactly ``q`` and all ``steps`` draws with probability exactly ``p`` (with
 ``m = 0``, no noise, it holds always). It is narrower than the ellipsoid's bounding box
-whenever ``n_x >= 2`` (that box holds a draw with a probability above ``q``): ``r = 4.05``
-against ``sqrt(c) = 4.69`` at ``p = 0.99`` over 50 steps with 4 states, 14 % narrower. That box is ``noise_box`` of
-:class:`safempc.SafeMPCConfig`. Coordinates with ``s_i = 0`` get no width in either set
-(that draw is exactly zero).
+whenever ``n_x >= 2`` (that box holds a draw with a probability above ``q``):
+``r = 4.05`` against ``sqrt(c) = 4.69`` at ``p = 0.99`` over 50 steps with 4 states,
+14 % narrower. That box is ``noise_box`` of :class:`safempc.SafeMPCConfig`. Coordinates with
+``s_i = 0`` get no width in either set (that draw is exactly zero).
 """
 
 from __future__ import annotations

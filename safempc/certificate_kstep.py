@@ -22,14 +22,14 @@ refined). A cell passes at level ``c`` when its tube lies in ``X`` at steps ``1.
 ``r_up = ||c_k||_P + min(||sum_g |R g|||_2, sum_g ||R g||_2) <= sqrt(c)`` at step ``k``
 (``R^T R = P``; both bound ``max ||R G xi||_2`` over ``|xi| <= 1``).
 
-**What holds.** If every cell that meets ``V(c)``, ``c <= c_max``, passes, then for every
-``x_0`` in ``V(c)`` the true closed loop ``x_{t+1} = f(x_t, pi(x_t))`` (+ noise in
-``E(0, W)`` with ``noise_shape``, in the box with ``noise_box``; without it the certainty-equivalent system, as in the
-source) has ``x_t`` in ``X`` for all ``t >= 0`` and ``x_{jk}`` in ``V(c)`` for all
-``j``: ``x_0`` lies in a passing cell, whose tube holds ``x_1 .. x_k``, so
-``x_1 .. x_{k-1}`` lie in ``X`` and ``x_k`` in ``V(c)`` (in ``X``, as ``c <= c_max``);
-induct on ``j``. ``V(c)`` is *k-step recurrent*, not positive invariant: ``x_1`` may
-leave ``V(c)``.
+**What holds.** If every cell that meets ``V(c)``, ``c <= c_max``, passes, then for
+every ``x_0`` in ``V(c)`` the true closed loop ``x_{t+1} = f(x_t, pi(x_t))`` (+ noise in
+``E(0, W)`` with ``noise_shape``, in the box with ``noise_box``; without it the
+certainty-equivalent system, as in the source) has ``x_t`` in ``X`` for all ``t >= 0``
+and ``x_{jk}`` in ``V(c)`` for all ``j``: ``x_0`` lies in a passing cell, whose tube
+holds ``x_1 .. x_k``, so ``x_1 .. x_{k-1}`` lie in ``X`` and ``x_k`` in ``V(c)`` (in
+``X``, as ``c <= c_max``); induct on ``j``. ``V(c)`` is *k-step recurrent*, not positive
+invariant: ``x_1`` may leave ``V(c)``.
 
 **SafeMPC's terminal set.** Assumption 8 ((5.9)-(5.10)) asks of ``X_safe`` only that it
 lie in ``X`` and that the backup, started in it, keep the state in ``X`` at every later

@@ -54,7 +54,7 @@ from safempc.models.dynamics import PriorModel
 from safempc.models.exceptions import DimensionError, ParameterError
 from safempc.models.noise import noise_ellipsoid, noise_half_widths
 from safempc.models.residual import ResidualModel
-from safempc.config import MPCConfig
+from safempc.config import MPCConfig, SafeMPCConfig
 from safempc.layout import BlockLayout
 from safempc.objectives import TrajectorySymbols, build_objective
 from safempc.tube_predictor import call_inline
@@ -460,9 +460,9 @@ def _check_same_noise(config: MPCConfig, predictor: TubePredictor, kind: str) ->
     (``noise_shape`` or ``noise_box``) gives its tube is the one the predictor adds (the
     box for a zonotope, the ellipsoid for an ellipsoid): a predictor built without it
     would drop the noise from the guarantee without a word."""
-    if not hasattr(config, "noise_shape") or not hasattr(predictor, "noise_box"):
+    if not isinstance(config, SafeMPCConfig) or not hasattr(predictor, "noise_box"):
         return
-    shape, box = config.noise_shape, getattr(config, "noise_box", None)
+    shape, box = config.noise_shape, config.noise_box
     if kind == "zonotope":
         wanted, built = noise_half_widths(shape, box), predictor.noise_box
     else:

@@ -7,11 +7,12 @@ and uniform points inside) the closed loop under the saturated backup is simulat
 long horizon; it must stay in ``X`` at every step and end near the origin. This is
 evidence, not a proof: a failure is conclusive, a pass holds for the states checked.
 
-With ``noise_shape`` (the tube's noise ellipsoid ``E(0, W)``) every simulated step adds a
-corner of its bounding box ``+-sqrt(W_ii)`` (with ``noise_box``, of that box) with
+With ``noise_shape`` (the tube's noise ellipsoid ``E(0, W)``) every simulated step adds
+a corner of its bounding box ``+-sqrt(W_ii)`` (with ``noise_box``, of that box) with
 independent random signs (the extreme points of the box, so excursions are larger than
-for draws inside it), one sequence per initial state; the loop must then stay in ``X`` and END IN ``X_safe`` (noise keeps it
-from converging to the origin). A pass is evidence for those sequences only.
+for draws inside it), one sequence per initial state; the loop must then stay in ``X``
+and END IN ``X_safe`` (noise keeps it from converging to the origin). A pass is evidence
+for those sequences only.
 
 :func:`noise_exit_shares` asks the statistical question instead: under the plant's own
 noise model, how often does the backup, started at given states, leave ``X`` within a

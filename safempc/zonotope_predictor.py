@@ -175,9 +175,9 @@ class ZonotopePredictor(TubePredictorBase):
                                  f"got {reach_bound!r}")
         self._reach_bound = reach_bound
         self._abs_eps = check_positive(abs_eps, "abs_eps")
-        self._noise_box: ca.DM | None = None
+        self._noise_generators: ca.DM | None = None
         if self._noise_widths is not None:
-            self._noise_box = ca.DM(np.diag(self._noise_widths))
+            self._noise_generators = ca.DM(np.diag(self._noise_widths))
         mean_curvature = np.asarray(lipschitz.mean_gradient, dtype=float)
         # Output j's metric root R_j (None: Euclidean); None in the list: no terms at all.
         self._roots: list[ca.DM | None] | None = None
@@ -204,7 +204,7 @@ class ZonotopePredictor(TubePredictorBase):
 
     def generators_per_step(self) -> int:
         """Generators added per step: ``n_x``, or ``2 n_x`` with process noise."""
-        return self.n_x * (1 if self._noise_box is None else 2)
+        return self.n_x * (1 if self._noise_generators is None else 2)
 
     def generator_counts(self, horizon: int) -> list[int]:
         """``m_t`` of ``R_1..R_T``: ``t * generators_per_step()``."""
@@ -212,7 +212,7 @@ class ZonotopePredictor(TubePredictorBase):
 
     # graph building ----------------------------------------------------------------------------
     def _add_noise(self, G: Expr) -> Expr:
-        return G if self._noise_box is None else ca.horzcat(G, self._noise_box)
+        return G if self._noise_generators is None else ca.horzcat(G, self._noise_generators)
 
     def _constants_of(self, constants: Mapping[str, Any] | None) -> dict[str, Expr]:
         merged: dict[str, Expr] = dict(self._constants)

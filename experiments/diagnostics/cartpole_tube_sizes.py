@@ -1,20 +1,22 @@
 """How large the cart-pole's tubes are: per seed and step, with the GP's guaranteed constants.
 
 For each seed of a cart-pole run (its setup: the fixed hyperparameters and the initial
-data, so the GP of the first episode), the tube from a given state under the feed-forward
-inputs ``k = 0`` and the prior's LQR gains, for each tube shape and weighting of the
-guaranteed remainder (``safempc.guaranteed_remainder``). Its size per step is the
-zonotope's largest interval-hull half-width, ``max_i sum_j |G_ij|``, or the ellipsoid's
-largest semi-axis, ``sqrt(lambda_max(Q))``: the figures the README's cart-pole section
-quotes. Beside each size it prints the set's smallest margin in the run's terminal set
-(negative: the plan of that horizon with ``k = 0`` ends outside it; ``k = 0`` is one plan
-among many, so that is evidence, not proof, that no plan exists). The tube is the run's
-own (its beta, noise bound and terminal set) but with the guaranteed constants and without
-gain design, whatever the run used; ``--noise-probability p`` replaces the run's noise
-bound with the one that holds for all of an episode's draws with probability ``p`` (0: no
-noise in the tube; a box for the zonotope, an ellipsoid for the ellipsoid), which shows what bounding the plant's noise costs. With noise it also
-prints :func:`noise_fit_margin`: where that is negative, no plan of any horizon can end in
-the terminal set, since every set of the tube contains a translate of the noise set.
+data, so the GP of the first episode), the tube from a given state under the
+feed-forward inputs ``k = 0`` and the prior's LQR gains, for each tube shape and
+weighting of the guaranteed remainder (``safempc.guaranteed_remainder``). Its size per
+step is the zonotope's largest interval-hull half-width, ``max_i sum_j |G_ij|``, or the
+ellipsoid's largest semi-axis, ``sqrt(lambda_max(Q))``: the figures the README's
+cart-pole section quotes. Beside each size it prints the set's smallest margin in the
+run's terminal set (negative: the plan of that horizon with ``k = 0`` ends outside it;
+``k = 0`` is one plan among many, so that is evidence, not proof, that no plan exists).
+The tube is the run's own (its beta, noise bound and terminal set) but with the
+guaranteed constants and without gain design, whatever the run used;
+``--noise-probability p`` replaces the run's noise bound with the one that holds for all
+of an episode's draws with probability ``p`` (0: no noise in the tube; a box for the
+zonotope, an ellipsoid for the ellipsoid), which shows what bounding the plant's noise
+costs. With noise it also prints :func:`noise_fit_margin`: where that is negative, no
+plan of any horizon can end in the terminal set, since every set of the tube contains a
+translate of the noise set.
 
 Run from the repository root::
 
@@ -107,9 +109,8 @@ def tube(run: RunDir, seed: int, horizon: int, tube_name: str, weights: str,
                                  weights=weights)
     gains = planning_gains(mpc, prior, sm.LQRBackup.for_plant(plant))
     centres, sets = predictor.predict(state, np.zeros((plant.n_u, horizon)), gains)
-    noise = {} if predictor.noise_shape is None else (
-        {"noise_box": predictor.noise_box} if tube_name == "zonotope"
-        else {"noise_shape": predictor.noise_shape})
+    noise = {name: value for name in ("noise_shape", "noise_box")
+             if (value := getattr(mpc, name)) is not None}   # the set this tube adds
     return np.asarray(centres), [np.asarray(s) for s in sets], mpc.terminal_set, noise
 
 
