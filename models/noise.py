@@ -5,11 +5,12 @@ generator). A tube that is to cover what the plant does must bound ``w``; Gaussi
 is unbounded, so the bound holds with a stated probability. For ``steps`` independent
 draws the ellipsoid
 
-    E(0, W),  W = c diag(s^2),  c = the chi-square(n_x) quantile at q = p^(1 / steps),
+    E(0, W),  W = c diag(s^2),  c = the chi-square(m) quantile at q = p^(1 / steps),
+    m = #{i : s_i > 0},
 
-holds each draw with probability exactly ``q`` (``w^T diag(s^2)^{-1} w`` is chi-square
-with ``n_x`` degrees of freedom) and all ``steps`` draws with probability exactly ``p``
-when every ``s_i > 0`` (with zero coordinates, fewer degrees of freedom: more often).
+holds each draw with probability exactly ``q`` (``sum_{s_i > 0} (w_i / s_i)^2`` is
+chi-square with ``m`` degrees of freedom; the other coordinates are exactly zero) and all
+``steps`` draws with probability exactly ``p``.
 ``W`` is the ``noise_shape`` of :class:`safempc.SafeMPCConfig`, the set an ellipsoid tube
 adds.
 
@@ -154,8 +155,8 @@ def gaussian_noise_bound(noise_std: ArrayLike, probability: float, steps: int) -
         raise ParameterError(f"steps must be an integer >= 1, got {steps!r}")
     per_step = p ** (1.0 / int(steps))
     # the tails 1 - q and 1 - q^(1/m) without cancellation
-    radius = float(np.sqrt(chi2.isf(-np.expm1(np.log(p) / int(steps)), df=std.size)))
-    noisy = max(int(np.count_nonzero(std > 0)), 1)
+    noisy = _noisy(std)
+    radius = float(np.sqrt(chi2.isf(-np.expm1(np.log(p) / int(steps)), df=noisy)))
     box_radius = float(norm.isf(-np.expm1(np.log(p) / (int(steps) * noisy)) / 2.0))
     shape = np.diag((radius * std) ** 2)
     return NoiseBound(shape=shape, box=box_radius * std, probability=p, steps=int(steps),
@@ -209,7 +210,7 @@ def noise_ellipsoid(noise_shape: NDArray[np.float64] | None,
     returned by :func:`check_noise_set`."""
     if noise_box is None:
         return None if noise_shape is None else noise_shape.copy()
-    return max(int(np.count_nonzero(noise_box > 0)), 1) * np.diag(noise_box ** 2)
+    return _noisy(noise_box) * np.diag(noise_box ** 2)
 
 
 def noise_half_widths(noise_shape: NDArray[np.float64] | None,
@@ -220,3 +221,9 @@ def noise_half_widths(noise_shape: NDArray[np.float64] | None,
     if noise_shape is None:
         return None if noise_box is None else noise_box.copy()
     return np.sqrt(np.maximum(np.diag(noise_shape), 0.0))
+
+
+def _noisy(widths: NDArray[np.float64]) -> int:
+    """``m``, the number of positive entries of ``widths`` (at least 1: with none the set
+    is the point 0 whatever ``m``)."""
+    return max(int(np.count_nonzero(widths > 0)), 1)

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy.stats import norm
+from scipy.stats import chi2, norm
 
 from safempc.models.cartpole import CartPole
 from safempc.models.exceptions import DimensionError, ParameterError
@@ -122,6 +122,23 @@ def test_noise_bound_closed_forms() -> None:
         gaussian_noise_bound([0.1], 0.9, 0)
     with pytest.raises(ParameterError, match="noise_std"):
         gaussian_noise_bound([-0.1], 0.9, 3)
+
+
+def test_a_noise_free_coordinate_does_not_widen_the_noise_bound() -> None:
+    """With s = (0.1, 0, 0.3) the ellipsoid counts two degrees of freedom and the box two
+    coordinates: seeded Monte-Carlo of p = 0.8 over 3 draws gives p for both (4 standard
+    errors); counting the zero coordinate (chi-square with 3 degrees of freedom, the
+    earlier bound) covered about 0.91. The sets equal those of the plant without it."""
+    std = np.array([0.1, 0.0, 0.3])
+    bound = gaussian_noise_bound(std, 0.8, 3)
+    without = gaussian_noise_bound(std[[0, 2]], 0.8, 3)
+    assert (bound.radius, bound.box_radius) == (without.radius, without.box_radius)
+    assert bound.radius < np.sqrt(chi2.isf(1 - 0.8 ** (1 / 3), df=3))
+    runs = 40000
+    draws = np.random.default_rng(12).standard_normal((runs, 3, 3)) * std
+    se = np.sqrt(0.8 * 0.2 / runs)
+    assert abs(bound.contains(draws).all(axis=1).mean() - 0.8) < 4 * se
+    assert abs(bound.in_box(draws).all(axis=1).mean() - 0.8) < 4 * se
 
 
 @pytest.mark.parametrize("plant, steps", [(CartPole(), 20), (InvertedPendulum(), 20)])
