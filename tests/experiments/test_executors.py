@@ -27,14 +27,14 @@ from experiments.runner import _Coordinator
 from experiments.unit_io import Checkpoint, UnitResult, UnitTask, run_task
 
 ROOT = Path(__file__).resolve().parents[2]
-#: A small static sweep: 3 grid points, one horizon and seed: 3 units of 10 iterations
-#: (three units, so that two workers leave one for later; ten iterations of two restarts,
-#: so that a unit's checkpoint stays on disk for several of the coordinator's polls
-#: before its result replaces it, also on a fast machine: with 3 iterations of one
-#: restart a quiet CI machine finished the sweep before the kill test saw a checkpoint;
-#: the sweep's wall time is its setup either way, about 10 s).
+#: A small static sweep: 3 grid points, one horizon and seed: 3 units of 150 iterations
+#: (three units, so that two workers leave one for later; 150 iterations of two restarts,
+#: so that a unit's checkpoint stays on disk for more than a second before its result
+#: replaces it, also on a fast machine. With 10 iterations that window was about 30 ms,
+#: and a CI machine finished the sweep before the kill test saw a checkpoint; with 80 it
+#: was 1.1 s. The sweep's wall time is mostly its setup, about 10 s).
 SWEEP = ["sweep", "static", "--quick", "--horizons", "1", "--seed", "0", "--iterations",
-         "10", "--set", "restarts=2", "--set", "n_hyper=20", "--set", "hyper_iterations=5",
+         "150", "--set", "restarts=2", "--set", "n_hyper=20", "--set", "hyper_iterations=5",
          "--set", "lipschitz_samples=20", "--grid", "beta=1.5,2,2.5"]
 N_UNITS = 3
 #: Metrics that measure wall time.
