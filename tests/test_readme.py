@@ -150,3 +150,16 @@ def test_the_noise_bound_block_runs_and_its_comment_holds(capsys) -> None:
     box_radius, radius = (float(v) for v in capsys.readouterr().out.split())
     assert (round(box_radius, 2), round(radius, 2)) == (4.05, 4.29)
     assert "# 4.05 sigma per coordinate; the ellipsoid's 4.29" in README.read_text()
+
+
+def test_the_readme_figures_exist_and_every_kept_figure_is_shown() -> None:
+    """Every image the README links is a file of the repository, and every figure kept in
+    ``experiments/figures/`` is shown by the README (none left behind by a rename) and
+    listed in ``experiments/README.md``, which says what command draws it."""
+    root = README.parent
+    linked = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", README.read_text())
+    assert linked and all((root / path).is_file() for path in linked), linked
+    kept = {f"experiments/figures/{p.name}" for p in (root / "experiments" / "figures").iterdir()}
+    assert kept == {path for path in linked if path.startswith("experiments/figures/")}
+    listing = (root / "experiments" / "README.md").read_text()
+    assert all(f"`{Path(path).name}`" in listing for path in kept), kept
