@@ -248,6 +248,41 @@ def test_the_readme_bullets_on_the_full_grid_are_its_units() -> None:
                 f"{x[0]} and {x[5]}); T = 5 plans in {low}-{high} % of the steps") in readme
 
 
+
+def test_the_readme_premise_of_the_full_grid_is_its_coverage() -> None:
+    """The README's premise bullet on the full grid in progress: over the SafeMPC rows
+    (all finished) the range of the per-output coverage of the beta sigma intervals, every
+    controller and output below 95 % with its share, and the worst ratio; over the finished
+    cautious controllers the coverage range and the largest ratio."""
+    from experiments.status import run_progress
+
+    run = _full_grid()
+    progress = run_progress(run)
+    rows = cartpole_episodes.controller_rows(
+        progress["config"], [(u, run.load_unit(u["key"])) for u in progress["finished"]])
+    complete = [row for row in rows if row["seeds"] == row["of_seeds"]]
+    safempc = [row for row in complete if row["controller"] == "safempc"]
+    cautious = [row for row in complete if row["controller"] == "cautious"]
+    assert len(safempc) == 20 and cautious
+    readme = (Path(__file__).parents[2] / "README.md").read_text()
+    start = readme.index("- **The premise.** Over the transitions the SafeMPC rows visited")
+    bullet = " ".join(readme[start:readme.index("\n\n", start)].split())
+    share = np.array([row["coverage_share"] for row in safempc])     # (controllers, 4)
+    below = np.argwhere(share < 0.95)
+    assert (f"held in {100 * share.min():.1f}-{100 * share.max():.0f} % of the steps per "
+            f"output; {len(below)} of the {share.size} pairs") in bullet
+    names = ("x", "x_dot", "theta", "theta_dot")
+    for i, j in below:
+        row = safempc[i]
+        case = f"T = {row['horizon']}, H = {row['perf_horizon']} ({100 * share[i, j]:.1f} %)"
+        assert case in bullet.split(f" {names[j]} with ", 1)[1], (names[j], case)
+    worst = max(max(row["coverage_worst_ratio"]) for row in safempc)
+    assert f"The worst ratio |g - mu| / sigma is {worst:.1f}." in bullet
+    share = np.array([row["coverage_share"] for row in cautious])
+    ratio = max(max(row["coverage_worst_ratio"]) for row in cautious)
+    assert (f"its intervals held in {100 * share.min():.1f}-{100 * share.max():.1f} % of its "
+            f"steps per output, with ratios up to {ratio:.0f}.") in bullet
+
 def test_the_readme_compares_the_full_grid_with_its_run_without_invariance() -> None:
     """The README's comparison of the full grid in progress with the same grid without the
     invariance rows (its kept table): new plans per 2,400 steps over every finished T = 1
