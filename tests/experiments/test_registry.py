@@ -422,6 +422,18 @@ def test_the_readme_h0_table_is_the_recorded_h0_run() -> None:
     assert f"|g - mu| / sigma is {worst.max():.1f} (T = 5, theta)" in readme
 
 
+
+def test_the_readme_shipped_set_plan_shares_are_the_recorded_h0_run() -> None:
+    """The README's plan shares of T = 3..5 on the shipped safe set (before the scaled
+    terminal set and the invariance rows) are the kept summary of ``cartpole-h0/``."""
+    recorded = Path(__file__).parents[2] / "experiments" / "recorded" / "cartpole-h0"
+    rows = json.loads((recorded / "summary.json").read_text())["controllers"]
+    shares = [100 * row["plan_share"] for row in rows if row["horizon"] in (3, 4, 5)]
+    assert len(shares) == 3 and {row["perf_horizon"] for row in rows} == {0}
+    readme = " ".join((Path(__file__).parents[2] / "README.md").read_text().split())
+    assert (f"on the shipped safe set, T = 3..5 plan in {min(shares):.0f}-{max(shares):.0f} % "
+            "of the steps (`experiments/recorded/cartpole-h0/`)") in readme
+
 def test_the_readme_per_seed_plan_shares_are_the_recorded_counts() -> None:
     """The README's per-seed shares of the H = 0 run (episode 1, episodes 5-8, for T = 3
     and 5) are the kept per-episode plan counts, and those counts add up to the kept
