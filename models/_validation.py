@@ -103,6 +103,14 @@ def check_count(value: Any, name: str) -> int:
     return int(value)
 
 
+def check_flag(value: Any, name: str) -> bool:
+    """Return ``value`` as a bool, raising :class:`ParameterError` unless it is one (a
+    string such as ``"no"`` would otherwise count as true)."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise ParameterError(f"{name} must be True or False, got {value!r}")
+    return bool(value)
+
+
 def check_positive(value: Any, name: str) -> float:
     """Return ``value`` as a float, raising :class:`ParameterError` unless it is > 0 and finite."""
     number = _as_scalar(value, name)

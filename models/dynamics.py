@@ -14,7 +14,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ._validation import as_array, as_matrix, as_vector, check_nonnegative
+from ._validation import as_array, as_matrix, as_vector, check_count, check_nonnegative
 from .exceptions import DimensionError, ParameterError
 
 __all__ = ["PriorModel", "LinearModel", "NonlinearModel", "Symbolic"]
@@ -38,10 +38,10 @@ class PriorModel(ABC):
     """
 
     def __init__(self, n_x: int, n_u: int, gradient_lipschitz: ArrayLike | None = None):
-        if int(n_x) < 1 or int(n_u) < 1:
-            raise DimensionError(f"n_x and n_u must be >= 1, got {n_x}, {n_u}")
-        self._n_x = int(n_x)
-        self._n_u = int(n_u)
+        try:   # not truncated: 2.7 states is an error, not 2
+            self._n_x, self._n_u = check_count(n_x, "n_x"), check_count(n_u, "n_u")
+        except ParameterError as error:
+            raise DimensionError(str(error)) from None
         x = ca.SX.sym("x", self._n_x)
         u = ca.SX.sym("u", self._n_u)
         out = self.symbolic(x, u)

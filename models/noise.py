@@ -37,7 +37,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.stats import chi2, norm
 
 from ._validation import as_matrix, as_vector, check_nonnegative, check_symmetric_psd
-from .exceptions import ParameterError
+from .exceptions import DimensionError, ParameterError
 
 __all__ = ["NoiseBound", "gaussian_noise_bound", "check_noise_set", "noise_ellipsoid",
            "noise_half_widths"]
@@ -86,7 +86,7 @@ class NoiseBound:
         -------
         ndarray of bool, shape (...)
         """
-        w = np.asarray(draws, dtype=float)
+        w = self._draws(draws)
         std = np.sqrt(np.diag(self.shape))
         scaled = np.divide(w, std, out=np.zeros_like(w), where=std > 0)
         # a zero-width coordinate must be exactly zero
@@ -120,7 +120,15 @@ class NoiseBound:
     def in_box(self, draws: ArrayLike) -> NDArray[np.bool_]:
         """Whether each draw (shape (..., n_x)) lies in the box ``|w_i| <= box_i``; shape
         (...), as for :meth:`contains`."""
-        return np.all(np.abs(np.asarray(draws, dtype=float)) <= self.box, axis=-1)
+        return np.all(np.abs(self._draws(draws)) <= self.box, axis=-1)
+
+    def _draws(self, draws: ArrayLike) -> NDArray[np.float64]:
+        """``draws`` as floats of shape (..., n_x): a shorter last axis would broadcast."""
+        w = np.asarray(draws, dtype=float)
+        if w.ndim == 0 or w.shape[-1] != self.box.shape[0]:
+            raise DimensionError(f"draws must have shape (..., {self.box.shape[0]}), got "
+                                 f"{w.shape}")
+        return w
 
 
 def gaussian_noise_bound(noise_std: ArrayLike, probability: float, steps: int) -> NoiseBound:

@@ -19,7 +19,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ._validation import as_array, as_vector, check_count
+from ._validation import as_array, as_vector, check_count, check_symmetric_psd
 from .dynamics import Symbolic
 from .exceptions import DimensionError, ParameterError
 from .plant import Operations, Plant, frozen_array
@@ -52,6 +52,12 @@ def _halfspaces(value: tuple[ArrayLike, ArrayLike] | None, name: str, n_x: int
         raise ParameterError(f"{name} must be a pair (H, h) with H x <= h") from None
     H_ = frozen_array(as_array(H, f"{name}[0]", shape=(None, n_x)))
     h_ = frozen_array(as_vector(h, f"{name}[1]", H_.shape[0]))
+    from safempc.polytope import Polytope   # here: safempc imports this module first
+
+    try:   # no zero row, an interior; a safe set bounded (what the controllers demand)
+        Polytope(H_, h_, bounded=name == "safe_set")
+    except ParameterError as error:
+        raise ParameterError(f"{name}: {error}") from None
     return H_, h_
 
 
@@ -119,9 +125,11 @@ class ODEPlant(Plant[Any]):
             lqr_weights = (np.eye(n_x), np.eye(n_u))
         if not isinstance(lqr_weights, (tuple, list)) or len(lqr_weights) != 2:
             raise ParameterError(f"lqr_weights must be a pair (Q, R), got {lqr_weights!r}")
-        self.default_lqr_weights = (
-            frozen_array(as_array(lqr_weights[0], "lqr_weights[0]", shape=(n_x, n_x))),
-            frozen_array(as_array(lqr_weights[1], "lqr_weights[1]", shape=(n_u, n_u))))
+        Q = as_array(lqr_weights[0], "lqr_weights[0]", shape=(n_x, n_x))
+        R = as_array(lqr_weights[1], "lqr_weights[1]", shape=(n_u, n_u))
+        check_symmetric_psd(Q, "lqr_weights[0] (Q)")
+        check_symmetric_psd(R, "lqr_weights[1] (R)", definite=True)
+        self.default_lqr_weights = (frozen_array(Q), frozen_array(R))
         noise = np.zeros(n_x) if noise_std is None else noise_std
         super().__init__(parameters, dt, noise, input_lower, input_upper, substeps)
         self._prior_parameters = parameters if prior_parameters is None else prior_parameters

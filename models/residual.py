@@ -142,7 +142,17 @@ class LipschitzConstants:
         return cls(np.zeros(n_outputs), np.zeros(n_outputs))
 
     def scaled(self, factor: float) -> "LipschitzConstants":
-        """Both constants multiplied by a safety factor >= 1 (the metric is kept)."""
+        """Both constants multiplied by a safety factor >= 1 (the metric is kept).
+
+        Raises
+        ------
+        ParameterError
+            ``factor`` is below 1 or not finite: smaller constants than the given ones
+            would shrink the tube below what they bound.
+        """
+        factor = check_positive(factor, "factor")
+        if not 1.0 <= factor < np.inf:
+            raise ParameterError(f"factor must be a finite safety factor >= 1, got {factor}")
         return LipschitzConstants(self.std * factor, self.mean_gradient * factor, self.metric)
 
 

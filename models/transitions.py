@@ -11,8 +11,8 @@ from typing import Any, Callable
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ._validation import as_array, as_vector, check_nonnegative
-from .exceptions import ParameterError
+from ._validation import as_array, as_vector, check_count, check_nonnegative
+from .exceptions import DimensionError
 from .gp import residual_data
 
 __all__ = ["random_transitions", "policy_transitions"]
@@ -41,9 +41,7 @@ def random_transitions(plant: Any, half_widths: ArrayLike, n: int, rng: np.rando
     Y : ndarray, shape (n, n_x)
     """
     widths = as_vector(half_widths, "half_widths", plant.n_x + plant.n_u)
-    if int(n) < 1:
-        raise ParameterError(f"n must be >= 1, got {n}")
-    Z = rng.uniform(-widths, widths, size=(int(n), widths.size))
+    Z = rng.uniform(-widths, widths, size=(check_count(n, "n"), widths.size))
     return _residuals(plant, Z[:, :plant.n_x], Z[:, plant.n_x:], rng, prior)
 
 
@@ -57,7 +55,8 @@ def policy_transitions(plant: Any, policy: Callable[[Array], Array], states: Arr
     ----------
     plant : safempc.models.plant.Plant
     policy : callable
-        Batched ``u = policy(X)``, e.g. the backup controller.
+        Batched ``u = policy(X)``, e.g. the backup controller: shape (N, n_u), or (N,)
+        for one input.
     states : array_like, shape (N, n_x)
     rng : numpy.random.Generator
     excitation : float, default 0
@@ -74,7 +73,12 @@ def policy_transitions(plant: Any, policy: Callable[[Array], Array], states: Arr
     """
     X = as_array(states, "states", shape=(None, plant.n_x))
     scale = check_nonnegative(excitation, "excitation")
-    U = np.asarray(policy(X), dtype=float).reshape(X.shape[0], plant.n_u)
+    U = np.asarray(policy(X), dtype=float)
+    if U.shape == (X.shape[0],) and plant.n_u == 1:
+        U = U[:, None]
+    if U.shape != (X.shape[0], plant.n_u):   # a reshape would mix the samples' inputs
+        raise DimensionError(f"policy(states) must return shape ({X.shape[0]}, {plant.n_u})"
+                             f", got {U.shape}")
     if scale > 0:
         U = plant.clip_input(U + scale * plant.input_upper
                              * rng.uniform(-1.0, 1.0, size=U.shape))

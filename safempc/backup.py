@@ -8,7 +8,7 @@ convention for affine laws ``u = K (x - p) + k``: ``u = K x``, i.e. ``K = -K_dlq
 
 from __future__ import annotations
 
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import control
 import numpy as np
@@ -19,9 +19,75 @@ from safempc.models.exceptions import DimensionError, ParameterError
 from safempc.models.dynamics import PriorModel
 from safempc.models.plant import Plant
 
-__all__ = ["LQRBackup", "default_gain"]
+__all__ = ["LQRBackup", "check_backup", "default_gain"]
+
+if TYPE_CHECKING:
+    from safempc.polytope import Polytope
 
 Array = NDArray[np.float64]
+
+
+def check_backup(backup: Any, n_x: int, n_u: int, *, input_constraints: "Polytope | None" = None,
+                 input_lower: ArrayLike | None = None, input_upper: ArrayLike | None = None,
+                 where: str = "the plant's input bounds") -> None:
+    """Raise unless ``backup`` can serve as the backup of a system with ``n_x`` states and
+    ``n_u`` inputs whose admissible inputs are ``input_constraints`` (a polytope) or the box
+    ``[input_lower, input_upper]``.
+
+    The guarantee assumes that the backup's inputs are admissible. A backup that says
+    where it saturates (``input_lower``, ``input_upper``, as :class:`LQRBackup`) must
+    therefore saturate inside the admissible inputs: every input of its box must be
+    admissible, checked exactly by the box's support function on each face (infinite
+    bounds included). A backup that does not say (any callable) is taken as it is, and
+    its sizes are checked where it states them (``n_x``, ``n_u``).
+
+    Parameters
+    ----------
+    backup : callable
+        ``backup(x) -> u``.
+    n_x, n_u : int
+    input_constraints : Polytope, optional
+        The admissible inputs, dimension ``n_u``.
+    input_lower, input_upper : array_like, shape (n_u,), optional
+        Or the admissible inputs as a box.
+    where : str
+        What the admissible inputs are, for the message.
+
+    Raises
+    ------
+    ParameterError
+        ``backup`` is not callable, or saturates outside the admissible inputs.
+    DimensionError
+        Its ``n_x`` or ``n_u`` differ from the system's.
+    """
+    if not callable(backup):
+        raise ParameterError(f"backup must be callable (backup(x) -> u), got "
+                             f"{type(backup).__name__}")
+    sizes = (getattr(backup, "n_x", n_x), getattr(backup, "n_u", n_u))
+    if sizes != (n_x, n_u):
+        raise DimensionError(f"backup has (n_x, n_u) = {sizes}, the system ({n_x}, {n_u})")
+    lower, upper = getattr(backup, "input_lower", None), getattr(backup, "input_upper", None)
+    if lower is None or upper is None:
+        return
+    lower, upper = np.asarray(lower, float), np.asarray(upper, float)
+    if input_constraints is not None:
+        faces, offsets = input_constraints.H, input_constraints.h
+    elif input_lower is not None and input_upper is not None:
+        eye = np.eye(n_u)
+        faces = np.vstack([eye, -eye])
+        offsets = np.concatenate([np.asarray(input_upper, float), -np.asarray(input_lower, float)])
+    else:
+        return
+    # max over the box of a^T u, face by face (0 where a_i = 0, even for an infinite bound)
+    with np.errstate(invalid="ignore"):
+        support = np.sum(np.where(faces > 0, faces * upper, 0.0)
+                         + np.where(faces < 0, faces * lower, 0.0), axis=1)
+    tol = 1e-9 * (1.0 + np.abs(offsets))
+    if np.any(support > offsets + tol):
+        raise ParameterError(
+            f"backup saturates to [{lower.tolist()}, {upper.tolist()}], outside {where}: the "
+            "guarantee assumes admissible backup inputs (give the backup those bounds, e.g. "
+            "LQRBackup(A, B, Q, R, input_lower, input_upper))")
 
 
 class LQRBackup:

@@ -14,7 +14,7 @@ from typing import Any, Callable, Union
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from safempc.models._validation import as_array, as_matrix, check_count, \
+from safempc.models._validation import as_array, as_matrix, check_count, check_flag, \
     check_positive, check_symmetric_psd
 from safempc.models.exceptions import DimensionError, ParameterError
 from safempc.models.guaranteed_residual import GuaranteedTerms
@@ -159,17 +159,20 @@ class MPCConfig(ABC):
         check_count(self.horizon, "horizon")
         check_count(self.failures_before_warning, "failures_before_warning")
         object.__setattr__(self, "horizon", int(self.horizon))
-        check_positive(self.beta, "beta")
-        check_positive(self.margin_tolerance, "margin_tolerance")
-        if not isinstance(self.accept_feasible_iterates, (bool, np.bool_)):
-            raise ParameterError("accept_feasible_iterates must be True or False, got "
-                                 f"{self.accept_feasible_iterates!r}")
+        for name in ("beta", "margin_tolerance"):   # stored as floats: "2" is not beta
+            object.__setattr__(self, name, check_positive(getattr(self, name), name))
+        for name in ("accept_feasible_iterates", "strict"):
+            object.__setattr__(self, name, check_flag(getattr(self, name), name))
         try:
             object.__setattr__(self, "solver", solver_options(self.solver))
         except SolverInputError as error:
             raise ParameterError(str(error)) from None
         if not isinstance(self.input_constraints, Polytope):
             raise ParameterError("input_constraints must be a Polytope")
+        for name, kind in (("tracking", TrackingCost), ("performance", PerformanceTrajectory)):
+            if getattr(self, name) is not None and not isinstance(getattr(self, name), kind):
+                raise ParameterError(f"{name} must be a {kind.__name__} or None, got "
+                                     f"{type(getattr(self, name)).__name__}")
         for name in ("state_constraints", "initial_state_set"):
             if getattr(self, name) is not None and not isinstance(getattr(self, name),
                                                                   Polytope):
@@ -196,6 +199,17 @@ class MPCConfig(ABC):
                                      "PerformanceTrajectory in performance")
         elif not callable(self.objective):
             raise ParameterError("objective must be a name or a callable")
+        weights = []
+        if self.tracking is not None:
+            weights += [("tracking.state_weight", self.tracking.state_weight, n_x),
+                        ("tracking.terminal_weight", self.tracking.terminal_weight, n_x),
+                        ("tracking.input_weight", self.tracking.input_weight, self.n_u)]
+        if self.performance is not None and self.performance.deviation_weight is not None:
+            weights.append(("performance.deviation_weight",
+                            self.performance.deviation_weight, n_x))
+        for name, weight, size in weights:
+            if weight.shape != (size, size):
+                raise DimensionError(f"{name} has shape {weight.shape}, needs ({size}, {size})")
         if self.performance is not None and self.performance.shared_inputs > self.horizon:
             raise ParameterError(f"performance.shared_inputs ({self.performance.shared_inputs})"
                                  f" must not exceed the horizon ({self.horizon})")
@@ -396,7 +410,8 @@ class CautiousMPCConfig(MPCConfig):
     def __post_init__(self) -> None:
         self._check_shared_types()
         dims = {name: dim for name, dim in (
-            ("state_dim", None if self.state_dim is None else int(self.state_dim)),
+            ("state_dim", None if self.state_dim is None
+             else check_count(self.state_dim, "state_dim")),
             ("state_constraints", getattr(self.state_constraints, "dim", None)),
             ("initial_state_set", getattr(self.initial_state_set, "dim", None)),
             ("tracking", None if self.tracking is None

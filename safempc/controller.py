@@ -31,7 +31,7 @@ from safempc.models._validation import as_array, as_vector
 from safempc.models.dynamics import PriorModel
 from safempc.models.exceptions import DimensionError, ParameterError
 from safempc.models.residual import ResidualModel
-from safempc.backup import default_gain
+from safempc.backup import check_backup, default_gain
 from safempc.config import MPCConfig, SafeMPCConfig, check_gains
 from safempc.exceptions import BackupWarning, OutsideConstraintsWarning, PlanningError
 from safempc.nlp import SafeMPCProblem, TubePredictor
@@ -108,6 +108,9 @@ class TubeMPC:
                  backup: BackupController, predictor: TubePredictor,
                  solver: SolverFactory | None = None) -> None:
         check_models(config, prior, model)
+        check_backup(backup, config.n_x, config.n_u,
+                     input_constraints=config.input_constraints,
+                     where="the config's input_constraints")
         if (predictor.n_x, predictor.n_u) != (config.n_x, config.n_u) or \
                 predictor.n_parameters != model.n_parameters:
             raise DimensionError(

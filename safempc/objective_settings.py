@@ -10,7 +10,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from safempc.models._validation import as_matrix, as_vector, check_count
+from safempc.models._validation import (as_matrix, as_vector, check_count,
+                                        check_symmetric_psd)
 from safempc.models.exceptions import DimensionError, ParameterError
 
 __all__ = ["PerformanceTrajectory", "TrackingCost"]
@@ -29,8 +30,8 @@ class PerformanceTrajectory:
         (r <= min(H, T)). Safety needs only r >= 1: the first input is always shared.
     deviation_weight : array_like, shape (n_x, n_x), optional
         ``Q_perf`` of the penalty ``(m_t - p_t)^T Q_perf (m_t - p_t)`` on the distance of
-        its states from the safety centres (used by "exploration_performance"); default
-        the identity.
+        its states from the safety centres (used by "exploration_performance"); symmetric
+        positive semi-definite, default the identity.
     feedback : bool, default False
         Propagate it under the safety trajectory's feedback law ``u = K_t (m_t - p_t) +
         u_perf_t`` for the steps that overlap the safety trajectory, instead of pure
@@ -51,8 +52,9 @@ class PerformanceTrajectory:
         object.__setattr__(self, "horizon", int(self.horizon))
         object.__setattr__(self, "shared_inputs", int(self.shared_inputs))
         if self.deviation_weight is not None:
-            object.__setattr__(self, "deviation_weight",
-                               as_matrix(self.deviation_weight, "deviation_weight"))
+            weight = as_matrix(self.deviation_weight, "deviation_weight")
+            check_symmetric_psd(weight, "deviation_weight")   # else it rewards drifting off
+            object.__setattr__(self, "deviation_weight", weight)
 
 
 @dataclass(frozen=True)
@@ -64,6 +66,7 @@ class TrackingCost:
     Parameters
     ----------
     state_weight : array_like, shape (n_x, n_x)
+        Symmetric positive semi-definite, as are the other two weights.
     input_weight : array_like, shape (n_u, n_u)
     terminal_weight : array_like, shape (n_x, n_x), optional
         Default: ``state_weight``.
@@ -88,6 +91,7 @@ class TrackingCost:
         for name, M in (("state_weight", Q), ("input_weight", R), ("terminal_weight", P)):
             if M.shape[0] != M.shape[1]:
                 raise DimensionError(f"{name} must be square, got {M.shape}")
+            check_symmetric_psd(M, name)   # a negative direction rewards leaving the target
         object.__setattr__(self, "state_weight", Q)
         object.__setattr__(self, "input_weight", R)
         object.__setattr__(self, "terminal_weight", P)

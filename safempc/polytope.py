@@ -9,7 +9,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import linprog
 from scipy.spatial import ConvexHull, QhullError
 
-from safempc.models._validation import as_matrix, as_vector, check_symmetric_psd
+from safempc.models._validation import as_matrix, as_vector, check_flag, check_symmetric_psd
 from safempc.models.exceptions import DimensionError, ParameterError
 
 __all__ = ["Polytope"]
@@ -46,6 +46,7 @@ class Polytope:
     def __post_init__(self) -> None:
         H = as_matrix(self.H, "H")
         h = as_vector(self.h, "h", H.shape[0])
+        object.__setattr__(self, "bounded", check_flag(self.bounded, "bounded"))
         if H.shape[0] == 0 or H.shape[1] == 0:
             raise DimensionError(f"H must have at least one row and column, got {H.shape}")
         norms = np.linalg.norm(H, axis=1)

@@ -31,7 +31,7 @@ from safempc.models._validation import as_matrix
 from safempc.models.exceptions import DimensionError, ParameterError
 from safempc.models.noise import check_noise_set, noise_half_widths
 from safempc.models.plant import Plant
-from safempc.backup import LQRBackup
+from safempc.backup import LQRBackup, check_backup
 from safempc.polytope import Polytope
 
 __all__ = ["SafeSetReport", "verify_safe_set", "largest_verified_scale",
@@ -148,10 +148,11 @@ def verify_safe_set(plant: Plant, backup: LQRBackup, safe_set: Polytope,
     n_x = plant.n_x
     if not isinstance(safe_set, Polytope):
         raise ParameterError(f"safe_set must be a Polytope, got {type(safe_set).__name__}")
-    if safe_set.dim != n_x or backup.n_x != n_x or backup.n_u != plant.n_u:
-        raise DimensionError(f"safe_set (dim {safe_set.dim}) and backup ({backup.n_x} "
-                             f"states, {backup.n_u} inputs) must match the plant ({n_x}, "
-                             f"{plant.n_u})")
+    if safe_set.dim != n_x:
+        raise DimensionError(f"safe_set has dimension {safe_set.dim}, the plant {n_x} states")
+    # the plant applies any input as given: a backup beyond its bounds would pass unseen
+    check_backup(backup, n_x, plant.n_u, input_lower=plant.input_lower,
+                 input_upper=plant.input_upper)
     if not safe_set.bounded:
         raise ParameterError("safe_set must be bounded")
     if state_constraints is not None and (not isinstance(state_constraints, Polytope)

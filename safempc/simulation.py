@@ -10,8 +10,7 @@ from typing import Any, Callable, Protocol
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from safempc.models._validation import as_vector
-from safempc.models.exceptions import ParameterError
+from safempc.models._validation import as_vector, check_count
 from safempc.solvers.interrupts import signals_reraised
 
 __all__ = ["SimulationRecord", "simulate"]
@@ -146,9 +145,7 @@ def simulate(plant: _Plant, controller: Any, x0: ArrayLike, n_steps: int, *,
         own (``controller.config.state_constraints`` and ``input_constraints``, when it
         has them): a controller configured tighter than the plant must keep its own.
     """
-    if int(n_steps) < 1:
-        raise ParameterError(f"n_steps must be >= 1, got {n_steps}")
-    n = int(n_steps)
+    n = check_count(n_steps, "n_steps")
     x = as_vector(x0, "x0", plant.n_x)
     states = np.empty((n + 1, plant.n_x))
     inputs = np.empty((n, plant.n_u))

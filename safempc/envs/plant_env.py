@@ -14,14 +14,15 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import ArrayLike, NDArray
 
-from safempc.models._validation import as_matrix, as_vector, check_nonnegative, \
-    check_positive
+from safempc.models._validation import as_matrix, as_vector, check_flag, \
+    check_nonnegative, check_positive
 from safempc.models.cartpole import CartPole
 from safempc.models.exceptions import DimensionError, ParameterError
 from safempc.models.pendulum import InvertedPendulum
 from safempc.models.plant import Plant
 from safempc.config import SafeMPCConfig
 from safempc.polytope import Polytope
+from safempc.safe_set import check_safe_set_inside
 from safempc.safety_filter import check_action
 
 __all__ = ["PlantEnv", "make_pendulum_env", "make_cartpole_env", "check_action",
@@ -121,13 +122,15 @@ class PlantEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
         if safe is None:
             raise ParameterError("the plant has no safe set: pass safe_set")
         self.safe_set: Polytope = _polytope(safe, "safe_set", n_x, bounded=True)
+        if self.state_constraints is not None:   # else every episode starts in violation
+            check_safe_set_inside(self.safe_set, self.state_constraints)
         scale = check_positive(initial_scale, "initial_scale")
         if scale > 1.0:
             raise ParameterError(f"initial_scale must be in (0, 1], got {scale}")
         self.initial_scale = scale
         self._initial_set = self.safe_set.scaled(scale, center=self.safe_set.interior_point)
         self._initial_box = self._initial_set.bounding_box()   # LPs: once, not per reset
-        self.noise = bool(noise)
+        self.noise = check_flag(noise, "noise")
         Q, R = plant.default_lqr_weights if reward_weights is None else reward_weights
         self._Q = as_matrix(Q, "reward_weights[0]", n_x, n_x)
         self._R = as_matrix(R, "reward_weights[1]", n_u, n_u)

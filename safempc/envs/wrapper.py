@@ -14,7 +14,7 @@ import gymnasium as gym
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from safempc.models._validation import as_vector
+from safempc.models._validation import as_vector, check_flag
 from safempc.models.exceptions import DimensionError, ParameterError
 from safempc.controller import TubeMPC
 from safempc.envs.plant_env import check_action
@@ -75,7 +75,7 @@ class SafetyFilterWrapper(gym.Wrapper[Array, Array, Array, Array]):
                 raise DimensionError(f"the environment's {name} has shape "
                                      f"{getattr(space, 'shape', None)}, the filter needs "
                                      f"({size},)")
-        self.learn = bool(learn)
+        self.learn = check_flag(learn, "learn")
         self._state: Array | None = None
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None

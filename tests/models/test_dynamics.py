@@ -160,6 +160,8 @@ def test_nonlinear_model_bad_construction() -> None:
         NonlinearModel(_pendulum_euler, 2, 1, gradient_lipschitz=[1.0, 0.0, 0.0])
     with pytest.raises(DimensionError, match="n_x"):
         NonlinearModel(_pendulum_euler, 0, 1, gradient_lipschitz=[])
+    with pytest.raises(DimensionError, match="n_x must be an integer >= 1, got 2.7"):
+        NonlinearModel(_pendulum_euler, 2.7, 1, gradient_lipschitz=[0.0, 0.0])   # not 2
 
 
 def test_a_nonlinear_subclass_without_gradient_lipschitz_is_refused() -> None:
