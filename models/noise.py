@@ -154,8 +154,12 @@ def gaussian_noise_bound(noise_std: ArrayLike, probability: float, steps: int) -
         ``probability`` outside (0, 1), ``steps`` < 1 or a negative ``noise_std``.
     """
     std = as_vector(noise_std, "noise_std")
+    if std.size == 0:
+        raise DimensionError("noise_std must hold one standard deviation per state, got none")
     for value in std:
         check_nonnegative(value, "noise_std")
+    if isinstance(probability, (str, bytes, bool, np.bool_)):
+        raise ParameterError(f"probability must be a number in (0, 1), got {probability!r}")
     p = float(probability)
     if not 0.0 < p < 1.0:
         raise ParameterError(f"probability must lie in (0, 1), got {probability!r}")

@@ -172,6 +172,8 @@ class LQRBackup:
         R : array_like, shape (n_u, n_u), optional
             Default: ``plant.default_lqr_weights[1]``.
         """
+        if not isinstance(plant, Plant):
+            raise ParameterError(f"plant must be a safempc Plant, got {type(plant).__name__}")
         Q_default, R_default = plant.default_lqr_weights
         A, B = plant.linearize()
         return cls(A, B, Q_default if Q is None else Q, R_default if R is None else R,

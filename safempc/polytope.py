@@ -9,7 +9,8 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import linprog
 from scipy.spatial import ConvexHull, QhullError
 
-from safempc.models._validation import as_matrix, as_vector, check_flag, check_symmetric_psd
+from safempc.models._validation import as_matrix, as_vector, check_count, check_flag, \
+    check_nonnegative, check_positive, check_symmetric_psd
 from safempc.models.exceptions import DimensionError, ParameterError
 
 __all__ = ["Polytope"]
@@ -131,6 +132,7 @@ class Polytope:
         pts = np.asarray(points, dtype=np.float64)
         single = pts.ndim == 1
         pts = as_matrix(np.atleast_2d(pts), "points", cols=self.dim)
+        tol = check_nonnegative(tol, "tol")   # a NaN tolerance would contain nothing
         inside = np.all(pts @ self.H.T <= self.h + tol, axis=1)
         return bool(inside[0]) if single else inside
 
@@ -221,6 +223,10 @@ class Polytope:
 
     def sample(self, n_samples: int, rng: np.random.Generator) -> NDArray[np.float64]:
         """Uniform samples by rejection from the bounding box, shape (n_samples, n)."""
+        n_samples = check_count(n_samples, "n_samples")
+        if not isinstance(rng, np.random.Generator):
+            raise ParameterError(f"rng must be a numpy.random.Generator (np.random.default_rng"
+                                 f"(seed)), got {type(rng).__name__}")
         if not self.bounded:
             raise ParameterError("cannot sample an unbounded polytope uniformly")
         low, high = self.bounding_box()
@@ -236,8 +242,7 @@ class Polytope:
     def scaled(self, factor: float, center: ArrayLike | None = None) -> "Polytope":
         """The polytope scaled by ``factor`` about ``center`` (default: the origin)."""
         c = np.zeros(self.dim) if center is None else as_vector(center, "center", self.dim)
-        if not factor > 0:
-            raise ParameterError(f"factor must be positive, got {factor}")
+        factor = check_positive(factor, "factor")
         return Polytope(self.H, factor * (self.h - self.H @ c) + self.H @ c,
                         bounded=self.bounded)
 

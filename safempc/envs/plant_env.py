@@ -149,6 +149,9 @@ class PlantEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
         or at ``options["state"]``."""
         super().reset(seed=seed)
         options = {} if options is None else options
+        if not isinstance(options, dict):
+            raise ParameterError(f"options must be a dict such as {{'state': x0}} or None, "
+                                 f"got {type(options).__name__}")
         if options.get("state") is not None:
             self.state = as_vector(options["state"], 'options["state"]', self.plant.n_x)
         else:

@@ -198,3 +198,31 @@ def test_a_user_plant_names_its_bad_lqr_weights_and_safe_set() -> None:
     plant = sm.Plant.from_ode(field, **common, safe_set=(square, [1.0, 1, 1, 1]),
                               state_constraints=(np.array([[1.0, 0.0]]), [3.0]))
     assert plant.safe_set[0].shape == (4, 2)
+
+
+def test_smaller_misuses_name_their_argument() -> None:
+    box = sm.Polytope.from_box([-1.0, -1.0], [1.0, 1.0])
+    rng = np.random.default_rng(0)
+    for n in (0, -5, 2.5):
+        with pytest.raises(sm.ParameterError, match="n_samples must be an integer >= 1"):
+            box.sample(n, rng)
+    with pytest.raises(sm.ParameterError, match="rng must be a numpy.random.Generator"):
+        box.sample(3, 0)
+    with pytest.raises(sm.NonFiniteError, match="factor must be finite"):
+        box.scaled(np.inf)
+    with pytest.raises(sm.ParameterError, match="factor must be a real number"):
+        box.scaled([2.0, 3.0])
+    with pytest.raises(sm.NonFiniteError, match="tol must be finite"):
+        box.contains([0.0, 0.0], tol=np.nan)
+    assert box.contains([1.0 + 1e-12, 0.0], tol=1e-9) and box.scaled(2).contains([1.5, 0.0])
+    with pytest.raises(sm.ParameterError, match="plant must be a safempc Plant, got str"):
+        sm.LQRBackup.for_plant("pend")
+    with pytest.raises(sm.DimensionError, match="noise_std must hold one standard"):
+        sm.gaussian_noise_bound([], 0.9, 10)
+    with pytest.raises(sm.ParameterError, match="probability must be a number"):
+        sm.gaussian_noise_bound([0.1], "0.9", 10)
+    env = PlantEnv(sm.InvertedPendulum())
+    with pytest.raises(sm.ParameterError, match="options must be a dict"):
+        env.reset(options=[1, 2])
+    state, _ = env.reset(options={"state": [0.1, 0.0]})
+    np.testing.assert_array_equal(state, [0.1, 0.0])
