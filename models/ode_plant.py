@@ -56,8 +56,8 @@ def _halfspaces(value: tuple[ArrayLike, ArrayLike] | None, name: str, n_x: int
 
     try:   # no zero row, an interior; a safe set bounded (what the controllers demand)
         Polytope(H_, h_, bounded=name == "safe_set")
-    except ParameterError as error:
-        raise ParameterError(f"{name}: {error}") from None
+    except (ParameterError, DimensionError) as error:
+        raise type(error)(f"{name}: {error}") from None
     return H_, h_
 
 

@@ -69,25 +69,40 @@ def check_backup(backup: Any, n_x: int, n_u: int, *, input_constraints: "Polytop
     lower, upper = getattr(backup, "input_lower", None), getattr(backup, "input_upper", None)
     if lower is None or upper is None:
         return
-    lower, upper = np.asarray(lower, float), np.asarray(upper, float)
+    lower = as_vector(lower, "backup.input_lower", n_u, finite=False)
+    upper = as_vector(upper, "backup.input_upper", n_u, finite=False)
+    if np.any(np.isnan(lower)) or np.any(np.isnan(upper)) or np.any(lower > upper):
+        raise ParameterError(f"backup's bounds must be numbers with input_lower <= "
+                             f"input_upper, got {lower.tolist()} and {upper.tolist()}")
     if input_constraints is not None:
         faces, offsets = input_constraints.H, input_constraints.h
     elif input_lower is not None and input_upper is not None:
         eye = np.eye(n_u)
         faces = np.vstack([eye, -eye])
-        offsets = np.concatenate([np.asarray(input_upper, float), -np.asarray(input_lower, float)])
+        offsets = np.concatenate([as_vector(input_upper, "input_upper", n_u, finite=False),
+                                  -as_vector(input_lower, "input_lower", n_u, finite=False)])
     else:
         return
     # max over the box of a^T u, face by face (0 where a_i = 0, even for an infinite bound)
     with np.errstate(invalid="ignore"):
-        support = np.sum(np.where(faces > 0, faces * upper, 0.0)
-                         + np.where(faces < 0, faces * lower, 0.0), axis=1)
-    tol = 1e-9 * (1.0 + np.abs(offsets))
-    if np.any(support > offsets + tol):
+        terms = (np.where(faces > 0, faces * upper, 0.0)
+                 + np.where(faces < 0, faces * lower, 0.0))
+    support = terms.sum(axis=1)
+    # round-off of the sum: relative to its finite terms and the offset
+    scale = np.abs(np.where(np.isfinite(terms), terms, 0.0)).sum(axis=1)
+    excess = support - offsets
+    with np.errstate(invalid="ignore"):
+        outside = ~(excess <= 1e-9 * (scale + np.abs(np.where(np.isfinite(offsets), offsets,
+                                                                 0.0))) + 1e-12)
+    if np.any(outside):
+        worst = int(np.flatnonzero(outside)[np.argmax(np.nan_to_num(excess[outside],
+                                                                    nan=np.inf))])
         raise ParameterError(
-            f"backup saturates to [{lower.tolist()}, {upper.tolist()}], outside {where}: the "
-            "guarantee assumes admissible backup inputs (give the backup those bounds, e.g. "
-            "LQRBackup(A, B, Q, R, input_lower, input_upper))")
+            f"backup saturates at input_lower = {lower.tolist()}, input_upper = "
+            f"{upper.tolist()}, outside {where}: its inputs reach {support[worst]:.6g} on "
+            f"the face {np.round(faces[worst], 6).tolist()} u <= {offsets[worst]:.6g}. The "
+            "guarantee assumes admissible backup inputs: saturate the backup inside them "
+            "(LQRBackup(A, B, Q, R, input_lower, input_upper))")
 
 
 class LQRBackup:

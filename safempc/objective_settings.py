@@ -54,7 +54,7 @@ class PerformanceTrajectory:
         if self.deviation_weight is not None:
             weight = as_matrix(self.deviation_weight, "deviation_weight")
             check_symmetric_psd(weight, "deviation_weight")   # else it rewards drifting off
-            object.__setattr__(self, "deviation_weight", weight)
+            object.__setattr__(self, "deviation_weight", 0.5 * (weight + weight.T))
 
 
 @dataclass(frozen=True)
@@ -91,8 +91,8 @@ class TrackingCost:
         for name, M in (("state_weight", Q), ("input_weight", R), ("terminal_weight", P)):
             if M.shape[0] != M.shape[1]:
                 raise DimensionError(f"{name} must be square, got {M.shape}")
-            check_symmetric_psd(M, name)   # a negative direction rewards leaving the target
-        object.__setattr__(self, "state_weight", Q)
-        object.__setattr__(self, "input_weight", R)
-        object.__setattr__(self, "terminal_weight", P)
+            # PSD: a negative direction rewards leaving the target. Stored as the symmetric
+            # part (the same numbers for a symmetric weight; no eigenvalue clipping)
+            check_symmetric_psd(M, name)
+            object.__setattr__(self, name, 0.5 * (M + M.T))
         object.__setattr__(self, "target", target)

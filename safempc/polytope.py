@@ -10,8 +10,8 @@ from scipy.optimize import linprog
 from scipy.spatial import ConvexHull, QhullError
 
 from safempc.models._validation import as_matrix, as_vector, check_count, check_flag, \
-    check_nonnegative, check_positive, check_symmetric_psd
-from safempc.models.exceptions import DimensionError, ParameterError
+    check_positive, check_symmetric_psd
+from safempc.models.exceptions import DimensionError, NonFiniteError, ParameterError
 
 __all__ = ["Polytope"]
 
@@ -132,7 +132,9 @@ class Polytope:
         pts = np.asarray(points, dtype=np.float64)
         single = pts.ndim == 1
         pts = as_matrix(np.atleast_2d(pts), "points", cols=self.dim)
-        tol = check_nonnegative(tol, "tol")   # a NaN tolerance would contain nothing
+        tol = float(tol)   # negative: at least -tol inside; NaN would contain nothing
+        if np.isnan(tol):
+            raise NonFiniteError("tol must not be NaN")
         inside = np.all(pts @ self.H.T <= self.h + tol, axis=1)
         return bool(inside[0]) if single else inside
 

@@ -22,7 +22,7 @@ number of steps? A Monte-Carlo estimate with a binomial error, not a bound.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -42,6 +42,35 @@ Array = NDArray[np.float64]
 
 #: Tolerance of :func:`check_safe_set_inside`: the accuracy of the LP solver.
 CONTAINMENT_TOL = 1e-9
+
+
+def _admissible(plant: Plant, backup: Any, states: Array) -> Array:
+    """``backup(states)``, shape (N, n_u), after checking that every input lies in the
+    plant's bounds: the plant applies any input as given, so a backup without stated
+    bounds (any callable) that exceeds them would make a check pass unseen.
+
+    Raises
+    ------
+    ParameterError
+        An input outside the plant's bounds (beyond round-off).
+    """
+    u = np.asarray(backup(states), dtype=float)
+    if not all(hasattr(plant, name) for name in ("n_u", "input_lower", "input_upper")):
+        return u   # a stand-in plant that states no inputs (noise_exit_shares takes any)
+    if u.shape == (states.shape[0],) and plant.n_u == 1:
+        u = u[:, None]
+    if u.shape != (states.shape[0], plant.n_u):
+        raise DimensionError(f"backup(states) must return shape ({states.shape[0]}, "
+                             f"{plant.n_u}), got {u.shape}")
+    scale = 1e-9 * (1.0 + np.abs(np.where(np.isfinite(u), u, 0.0)))
+    outside = (u < plant.input_lower - scale) | (u > plant.input_upper + scale)
+    if np.any(outside):
+        i = int(np.flatnonzero(outside.any(axis=1))[0])
+        raise ParameterError(
+            f"backup({states[i].tolist()}) = {u[i].tolist()} lies outside the plant's input "
+            f"bounds [{plant.input_lower.tolist()}, {plant.input_upper.tolist()}]: the "
+            "guarantee assumes admissible backup inputs (saturate the backup at them)")
+    return u
 
 
 def check_safe_set_inside(safe_set: Polytope, state_constraints: Polytope) -> None:
@@ -182,7 +211,7 @@ def verify_safe_set(plant: Plant, backup: LQRBackup, safe_set: Polytope,
                 break
             active = ~left & np.all(np.isfinite(x), axis=1)
             if np.any(active):
-                x[active] = plant.step(x[active], backup(x[active]))
+                x[active] = plant.step(x[active], _admissible(plant, backup, x[active]))
                 if box is not None:
                     signs = rng.choice((-1.0, 1.0), size=(int(active.sum()), n_x))
                     x[active] = x[active] + signs * box
@@ -369,12 +398,13 @@ def noise_exit_shares(plant: Plant, backup: LQRBackup, state_constraints: Polyto
     left = state_constraints.margins(noisy).min(axis=1) < 0.0
     with np.errstate(over="ignore", invalid="ignore"):
         for _ in range(int(steps)):
-            clean = plant.step(clean, backup(clean))
+            clean = plant.step(clean, _admissible(plant, backup, clean))
             clean_margin = np.minimum(clean_margin,
                                       state_constraints.margins(clean).min(axis=1))
             active = ~left
             if np.any(active):
-                noisy[active] = plant.step(noisy[active], backup(noisy[active]), rng)
+                noisy[active] = plant.step(noisy[active],
+                                           _admissible(plant, backup, noisy[active]), rng)
                 margin = state_constraints.margins(noisy[active]).min(axis=1)
                 left[active] = ~(margin >= 0.0)     # NaN (diverged) counts as left
     clean_margin[~np.isfinite(clean_margin)] = -np.inf

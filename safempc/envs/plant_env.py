@@ -7,6 +7,7 @@ outside the state constraints; the margins of both sets are in ``info`` at every
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any, SupportsFloat
 
 import gymnasium as gym
@@ -149,7 +150,7 @@ class PlantEnv(gym.Env[NDArray[np.float64], NDArray[np.float64]]):
         or at ``options["state"]``."""
         super().reset(seed=seed)
         options = {} if options is None else options
-        if not isinstance(options, dict):
+        if not isinstance(options, Mapping):
             raise ParameterError(f"options must be a dict such as {{'state': x0}} or None, "
                                  f"got {type(options).__name__}")
         if options.get("state") is not None:

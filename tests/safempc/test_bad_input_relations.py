@@ -36,8 +36,23 @@ def test_a_backup_beyond_the_plants_inputs_cannot_verify_a_safe_set() -> None:
     report = sm.verify_safe_set(plant, sm.LQRBackup.for_plant(plant), box, n_samples=50,
                                 horizon=100)
     assert not report.passed       # the honest backup fails: the set is too large
-    with pytest.raises(sm.ParameterError, match="backup saturates to .* outside the plant"):
-        sm.verify_safe_set(plant, _unsaturated_backup(plant), box, n_samples=50, horizon=100)
+    wide = _unsaturated_backup(plant)
+    with pytest.raises(sm.ParameterError, match="backup saturates at .* outside the plant"):
+        sm.verify_safe_set(plant, wide, box, n_samples=50, horizon=100)
+    # the same law as a plain callable, which states no bounds: its inputs are checked
+    with pytest.raises(sm.ParameterError, match=r"backup\(\[.*\]\) = .* outside the plant"):
+        sm.verify_safe_set(plant, lambda x: x @ wide.gain.T, box, n_samples=50, horizon=100)
+    with pytest.raises(sm.ParameterError, match=r"backup\(\[.*\]\) = .* outside the plant"):
+        sm.noise_exit_shares(plant, lambda x: x @ wide.gain.T, plant_box(), steps=20, runs=2,
+                             safe_set=box, n_samples=10)
+    within = sm.LQRBackup.for_plant(plant)
+    report = sm.verify_safe_set(plant, lambda x: within(x), box, n_samples=50, horizon=100)
+    assert not report.passed     # a callable inside the bounds is checked as before
+
+
+def plant_box() -> sm.Polytope:
+    """State constraints of the pendulum tests: |theta| <= 3, |omega| <= 10."""
+    return sm.Polytope.from_box([-3.0, -10.0], [3.0, 10.0])
 
 
 def test_the_controller_refuses_a_backup_that_does_not_fit_the_config(pendulum_gp) -> None:
@@ -63,6 +78,13 @@ def test_the_controller_refuses_a_backup_that_does_not_fit_the_config(pendulum_g
     check_backup(free_below, 2, 1, input_constraints=half_line)
     with pytest.raises(sm.ParameterError, match="outside"):
         check_backup(free_below, 2, 1, input_lower=[-5.0], input_upper=[5.0])
+    # bounds that are not bounds, and bounds on the edge up to round-off
+    odd = type("Odd", (), {"__call__": lambda self, x: x[..., :1], "input_lower": [np.nan],
+                           "input_upper": [1.0]})()
+    with pytest.raises(sm.ParameterError, match="must be numbers with input_lower <="):
+        check_backup(odd, 2, 1, input_lower=[-1.0], input_upper=[1.0])
+    edge = sm.LQRBackup(A, B, np.eye(2), np.eye(1), [-0.3], [0.1 + 0.2])
+    check_backup(edge, 2, 1, input_constraints=sm.Polytope.from_box([-0.3], [0.3]))
 
 
 @pytest.mark.parametrize("weights", [
@@ -73,6 +95,15 @@ def test_the_controller_refuses_a_backup_that_does_not_fit_the_config(pendulum_g
 def test_a_tracking_weight_with_a_negative_direction_is_refused(weights) -> None:
     with pytest.raises(sm.ParameterError, match="must be positive semi-definite"):
         sm.TrackingCost(**weights)
+
+
+def test_weights_are_stored_symmetrised() -> None:
+    skew = np.array([[1.0, 1e-12], [0.0, 1.0]])      # round-off, as from a computation
+    cost = sm.TrackingCost(skew, np.eye(1))
+    np.testing.assert_array_equal(cost.state_weight, cost.state_weight.T)
+    np.testing.assert_array_equal(cost.terminal_weight, cost.state_weight)
+    weight = sm.PerformanceTrajectory(2, deviation_weight=skew).deviation_weight
+    np.testing.assert_array_equal(weight, weight.T)
 
 
 def test_a_negative_deviation_weight_is_refused() -> None:
@@ -195,6 +226,8 @@ def test_a_user_plant_names_its_bad_lqr_weights_and_safe_set() -> None:
         sm.Plant.from_ode(field, **common, safe_set=(np.eye(2), [1.0, 1.0]))
     with pytest.raises(sm.ParameterError, match="state_constraints: H has zero rows"):
         sm.Plant.from_ode(field, **common, state_constraints=(np.zeros((1, 2)), [1.0]))
+    with pytest.raises(sm.DimensionError, match="state_constraints: H must have at least"):
+        sm.Plant.from_ode(field, **common, state_constraints=(np.zeros((0, 2)), np.zeros(0)))
     plant = sm.Plant.from_ode(field, **common, safe_set=(square, [1.0, 1, 1, 1]),
                               state_constraints=(np.array([[1.0, 0.0]]), [3.0]))
     assert plant.safe_set[0].shape == (4, 2)
@@ -212,9 +245,10 @@ def test_smaller_misuses_name_their_argument() -> None:
         box.scaled(np.inf)
     with pytest.raises(sm.ParameterError, match="factor must be a real number"):
         box.scaled([2.0, 3.0])
-    with pytest.raises(sm.NonFiniteError, match="tol must be finite"):
+    with pytest.raises(sm.NonFiniteError, match="tol must not be NaN"):
         box.contains([0.0, 0.0], tol=np.nan)
     assert box.contains([1.0 + 1e-12, 0.0], tol=1e-9) and box.scaled(2).contains([1.5, 0.0])
+    assert box.contains([0.5, 0.0], tol=-0.4) and not box.contains([0.5, 0.0], tol=-0.6)
     with pytest.raises(sm.ParameterError, match="plant must be a safempc Plant, got str"):
         sm.LQRBackup.for_plant("pend")
     with pytest.raises(sm.DimensionError, match="noise_std must hold one standard"):
@@ -224,5 +258,9 @@ def test_smaller_misuses_name_their_argument() -> None:
     env = PlantEnv(sm.InvertedPendulum())
     with pytest.raises(sm.ParameterError, match="options must be a dict"):
         env.reset(options=[1, 2])
+    from types import MappingProxyType
+
+    state, _ = env.reset(options=MappingProxyType({"state": [0.2, 0.0]}))
+    np.testing.assert_array_equal(state, [0.2, 0.0])
     state, _ = env.reset(options={"state": [0.1, 0.0]})
     np.testing.assert_array_equal(state, [0.1, 0.0])
