@@ -103,6 +103,19 @@ def check_count(value: Any, name: str) -> int:
     return int(value)
 
 
+def as_batch_inputs(value: ArrayLike, n_rows: int, n_u: int, name: str
+                    ) -> NDArray[np.float64]:
+    """A policy's inputs for ``n_rows`` states as shape (n_rows, n_u); shape (n_rows,) is
+    taken for one input. Any other shape is an error: a reshape would mix the rows'
+    inputs."""
+    u = np.asarray(value, dtype=float)
+    if u.shape == (n_rows,) and n_u == 1:
+        u = u[:, None]
+    if u.shape != (n_rows, n_u):
+        raise DimensionError(f"{name} must return shape ({n_rows}, {n_u}), got {u.shape}")
+    return u
+
+
 def check_flag(value: Any, name: str) -> bool:
     """Return ``value`` as a bool, raising :class:`ParameterError` unless it is one (a
     string such as ``"no"`` would otherwise count as true)."""

@@ -52,12 +52,6 @@ def _halfspaces(value: tuple[ArrayLike, ArrayLike] | None, name: str, n_x: int
         raise ParameterError(f"{name} must be a pair (H, h) with H x <= h") from None
     H_ = frozen_array(as_array(H, f"{name}[0]", shape=(None, n_x)))
     h_ = frozen_array(as_vector(h, f"{name}[1]", H_.shape[0]))
-    from safempc.polytope import Polytope   # here: safempc imports this module first
-
-    try:   # no zero row, an interior; a safe set bounded (what the controllers demand)
-        Polytope(H_, h_, bounded=name == "safe_set")
-    except (ParameterError, DimensionError) as error:
-        raise type(error)(f"{name}: {error}") from None
     return H_, h_
 
 

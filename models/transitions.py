@@ -11,8 +11,8 @@ from typing import Any, Callable
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ._validation import as_array, as_vector, check_count, check_nonnegative
-from .exceptions import DimensionError
+from ._validation import as_array, as_batch_inputs, as_vector, check_count, \
+    check_nonnegative
 from .gp import residual_data
 
 __all__ = ["random_transitions", "policy_transitions"]
@@ -73,12 +73,7 @@ def policy_transitions(plant: Any, policy: Callable[[Array], Array], states: Arr
     """
     X = as_array(states, "states", shape=(None, plant.n_x))
     scale = check_nonnegative(excitation, "excitation")
-    U = np.asarray(policy(X), dtype=float)
-    if U.shape == (X.shape[0],) and plant.n_u == 1:
-        U = U[:, None]
-    if U.shape != (X.shape[0], plant.n_u):   # a reshape would mix the samples' inputs
-        raise DimensionError(f"policy(states) must return shape ({X.shape[0]}, {plant.n_u})"
-                             f", got {U.shape}")
+    U = as_batch_inputs(policy(X), X.shape[0], plant.n_u, "policy(states)")
     if scale > 0:
         U = plant.clip_input(U + scale * plant.input_upper
                              * rng.uniform(-1.0, 1.0, size=U.shape))

@@ -22,7 +22,7 @@ from safempc.models.noise import check_noise_set
 from safempc.models.residual import LipschitzConstants
 from safempc.guaranteed_remainder import WEIGHTINGS
 from safempc.objective_settings import PerformanceTrajectory, TrackingCost
-from safempc.polytope import Polytope
+from safempc.polytope import Polytope, plant_polytope
 from safempc.solvers import IpoptOptions, SolverInputError, SolverSpec, backend_name, \
     solver_options
 from safempc.terminal_invariance import TerminalInvariance
@@ -243,7 +243,8 @@ def _plant_constraints(plant: Any) -> dict[str, Any]:
     """The input box and state constraints of a plant, as configuration fields."""
     state = plant.state_constraints
     return {"input_constraints": Polytope.from_box(plant.input_lower, plant.input_upper),
-            "state_constraints": None if state is None else Polytope(*state, bounded=False)}
+            "state_constraints": None if state is None
+            else plant_polytope(state, "state_constraints", bounded=False)}
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -371,7 +372,7 @@ class SafeMPCConfig(MPCConfig):
         """
         defaults: dict[str, Any] = dict(_plant_constraints(plant))
         if "safe_set" not in settings:
-            defaults["safe_set"] = Polytope(*plant.safe_set)
+            defaults["safe_set"] = plant_polytope(plant.safe_set, "safe_set", bounded=True)
         defaults.update(settings)
         return cls(horizon=horizon, lipschitz=lipschitz, **defaults)
 

@@ -13,7 +13,7 @@ from safempc.models._validation import as_matrix, as_vector, check_count, check_
     check_positive, check_symmetric_psd
 from safempc.models.exceptions import DimensionError, NonFiniteError, ParameterError
 
-__all__ = ["Polytope"]
+__all__ = ["Polytope", "plant_polytope"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -265,3 +265,19 @@ class Polytope:
         if np.any(np.isinf(self.support(np.vstack([np.eye(self.dim), -np.eye(self.dim)])))):
             raise ParameterError("polytope H x <= h is unbounded; pass bounded=False "
                                  "for a constraint set that is meant to be unbounded")
+
+
+def plant_polytope(pair: tuple[ArrayLike, ArrayLike], name: str, *, bounded: bool
+                   ) -> Polytope:
+    """A plant's ``(H, h)`` field (``state_constraints``, ``safe_set``) as a Polytope; its
+    errors name the field (a plant stores the pair as given).
+
+    Raises
+    ------
+    DimensionError, ParameterError
+        As :class:`Polytope`, prefixed with ``plant.<name>``.
+    """
+    try:
+        return Polytope(*pair, bounded=bounded)
+    except (DimensionError, ParameterError) as error:
+        raise type(error)(f"plant.{name}: {error}") from None

@@ -27,7 +27,7 @@ from typing import Any, Callable
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from safempc.models._validation import as_matrix
+from safempc.models._validation import as_batch_inputs, as_matrix
 from safempc.models.exceptions import DimensionError, ParameterError
 from safempc.models.noise import check_noise_set, noise_half_widths
 from safempc.models.plant import Plant
@@ -54,14 +54,9 @@ def _admissible(plant: Plant, backup: Any, states: Array) -> Array:
     ParameterError
         An input outside the plant's bounds (beyond round-off).
     """
-    u = np.asarray(backup(states), dtype=float)
     if not all(hasattr(plant, name) for name in ("n_u", "input_lower", "input_upper")):
-        return u   # a stand-in plant that states no inputs (noise_exit_shares takes any)
-    if u.shape == (states.shape[0],) and plant.n_u == 1:
-        u = u[:, None]
-    if u.shape != (states.shape[0], plant.n_u):
-        raise DimensionError(f"backup(states) must return shape ({states.shape[0]}, "
-                             f"{plant.n_u}), got {u.shape}")
+        return backup(states)   # a stand-in plant that states no inputs (noise_exit_shares)
+    u = as_batch_inputs(backup(states), states.shape[0], plant.n_u, "backup(states)")
     scale = 1e-9 * (1.0 + np.abs(np.where(np.isfinite(u), u, 0.0)))
     outside = (u < plant.input_lower - scale) | (u > plant.input_upper + scale)
     if np.any(outside):

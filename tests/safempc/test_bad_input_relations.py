@@ -219,16 +219,25 @@ def test_a_user_plant_names_its_bad_lqr_weights_and_safe_set() -> None:
     with pytest.raises(sm.ParameterError, match=r"lqr_weights\[0\] \(Q\) must be positive "
                                                 "semi-definite"):
         sm.Plant.from_ode(field, **common, lqr_weights=(-np.eye(2), np.eye(1)))
+    # the plant keeps its (H, h) as given (safempc.models does not import the core); the
+    # core's Polytope of it names the plant's field where a configuration is built
     square = np.vstack([np.eye(2), -np.eye(2)])
-    with pytest.raises(sm.ParameterError, match="safe_set: polytope H x <= h is empty"):
-        sm.Plant.from_ode(field, **common, safe_set=(square, [-1.0, 1, -1, 1]))
-    with pytest.raises(sm.ParameterError, match="safe_set: polytope H x <= h is unbounded"):
-        sm.Plant.from_ode(field, **common, safe_set=(np.eye(2), [1.0, 1.0]))
-    with pytest.raises(sm.ParameterError, match="state_constraints: H has zero rows"):
-        sm.Plant.from_ode(field, **common, state_constraints=(np.zeros((1, 2)), [1.0]))
-    with pytest.raises(sm.DimensionError, match="state_constraints: H must have at least"):
-        sm.Plant.from_ode(field, **common, state_constraints=(np.zeros((0, 2)), np.zeros(0)))
-    plant = sm.Plant.from_ode(field, **common, safe_set=(square, [1.0, 1, 1, 1]),
+
+    def config_of(**sets):
+        return sm.SafeMPCConfig.for_plant(sm.Plant.from_ode(field, **common, **sets), 2,
+                                          sm.LipschitzConstants.zeros(2))
+
+    with pytest.raises(sm.ParameterError, match="plant.safe_set: polytope H x <= h is empty"):
+        config_of(safe_set=(square, [-1.0, 1, -1, 1]))
+    with pytest.raises(sm.ParameterError, match="plant.safe_set: polytope H x <= h is unbou"):
+        config_of(safe_set=(np.eye(2), [1.0, 1.0]))
+    ok = (square, [1.0, 1, 1, 1])
+    with pytest.raises(sm.ParameterError, match="plant.state_constraints: H has zero rows"):
+        config_of(safe_set=ok, state_constraints=(np.zeros((1, 2)), [1.0]))
+    with pytest.raises(sm.DimensionError,
+                       match="plant.state_constraints: H must have at least"):
+        config_of(safe_set=ok, state_constraints=(np.zeros((0, 2)), np.zeros(0)))
+    plant = sm.Plant.from_ode(field, **common, safe_set=ok,
                               state_constraints=(np.array([[1.0, 0.0]]), [3.0]))
     assert plant.safe_set[0].shape == (4, 2)
 
