@@ -163,3 +163,71 @@ def test_the_readme_figures_exist_and_every_kept_figure_is_shown() -> None:
     assert kept == {path for path in linked if path.startswith("experiments/figures/")}
     listing = (root / "experiments" / "README.md").read_text()
     assert all(f"`{Path(path).name}`" in listing for path in kept), kept
+
+
+def _listed(items: list[str]) -> str:
+    """"a", "a and b", "a, b and c"."""
+    return items[0] if len(items) == 1 else ", ".join(items[:-1]) + " and " + items[-1]
+
+
+def _table_after(text: str, heading: str) -> list[list[str]]:
+    """The cells of the body rows of the first markdown table after ``heading``."""
+    lines = text[text.index(heading):].splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith("|"))
+    rows = []
+    for line in lines[start + 2:]:
+        if not line.startswith("|"):
+            break
+        rows.append([cell.strip() for cell in line.strip("|").split("|")])
+    return rows
+
+
+def test_the_readme_in_figures_repeats_its_sections() -> None:
+    """The README's "In figures" section states what the sections below it state (and
+    ``tests/experiments/test_registry.py`` checks those against the kept runs): the full
+    cart-pole grid's failures, the H = 0 run's plan shares, the first tube's rows that
+    never planned, the tube sizes, the pendulum's plans, the backend table's range of
+    median times and the coverage of the full grid's premise bullet."""
+    text = README.read_text()
+    start = text.index("## In figures")
+    end = text.index("\n## ", start + 3)
+    brief = " ".join(text[start:end].split())
+    rest = " ".join((text[:start] + text[end:]).split())
+    grid = _table_after(text, "#### The tube that fits")
+    safempc = [row for row in grid if row[0].startswith("SafeMPC")]
+    assert len(safempc) == 20 and all(row[1] == "0" for row in safempc)
+    assert f"failed in none of its {48 * len(safempc)} episodes" in brief
+    cautious = [(re.search(r"horizon (\d+)", row[0]).group(1), row[1]) for row in grid
+                if row[0].startswith("cautious")]
+    assert cautious
+    assert (f"failed in {_listed([n for _, n in cautious])} of its 48 with horizons "
+            f"{_listed([h for h, _ in cautious])}") in brief
+    shares = re.search(r"a new plan in ([\d, and]+) % of all steps for T = 1\.\.5", rest)
+    assert f"With H = 0 a new verified plan in {shares.group(1)} % of the steps" in brief
+    first = _table_after(text, "#### The old tube")
+    assert all(row[4].startswith("0 / ") for row in first
+               if re.match(r"SafeMPC T = [345],", row[0]))
+    assert any(not row[4].startswith("0 / ") for row in first
+               if row[0].startswith("SafeMPC T = 2,"))
+    assert "never planned beyond T = 2 there" in brief
+    sizes = {row[0]: row[1].split()[0] for row in _table_after(text, "**Tube sizes per T.**")}
+    assert (f"a largest half-width of {sizes['3']} and {sizes['5']} (medians over the six "
+            "seeds' first-episode GPs)") in brief
+    old = re.search(r"reached a largest semi-axis of [\d.]+, [\d.]+, ([\d.]+), [\d,]+ and "
+                    r"([\d.e]+) for seed 0", rest)
+    assert f"largest semi-axis reached {old.group(1)} and {old.group(2)}" in brief
+    assert "Every step found a verified plan and no constraint was violated" in rest
+    assert "in static exploration every one of the 25,000 restarts found a plan" in rest
+    assert "every one of the 25,000 restarts of static exploration found a verified plan" \
+        in brief
+    backends = _table_after(text, "How fast each backend is")
+    ipopt = [float(row[1].split()[0]) for row in backends]
+    rti = [float(row[3].split()[0]) for row in backends]
+    assert (f"{min(ipopt)}-{max(ipopt)} ms with Ipopt and {min(rti)}-{max(rti)} ms with the "
+            "real-time iteration") in brief
+    assert backends[0][0].startswith("pendulum") and "25 GP points" in backends[0][0]
+    assert backends[-1][0].startswith("cart-pole") and "150 GP points" in backends[-1][0]
+    premise = re.search(r"The premise\.\*\* Over the transitions the SafeMPC rows visited, the "
+                        r"beta sigma intervals held in ([\d.]+)-100 % of the steps", rest)
+    assert (f"beta sigma intervals held in {premise.group(1)}-100 % of the visited steps per "
+            "output") in brief
