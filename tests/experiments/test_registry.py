@@ -119,47 +119,84 @@ def _listed(items: list[str]) -> str:
 
 
 def _full_grid() -> RunDir:
-    """The kept run directory of the full cart-pole grid with the current defaults (still
-    running: ``experiments/recorded/in-progress/``)."""
-    recorded = Path(__file__).parents[2] / "experiments" / "recorded"
-    found = sorted(recorded.glob("in-progress/cartpole-*"))
-    assert len(found) == 1, f"expected one full grid in progress, found {found}"
-    return RunDir(found[0])
+    """The kept run directory of the full cart-pole grid with the current defaults."""
+    return RunDir(Path(__file__).parents[2] / "experiments" / "recorded" / "cartpole-full-grid")
 
 
-def test_the_readme_holds_the_full_grid_in_progress_as_it_stands() -> None:
+def test_the_readme_holds_the_full_grid() -> None:
     """The README's table of the full grid with the current defaults is what ``status
-    --markdown`` prints for the kept run directory, whose finished units the README
-    counts; that run is the default grid, and its H = 0 rows equal the H = 0 run's."""
+    --markdown`` prints for the kept run directory: the 24 controllers of the default grid,
+    all finished, with the wall time their invocations recorded. No SafeMPC episode failed;
+    the README names cautious MPC's failures and the old grid's; the H = 0 rows equal the
+    H = 0 run's."""
+    from experiments.runner import wall_seconds
     from experiments.status import markdown_status, run_progress
 
     root = Path(__file__).parents[2]
     run = _full_grid()
-    table = markdown_status(run).splitlines()
-    _assert_readme_holds(table)
     progress = run_progress(run)
+    assert not progress["pending"] and not progress["in_progress"]
+    assert len(progress["finished"]) == 144 and run.meta["status"] == "complete"
+    table = markdown_status(run).splitlines()
+    assert len(table) == 2 + 24
+    _assert_readme_holds(table)
     readme = " ".join((root / "README.md").read_text().split())
-    assert (f"holds it as it stands: {len(progress['finished'])} of 144 units, no failed "
-            "SafeMPC episode") in readme
-    assert all(row.split("|")[2].strip() == "0" for row in table[2:]
-               if row.startswith("| SafeMPC"))                          # none failed
+    safempc = [row for row in table[2:] if row.startswith("| SafeMPC")]
+    assert len(safempc) == 20 and all(row.split("|")[2].strip() == "0" for row in safempc)
+    hours, minutes = divmod(round(wall_seconds(run.meta) / 60), 60)
+    assert (f"over {len(run.meta['invocations'])} invocations, resumed across sessions: "
+            f"{hours} h {minutes} min of wall time on 2 cores. Its run directory is kept in "
+            f"`experiments/recorded/cartpole-full-grid/`. No SafeMPC episode failed (0 of "
+            f"{48 * len(safempc)}).") in readme
     # cautious MPC has no guarantee: the README names its failures, and the old grid's
     cautious = [re.match(r"\| cautious MPC, horizon (\d+) \| (\d+) \|", row) for row in table]
     found = [(int(m.group(1)), int(m.group(2))) for m in cautious if m]
-    if found:
-        old = {r["horizon"]: r["failed_episodes"] for r in json.loads(
-            (root / "experiments" / "recorded" / "cartpole-grid" / "summary.json"
-             ).read_text())["controllers"] if r["controller"] == "cautious"}
-        assert ("Out of its 48 episodes it fails in "
-                + _listed([f"{n} with horizon {h}" for h, n in found])
-                + " (the old tube's grid: " + _listed([str(old[h]) for h, _ in found]) + ")"
-                ) in readme
+    assert [h for h, _ in found] == [5, 10, 15, 20]
+    old = {r["horizon"]: r["failed_episodes"] for r in json.loads(
+        (root / "experiments" / "recorded" / "cartpole-grid" / "summary.json"
+         ).read_text())["controllers"] if r["controller"] == "cautious"}
+    assert ("Out of its 48 episodes it fails in "
+            + _listed([f"{n} with horizon {h}" for h, n in found])
+            + " (the old tube's grid: " + _listed([str(old[h]) for h, _ in found]) + ")"
+            ) in readme
     config = cartpole_episodes.Config()
     assert [unit["key"] for unit in cartpole_episodes.units(config)] == [
         unit["key"] for unit in cartpole_episodes.units(progress["config"])]
     _, _, h0 = _recorded_cartpole_table("cartpole-h0-invariance")
-    assert [row for row in table if ", H = 0 |" in row] == h0[2:2 + sum(
-        ", H = 0 |" in row for row in table)]
+    assert [row for row in table if ", H = 0 |" in row] == h0[2:]
+
+
+def test_the_readme_cautious_bullet_is_its_units() -> None:
+    """The README's bullet on cautious MPC in the full grid: how far each horizon takes
+    the cart (the least x of horizon 5, the largest of the others, over all steps of its
+    six seeds), and horizon 20's plans and solve times, against the old grid's plans."""
+    from experiments.status import run_progress
+
+    root = Path(__file__).parents[2]
+    run = _full_grid()
+    progress = run_progress(run)
+    config = progress["config"]
+    units = {h: [run.load_unit(f"cautious-T{h}-s{seed}") for seed in config.seeds]
+             for h in config.cautious_horizons}
+    rows = {row["horizon"]: row for row in cartpole_episodes.controller_rows(
+        config, [(u, run.load_unit(u["key"])) for u in progress["finished"]])
+        if row["controller"] == "cautious"}
+    old = {row["horizon"]: row for row in json.loads(
+        (root / "experiments" / "recorded" / "cartpole-grid" / "summary.json"
+         ).read_text())["controllers"] if row["controller"] == "cautious"}
+    readme = " ".join((root / "README.md").read_text().split())
+    low = min(u["states"][..., 0].min() for u in units[5])
+    high = [f"{max(u['states'][..., 0].max() for u in units[h]):.1f}" for h in (10, 15, 20)]
+    assert (f"With horizon 5 it drives the cart away from the target, to x = {low:.1f} (the "
+            "constraints allow -10 <= x <= 3); with horizons 10, 15 and 20 it reaches the "
+            f"target and in some episodes runs through the wall, to x = {_listed(high)} "
+            "(extremes over all steps).") in readme
+    row = rows[20]
+    assert (f"With horizon 20 it plans in {round(row['plan_share'] * 2400):,} of its 2,400 "
+            f"steps, where the old tube's grid planned in "
+            f"{round(old[20]['plan_share'] * 2400):,}, at a median "
+            f"{row['solve_ms_median'] / 1000:.1f} s per solve (p90 "
+            f"{row['solve_ms_p90'] / 1000:.1f} s).") in readme
 
 
 def test_the_readme_table_is_the_recorded_grid_summary() -> None:
@@ -181,7 +218,7 @@ def test_the_readme_table_is_the_recorded_grid_summary() -> None:
 
 
 def test_the_readme_bullets_on_the_full_grid_are_its_units() -> None:
-    """The README's bullets on the full grid in progress, from its finished unit files
+    """The README's bullets on the full grid, from its finished unit files
     (T with all four H finished): the plan shares, the costs of episode 8, where the cart
     ends episode 8 and the share of steps that start in X_safe, as ranges over the
     controllers (means over the seeds)."""
@@ -250,7 +287,7 @@ def test_the_readme_bullets_on_the_full_grid_are_its_units() -> None:
 
 
 def test_the_readme_premise_of_the_full_grid_is_its_coverage() -> None:
-    """The README's premise bullet on the full grid in progress: over the SafeMPC rows
+    """The README's premise bullet on the full grid: over the SafeMPC rows
     (all finished) the range of the per-output coverage of the beta sigma intervals, every
     controller and output below 95 % with its share, and the worst ratio; over the finished
     cautious controllers the coverage range and the largest ratio."""
@@ -263,7 +300,7 @@ def test_the_readme_premise_of_the_full_grid_is_its_coverage() -> None:
     complete = [row for row in rows if row["seeds"] == row["of_seeds"]]
     safempc = [row for row in complete if row["controller"] == "safempc"]
     cautious = [row for row in complete if row["controller"] == "cautious"]
-    assert len(safempc) == 20 and cautious
+    assert len(safempc) == 20 and len(cautious) == 4
     readme = (Path(__file__).parents[2] / "README.md").read_text()
     start = readme.index("- **The premise.** Over the transitions the SafeMPC rows visited")
     bullet = " ".join(readme[start:readme.index("\n\n", start)].split())
@@ -284,7 +321,7 @@ def test_the_readme_premise_of_the_full_grid_is_its_coverage() -> None:
             f"steps per output, with ratios up to {ratio:.0f}.") in bullet
 
 def test_the_readme_compares_the_full_grid_with_its_run_without_invariance() -> None:
-    """The README's comparison of the full grid in progress with the same grid without the
+    """The README's comparison of the full grid with the same grid without the
     invariance rows (its kept table): new plans per 2,400 steps over every finished T = 1
     to 4 row, and the episode-8 costs with H = 10 or 15."""
     from experiments.status import markdown_status
