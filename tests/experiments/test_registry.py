@@ -118,6 +118,14 @@ def _listed(items: list[str]) -> str:
     return items[0] if len(items) == 1 else ", ".join(items[:-1]) + " and " + items[-1]
 
 
+def _old_grid_cautious() -> dict[int, dict]:
+    """The old tube's grid (``recorded/cartpole-grid``): its cautious-MPC rows by horizon."""
+    summary = Path(__file__).parents[2] / "experiments" / "recorded" / "cartpole-grid" / \
+        "summary.json"
+    return {row["horizon"]: row for row in json.loads(summary.read_text())["controllers"]
+            if row["controller"] == "cautious"}
+
+
 def _full_grid() -> RunDir:
     """The kept run directory of the full cart-pole grid with the current defaults."""
     return RunDir(Path(__file__).parents[2] / "experiments" / "recorded" / "cartpole-full-grid")
@@ -152,12 +160,11 @@ def test_the_readme_holds_the_full_grid() -> None:
     cautious = [re.match(r"\| cautious MPC, horizon (\d+) \| (\d+) \|", row) for row in table]
     found = [(int(m.group(1)), int(m.group(2))) for m in cautious if m]
     assert [h for h, _ in found] == [5, 10, 15, 20]
-    old = {r["horizon"]: r["failed_episodes"] for r in json.loads(
-        (root / "experiments" / "recorded" / "cartpole-grid" / "summary.json"
-         ).read_text())["controllers"] if r["controller"] == "cautious"}
+    old = _old_grid_cautious()
     assert ("Out of its 48 episodes it fails in "
             + _listed([f"{n} with horizon {h}" for h, n in found])
-            + " (the old tube's grid: " + _listed([str(old[h]) for h, _ in found]) + ")"
+            + " (the old tube's grid: "
+            + _listed([str(old[h]["failed_episodes"]) for h, _ in found]) + ")"
             ) in readme
     config = cartpole_episodes.Config()
     assert [unit["key"] for unit in cartpole_episodes.units(config)] == [
@@ -176,14 +183,13 @@ def test_the_readme_cautious_bullet_is_its_units() -> None:
     run = _full_grid()
     progress = run_progress(run)
     config = progress["config"]
-    units = {h: [run.load_unit(f"cautious-T{h}-s{seed}") for seed in config.seeds]
+    finished = [(u, run.load_unit(u["key"])) for u in progress["finished"]
+                if u["controller"] == "cautious"]                  # each file read once
+    units = {h: [data for u, data in finished if u["horizon"] == h]
              for h in config.cautious_horizons}
-    rows = {row["horizon"]: row for row in cartpole_episodes.controller_rows(
-        config, [(u, run.load_unit(u["key"])) for u in progress["finished"]])
-        if row["controller"] == "cautious"}
-    old = {row["horizon"]: row for row in json.loads(
-        (root / "experiments" / "recorded" / "cartpole-grid" / "summary.json"
-         ).read_text())["controllers"] if row["controller"] == "cautious"}
+    assert all(len(units[h]) == len(config.seeds) for h in units)
+    rows = {row["horizon"]: row for row in cartpole_episodes.controller_rows(config, finished)}
+    old = _old_grid_cautious()
     readme = " ".join((root / "README.md").read_text().split())
     low = min(u["states"][..., 0].min() for u in units[5])
     high = [f"{max(u['states'][..., 0].max() for u in units[h]):.1f}" for h in (10, 15, 20)]
